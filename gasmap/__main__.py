@@ -1,0 +1,3 @@
+from gasmap.cli import main
+
+main()

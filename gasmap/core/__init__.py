@@ -1,0 +1,1 @@
+"""Pure math (no file I/O): rigid/similarity transforms, alignment, camera models."""

@@ -1,0 +1,26 @@
+"""Config of the frame subsampling stage (kept out of gasmap.subsample so config loading is light)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class SubsampleConfig:
+    """Frame subsampling: every Nth frame and/or motion-based keyframes."""
+
+    stride: int = field(default=10, metadata={"help": "keep every Nth frame (GAS uses 10); 1 keeps all"})
+    min_translation_m: float = field(
+        default=0.0, metadata={"help": "with known poses: also require this much camera motion (0 = off)"})
+    min_rotation_deg: float = field(
+        default=0.0, metadata={"help": "with known poses: or this much rotation since the last keyframe"})
+    max_frames: int | None = field(default=None, metadata={"help": "cap on the number of frames kept"})
+    start: int = field(default=0, metadata={"help": "first frame index considered"})
+
+    def __post_init__(self):
+        if self.stride < 1:
+            raise ValueError("stride must be >= 1")
+        if self.min_translation_m < 0 or self.min_rotation_deg < 0:
+            raise ValueError("motion thresholds must be >= 0")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise ValueError("max_frames must be >= 1 or null")
