@@ -17,17 +17,19 @@ from typing import Callable, Sequence
 
 from gasmap.errors import GasmapError
 
-#: command -> module with ``main(argv)``
+#: command -> ("module:function" taking argv, help).  ``python -m <module>`` runs the same function.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "inspect": ("gasmap.datasets.inspect", "validate a sequence and print what it holds"),
-    "synth": ("gasmap.synth", "generate a synthetic indoor scene with full ground truth"),
-    "run": ("gasmap.runner", "run the whole workflow on one sequence"),
-    "subsample": ("gasmap.subsample", "stage: pick the frames to process (frames.csv)"),
-    "geometry": ("gasmap.geometry", "stage: triplet SLAM, loop closure, dense map"),
-    "semantics": ("gasmap.semantics", "stage: detection, segmentation, 3D instance fusion"),
-    "floorplan": ("gasmap.floorplan", "stage: 2D semantic floorplan"),
-    "baseline": ("gasmap.baselines", "stage: ORB-style sparse baseline"),
-    "report": ("gasmap.report", "stage: benchmark report"),
+    "inspect": ("gasmap.datasets.inspect:main", "validate a sequence and print what it holds"),
+    "synth": ("gasmap.synth.generate:main", "generate a synthetic indoor scene with full ground truth"),
+    "run": ("gasmap.runner:main", "run the whole workflow on one sequence"),
+    "subsample": ("gasmap.subsample:main", "stage: pick the frames to process (frames.csv)"),
+    "geometry": ("gasmap.geometry.stage:main", "stage: triplet SLAM, loop closure, dense map"),
+    "colmap": ("gasmap.geometry.colmap:main", "stage: pycolmap SfM check of the geometry"),
+    "semantics": ("gasmap.semantics.stage:main", "stage: detection, segmentation, 3D instance fusion"),
+    "floorplan": ("gasmap.floorplan.stage:main", "stage: 2D semantic floorplan"),
+    "baseline": ("gasmap.baselines.stage:main", "stage: ORB-style sparse baseline"),
+    "report": ("gasmap.report.stage:main", "stage: benchmark report"),
+    "summary": ("gasmap.report.summary:main", "dataset-level summary across scenes"),
 }
 
 
@@ -71,8 +73,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         parser.print_usage(sys.stderr)
         print(f"gasmap: error: unknown command {command!r} (commands: {', '.join(COMMANDS)})", file=sys.stderr)
         sys.exit(1)
-    module = importlib.import_module(COMMANDS[command][0])
-    entry(module.main, argv[1:], prog=f"gasmap {command}")
+    module_name, func = COMMANDS[command][0].split(":")
+    entry(getattr(importlib.import_module(module_name), func), argv[1:], prog=f"gasmap {command}")
 
 
 def add_conf_argument(parser: argparse.ArgumentParser, section: str) -> None:

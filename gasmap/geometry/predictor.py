@@ -1,0 +1,75 @@
+"""The predictor interface of the triplet engine.
+
+A predictor looks at one window of ``geometry.window`` consecutive keyframes (default 3) and returns
+each frame's pose relative to the window's first frame plus dense depth and confidence.  The engine
+(:mod:`gasmap.geometry.engine`) chains windows into the world frame, estimates per-window scale when
+``metric`` is False, refines by ICP, filters by confidence and fuses; it never looks inside a predictor.
+
+Backends register by name (``rgbd``, ``vggt``, ``mono_mvs``) and import heavy dependencies lazily.
+"""
+
+from __future__ import annotations
+
+import abc
+import importlib
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from gasmap.datasets.base import Frame
+from gasmap.errors import ConfigError
+
+
+@dataclass
+class WindowPrediction:
+    """What a predictor returns for a window of ``n`` frames (all at the original colour resolution H×W).
+
+    ``cam_from_first``: n×4×4, each frame's camera-from-(first camera) transform, OpenCV convention;
+    ``cam_from_first[0]`` is the identity.  With ``metric=False`` the translation and the depth share
+    one arbitrary per-window scale (the engine estimates it).
+    ``K``: n×3×3 intrinsics.  ``depth_m``: n×H×W float32 z-depth (0 = invalid).  ``conf``: n×H×W float32,
+    higher is better (the engine drops points below ``geometry.conf_percentile``).
+    ``points``: optional n×H×W×3 point map in the first camera's frame (VGGT's world points head).
+    ``info``: diagnostics for the metrics (inliers, residuals, ...), JSON-serialisable.
+    """
+
+    cam_from_first: np.ndarray
+    K: np.ndarray
+    depth_m: np.ndarray
+    conf: np.ndarray
+    metric: bool
+    points: np.ndarray | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+class Predictor(abc.ABC):
+    """One geometry backend.  ``predict`` raises :class:`~gasmap.errors.PredictorFailure` when a window
+    cannot be handled (no depth, too few matches, pure rotation, ...): the engine reports it and
+    re-localises or starts a new segment."""
+
+    name: str = ""
+    #: True when poses/depth come out in metres (sensor depth); False for up-to-scale predictors
+    metric: bool = False
+    #: True when the predictor needs sensor depth in the frames
+    needs_depth: bool = False
+
+    @abc.abstractmethod
+    def predict(self, frames: Sequence[Frame], K: np.ndarray | None) -> WindowPrediction:
+        """Predict geometry for ``frames`` (a window).  ``K``: known 3×3 intrinsics or None."""
+
+
+#: predictor name -> "module:class"; the class is built as ``cls(conf: GeometryConfig)``.
+PREDICTORS: dict[str, str] = {
+    "rgbd": "gasmap.geometry.rgbd:RGBDPredictor",
+    "vggt": "gasmap.geometry.vggt_predictor:VGGTPredictor",
+    "mono_mvs": "gasmap.geometry.mono_mvs:MonoMVSPredictor",
+}
+
+
+def get_predictor(name: str, conf) -> Predictor:
+    """Build the predictor called ``name`` from the geometry config."""
+    if name not in PREDICTORS:
+        raise ConfigError(f"geometry.predictor: unknown predictor {name!r} (known: {', '.join(PREDICTORS)})")
+    module, cls = PREDICTORS[name].split(":")
+    return getattr(importlib.import_module(module), cls)(conf)
