@@ -42,6 +42,22 @@ class SceneSpec:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def to_json(self) -> str:
+        import json
+        return json.dumps(self.to_dict())
+
+    @classmethod
+    def from_json(cls, text: str) -> "SceneSpec":
+        """Parse the ``--scene`` JSON every stage takes."""
+        import json
+        try:
+            data = json.loads(text)
+            if not isinstance(data, dict):
+                raise TypeError("not an object")
+            return cls.from_dict(data)
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+            raise ConfigError(f"--scene: expected a JSON scene spec with scene and path ({exc})") from None
+
     @classmethod
     def from_dict(cls, data: dict) -> "SceneSpec":
         intr = data.get("intrinsics")
