@@ -1,0 +1,151 @@
+"""Feature tracks and a small bundle adjustment over one window of keyframes.
+
+Written here rather than taken from pycolmap because it runs on every window (3 views, a few hundred
+points) inside the predictor, where building a COLMAP reconstruction per window costs more than the
+solve; SciPy's ``least_squares`` (trust-region reflective, sparse Jacobian, Huber loss) does the work.
+
+Parameters: per view 1..n-1 a rotation vector and translation of ``cam_from_first`` (view 0 is fixed
+at the identity), per track a 3D point in the first camera's frame, optionally one shared focal length
+(principal point fixed).  The scale gauge is fixed by a stiff prior on the norm of view 1's translation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+from scipy.spatial.transform import Rotation
+
+from gasmap.core.transforms import make_T
+
+
+@dataclass
+class Tracks:
+    """``obs``: list of (track id, view, keypoint index) rows as an O×3 int array; ``n_tracks`` tracks."""
+
+    obs: np.ndarray
+    n_tracks: int
+
+    def views_of(self, track: int) -> np.ndarray:
+        return self.obs[self.obs[:, 0] == track, 1]
+
+
+def build_tracks(n_views: int, n_kp: list[int], pair_matches: dict[tuple[int, int], np.ndarray]) -> Tracks:
+    """Union-find over pairwise matches ``{(i, j): M×2 keypoint indices}`` (i < j) into tracks.
+
+    Tracks that hold two keypoints of the same view (inconsistent matches) are dropped; so are
+    single observations.
+    """
+    offsets = np.concatenate([[0], np.cumsum(n_kp)]).astype(np.int64)
+    parent = np.arange(offsets[-1])
+
+    def find(a):
+        root = a
+        while parent[root] != root:
+            root = parent[root]
+        while parent[a] != root:
+            parent[a], a = root, parent[a]
+        return root
+
+    for (i, j), m in pair_matches.items():
+        for a, b in zip(m[:, 0] + offsets[i], m[:, 1] + offsets[j]):
+            ra, rb = find(int(a)), find(int(b))
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    nodes = np.unique(np.concatenate([np.r_[m[:, 0] + offsets[i], m[:, 1] + offsets[j]]
+                                      for (i, j), m in pair_matches.items()] or [np.zeros(0, np.int64)]))
+    roots = np.array([find(int(a)) for a in nodes], dtype=np.int64)
+    views = np.searchsorted(offsets, nodes, side="right") - 1
+    kps = nodes - offsets[views]
+    obs = []
+    uniq, tid = np.unique(roots, return_inverse=True)
+    for t in range(len(uniq)):
+        sel = tid == t
+        v = views[sel]
+        if len(v) < 2 or len(np.unique(v)) != len(v):
+            continue
+        obs.append(np.c_[np.full(len(v), len(obs)), v, kps[sel]])
+    if not obs:
+        return Tracks(np.zeros((0, 3), np.int64), 0)
+    return Tracks(np.concatenate(obs).astype(np.int64), len(obs))
+
+
+def _project(pts_cam: np.ndarray, f: float, cx: float, cy: float) -> np.ndarray:
+    z = pts_cam[:, 2:3]
+    z = np.where(np.abs(z) < 1e-9, 1e-9, z)
+    return np.c_[f * pts_cam[:, 0:1] / z + cx, f * pts_cam[:, 1:2] / z + cy]
+
+
+@dataclass
+class BAResult:
+    cam_from_first: np.ndarray   # n×4×4
+    points: np.ndarray           # T×3, first camera frame
+    focal: float
+    rms_before_px: float
+    rms_after_px: float
+    residual_px: np.ndarray      # per observation, after
+
+
+def bundle_adjust(cam_from_first: np.ndarray, points: np.ndarray, obs_view: np.ndarray, obs_point: np.ndarray,
+                  obs_xy: np.ndarray, K: np.ndarray, *, refine_focal: bool = False, huber_px: float = 1.0,
+                  max_nfev: int = 50) -> BAResult:
+    """Jointly refine views 1..n-1, the points and (optionally) the focal length.
+
+    ``cam_from_first``: n×4×4 initial poses (view 0 identity).  ``points``: P×3.  ``obs_view``,
+    ``obs_point``: O view/point indices; ``obs_xy``: O×2 observed pixels.  K: fx≈fy assumed when
+    ``refine_focal`` (one focal parameter); otherwise fx, fy are kept as given.
+    """
+    n, P, O = len(cam_from_first), len(points), len(obs_xy)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    nf = 1 if refine_focal else 0
+    s0 = float(np.linalg.norm(cam_from_first[1][:3, 3])) if n > 1 else 1.0
+    x0 = [np.r_[Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]] for T in cam_from_first[1:]]
+    x0 = np.concatenate(x0 + [points.ravel(), [fx] if refine_focal else []])
+
+    def unpack(x):
+        poses = x[:6 * (n - 1)].reshape(n - 1, 6)
+        pts = x[6 * (n - 1):6 * (n - 1) + 3 * P].reshape(P, 3)
+        f = x[-1] if refine_focal else None
+        return poses, pts, f
+
+    def residuals(x):
+        poses, pts, f = unpack(x)
+        R = np.concatenate([np.eye(3)[None], Rotation.from_rotvec(poses[:, :3]).as_matrix()])
+        t = np.concatenate([np.zeros((1, 3)), poses[:, 3:]])
+        pc = np.einsum("oij,oj->oi", R[obs_view], pts[obs_point]) + t[obs_view]
+        z = np.where(np.abs(pc[:, 2]) < 1e-9, 1e-9, pc[:, 2])
+        if refine_focal:
+            u = f * pc[:, 0] / z + cx
+            v = f * pc[:, 1] / z + cy
+        else:
+            u = fx * pc[:, 0] / z + cx
+            v = fy * pc[:, 1] / z + cy
+        r = np.c_[u - obs_xy[:, 0], v - obs_xy[:, 1]].ravel()
+        gauge = 100.0 * (np.linalg.norm(t[1]) - s0) if n > 1 else 0.0
+        return np.r_[r, gauge]
+
+    A = lil_matrix((2 * O + 1, len(x0)), dtype=np.int8)
+    rows = np.arange(O)
+    for k in range(6):
+        sel = obs_view > 0
+        A[2 * rows[sel], 6 * (obs_view[sel] - 1) + k] = 1
+        A[2 * rows[sel] + 1, 6 * (obs_view[sel] - 1) + k] = 1
+    for k in range(3):
+        A[2 * rows, 6 * (n - 1) + 3 * obs_point + k] = 1
+        A[2 * rows + 1, 6 * (n - 1) + 3 * obs_point + k] = 1
+    if refine_focal:
+        A[:2 * O, -1] = 1
+    if n > 1:
+        A[2 * O, 3:6] = 1
+
+    r0 = residuals(x0)[:-1].reshape(-1, 2)
+    sol = least_squares(residuals, x0, jac_sparsity=A.tocsr(), method="trf", loss="huber", f_scale=huber_px,
+                        x_scale="jac", max_nfev=max_nfev, xtol=1e-10, ftol=1e-8)
+    poses, pts, f = unpack(sol.x)
+    out = [np.eye(4)] + [make_T(Rotation.from_rotvec(p[:3]).as_matrix(), p[3:]) for p in poses]
+    r1 = residuals(sol.x)[:-1].reshape(-1, 2)
+    e0, e1 = np.linalg.norm(r0, axis=1), np.linalg.norm(r1, axis=1)
+    return BAResult(np.stack(out), pts, float(f if refine_focal else fx), float(np.sqrt(np.mean(e0 ** 2))),
+                    float(np.sqrt(np.mean(e1 ** 2))), e1)

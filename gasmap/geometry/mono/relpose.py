@@ -1,0 +1,119 @@
+"""Two-view and PnP pose estimation with degeneracy checks (OpenCV RANSAC estimators).
+
+Conventions: poses are ``cam_from_first`` (4×4, OpenCV camera frame, x right / y down / z forward);
+``cam_b_from_a`` maps points of camera ``a`` into camera ``b``.  Pixel coordinates are OpenCV's
+(pixel centres at integers).  OpenCV provides the estimators (5-point essential matrix with RANSAC,
+``recoverPose``, ``solvePnPRansac``); this module adds the checks that turn a bad pair into a
+:class:`~gasmap.errors.PredictorFailure` with a reason instead of a silently wrong pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from gasmap.core.transforms import make_T
+from gasmap.errors import PredictorFailure
+
+
+@dataclass
+class TwoViewResult:
+    """``cam_b_from_a`` has a unit-norm translation.  ``inliers``: boolean mask over the input matches.
+    ``parallax_px``: median rotation-compensated flow of the inliers (≈0 for pure rotation)."""
+
+    cam_b_from_a: np.ndarray
+    inliers: np.ndarray
+    parallax_px: float
+    n_matches: int
+
+
+def rotation_compensated_flow(xa: np.ndarray, xb: np.ndarray, K_a: np.ndarray, K_b: np.ndarray,
+                              R_ba: np.ndarray) -> np.ndarray:
+    """Per-match distance (px) between ``xb`` and ``xa`` warped by the infinite homography
+    ``K_b R_ba K_a⁻¹``: the part of the flow that only translation (parallax) can explain."""
+    H = K_b @ R_ba @ np.linalg.inv(K_a)
+    ha = np.c_[xa, np.ones(len(xa))] @ H.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        wa = ha[:, :2] / ha[:, 2:3]
+    d = np.linalg.norm(wa - xb, axis=1)
+    return np.where(np.isfinite(d), d, np.inf)
+
+
+def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: float = 1.0,
+                  min_matches: int = 40, min_inliers: int = 30, min_parallax_px: float = 2.0,
+                  what: str = "pair") -> TwoViewResult:
+    """Essential-matrix relative pose of two views sharing intrinsics ``K``.
+
+    ``xa``, ``xb``: M×2 matched pixels.  Raises PredictorFailure (reason in the message) when there are
+    too few matches or inliers, or when the motion is (close to) a pure rotation / zero baseline, where
+    the translation direction is undetermined.
+    """
+    n = len(xa)
+    if n < min_matches:
+        raise PredictorFailure(f"{what}: too few matches ({n} < {min_matches}; textureless or no overlap)")
+    flow = np.linalg.norm(xb - xa, axis=1)
+    if np.median(flow) < 0.25 * min_parallax_px:
+        raise PredictorFailure(f"{what}: zero baseline (median flow {np.median(flow):.2f} px; identical frames?)")
+    E, mask = cv2.findEssentialMat(xa, xb, K, method=cv2.RANSAC, prob=0.9999, threshold=ransac_px, maxIters=5000)
+    if E is None or E.shape != (3, 3):
+        raise PredictorFailure(f"{what}: essential matrix estimation failed ({n} matches)")
+    mask = mask.ravel().astype(bool)
+    n_good, R, t, mask_pose = cv2.recoverPose(E, xa, xb, K, mask=mask.astype(np.uint8).copy())
+    inl = mask_pose.ravel().astype(bool)
+    if int(inl.sum()) < min_inliers:
+        raise PredictorFailure(f"{what}: too few essential-matrix inliers ({int(inl.sum())} of {n} < {min_inliers})")
+    par = float(np.median(rotation_compensated_flow(xa[inl], xb[inl], K, K, R)))
+    if par < min_parallax_px:
+        raise PredictorFailure(f"{what}: pure rotation or too small baseline (median parallax {par:.2f} px "
+                               f"< {min_parallax_px} px)")
+    return TwoViewResult(make_T(R, t.ravel()), inl, par, n)
+
+
+def triangulate(cam_a_from_first: np.ndarray, cam_b_from_first: np.ndarray, xa: np.ndarray, xb: np.ndarray,
+                K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear triangulation (OpenCV DLT) of matched pixels into the first camera's frame.
+
+    Returns ``(points N×3, ok N bool)``; ``ok`` is False for points behind either camera or with a
+    triangulation angle under 0.5 degrees (too poorly constrained to seed anything).
+    """
+    Pa = K @ cam_a_from_first[:3]
+    Pb = K @ cam_b_from_first[:3]
+    Xh = cv2.triangulatePoints(Pa, Pb, xa.T.astype(np.float64), xb.T.astype(np.float64))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X = (Xh[:3] / Xh[3]).T
+    ok = np.all(np.isfinite(X), axis=1)
+    za = X @ cam_a_from_first[:3, :3].T + cam_a_from_first[:3, 3]
+    zb = X @ cam_b_from_first[:3, :3].T + cam_b_from_first[:3, 3]
+    ok &= (za[:, 2] > 0) & (zb[:, 2] > 0)
+    ca = -cam_a_from_first[:3, :3].T @ cam_a_from_first[:3, 3]
+    cb = -cam_b_from_first[:3, :3].T @ cam_b_from_first[:3, 3]
+    ra, rb = X - ca, X - cb
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cosang = np.sum(ra * rb, 1) / (np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1))
+    ok &= cosang < np.cos(np.radians(0.5))
+    X[~ok] = 0.0
+    return X, ok
+
+
+def pnp_pose(X: np.ndarray, x: np.ndarray, K: np.ndarray, *, ransac_px: float = 2.0, min_inliers: int = 30,
+             what: str = "frame") -> tuple[np.ndarray, np.ndarray]:
+    """``cam_from_first`` of a view from 3D points ``X`` (first-camera frame) and their pixels ``x``.
+
+    RANSAC PnP (EPnP minimal solver) followed by Levenberg–Marquardt refinement on the inliers.
+    Returns ``(cam_from_first 4×4, inlier mask)``; raises PredictorFailure when it cannot register.
+    """
+    if len(X) < max(6, min_inliers):
+        raise PredictorFailure(f"{what}: too few 2D-3D correspondences for PnP ({len(X)} < {max(6, min_inliers)})")
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(X.astype(np.float64), x.astype(np.float64), K, None,
+                                             reprojectionError=ransac_px, iterationsCount=2000,
+                                             confidence=0.9999, flags=cv2.SOLVEPNP_EPNP)
+    if not ok or inl is None or len(inl) < min_inliers:
+        raise PredictorFailure(f"{what}: PnP failed ({0 if inl is None else len(inl)} inliers of {len(X)} "
+                               f"< {min_inliers})")
+    idx = inl.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(X[idx].astype(np.float64), x[idx].astype(np.float64), K, None, rvec, tvec)
+    mask = np.zeros(len(X), bool)
+    mask[idx] = True
+    return make_T(cv2.Rodrigues(rvec)[0], tvec.ravel()), mask
