@@ -1,0 +1,93 @@
+import numpy as np
+import pytest
+
+from gasmap.datasets import detect_layout, open_sequence
+from gasmap.datasets.sun3d import SUN3DSequence
+from gasmap.errors import InputError
+
+from dsfix import color_image, pose, write_color, write_matrix, write_u16
+
+
+def make_sun3d(root, numbers=(7, 8, 9), depth=True, poses=True, K=True):
+    for n in numbers:
+        write_color(root / f"frame-{n:06d}.color.png", color_image(n))
+        if depth:
+            raw = np.full((6, 8), 1500, np.uint16)
+            raw[0, 0], raw[0, 1] = 0, 65535
+            write_u16(root / f"frame-{n:06d}.depth.png", raw)
+        if poses:
+            write_matrix(root / f"frame-{n:06d}.pose.txt", pose(n))
+    if K:
+        write_matrix(root.parent / "camera-intrinsics.txt", np.array([[6.0, 0, 3.5], [0, 6.0, 2.5], [0, 0, 1]]))
+    return root
+
+
+def test_sun3d_values(tmp_path):
+    root = make_sun3d(tmp_path / "fragment-1")
+    assert detect_layout(root) == "sun3d"
+    seq = open_sequence(root)
+    assert isinstance(seq, SUN3DSequence) and len(seq) == 3
+    assert seq.has_depth and seq.has_gt_poses
+    assert seq.intrinsics.K.tolist() == [[6.0, 0, 3.5], [0, 6.0, 2.5], [0, 0, 1]]
+    f = seq[2]
+    assert f.frame_id == "000009" and f.timestamp == pytest.approx(9 / 30)
+    assert f.depth_m[0, 0] == 0 and f.depth_m[0, 1] == 0          # 0 and 65535 are invalid
+    assert f.depth_m[3, 3] == pytest.approx(1.5)                    # 1500 / 1000
+    np.testing.assert_allclose(f.world_from_cam, pose(9), atol=1e-8)
+    np.testing.assert_array_equal(f.color, color_image(9))
+    assert seq.validate() == []
+
+
+def test_sun3d_colour_only_uses_7scenes_defaults(tmp_path):
+    root = tmp_path / "seq-01"
+    write_color(root / "frame-000000.color.png", np.zeros((480, 640, 3), np.uint8))
+    seq = SUN3DSequence(root)
+    assert not seq.has_depth and not seq.has_gt_poses
+    K = seq.intrinsics
+    assert (K.fx, K.fy, K.cx, K.cy, K.width, K.height) == (585.0, 585.0, 320.0, 240.0, 640, 480)
+    assert seq[0].depth_m is None and seq[0].world_from_cam is None
+
+
+def test_sun3d_bad_inputs(tmp_path):
+    root = make_sun3d(tmp_path / "a")
+    (root / "frame-000008.pose.txt").unlink()
+    with pytest.raises(InputError, match=r"3 colour vs 2 pose files \(frame-000008.pose.txt missing\)"):
+        SUN3DSequence(root)
+    root = make_sun3d(tmp_path / "b")
+    (root / "frame-000008.pose.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 1 x\n0 0 0 1\n")
+    with pytest.raises(InputError, match=r"frame-000008.pose.txt:3: not a number"):
+        SUN3DSequence(root)
+    (root / "frame-000008.pose.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 1 inf\n0 0 0 1\n")
+    with pytest.raises(InputError, match=r"frame-000008.pose.txt: non-finite"):
+        SUN3DSequence(root)
+    scene = tmp_path / "chess"
+    make_sun3d(scene / "seq-01", K=False)
+    make_sun3d(scene / "seq-02", K=False)
+    with pytest.raises(InputError, match="seq-01, seq-02.*pass one sequence folder"):
+        detect_layout(scene)
+    with pytest.raises(InputError, match="pass one sequence folder"):
+        SUN3DSequence(scene)
+    root = make_sun3d(tmp_path / "c")
+    write_color(root / "frame-000008.depth.png", color_image(0))   # 8-bit RGB instead of uint16
+    with pytest.raises(InputError, match=r"frame-000008.depth.png: depth must be a 16-bit"):
+        SUN3DSequence(root).validate()
+
+
+def test_sun3d_real_fragments(shared_data):
+    base = shared_data / "sun3d_3dmatch_fusion_demo"
+    for name, first in (("fragment-1-rgbd-frames", 935), ("fragment-2-rgbd-frames", 3160)):
+        root = base / name
+        if not root.is_dir():
+            pytest.skip(f"{root} not found")
+        assert detect_layout(root) == "sun3d"
+        seq = open_sequence(root)
+        assert len(seq) == 50 and seq.has_depth and seq.has_gt_poses
+        K = seq.intrinsics
+        assert (K.fx, K.fy, K.cx, K.cy, K.width, K.height) == pytest.approx((570.342205, 570.342205, 320, 240, 640, 480))
+        assert seq.infos[0].frame_id == f"{first:06d}"
+        assert seq.validate() == []
+    f = seq[0]
+    assert f.color.shape == (480, 640, 3) and f.depth_m.shape == (480, 640)
+    valid = f.depth_m[f.depth_m > 0]
+    assert 0.5 < float(np.median(valid)) < 7.0           # PROVENANCE: 0.9–7.0 m, median 2.3 m
+    np.testing.assert_allclose(f.world_from_cam[:3, 3], [-3.537549, 1.000409, 0.66166], atol=1e-6)
