@@ -8,12 +8,58 @@ from typing import Literal
 
 @dataclass(frozen=True)
 class VGGTConfig:
-    """The VGGT predictor (GPU users; the package comes from its public repository)."""
+    """The VGGT predictor (GPU users; the package comes from its public repository, see docs/VGGT.md)."""
 
     weights: str | None = field(default=None, metadata={"help": "local VGGT-1B weights (.safetensors or .pt)"})
     use_known_intrinsics: bool = field(default=True, metadata={"help": "replace predicted K by the dataset's"})
     image_width: int = field(default=518, metadata={"help": "model input width (multiple of 14)"})
     device: str = field(default="auto", metadata={"help": "auto | cpu | cuda[:N]"})
+    dtype: Literal["auto", "bf16", "fp16", "fp32"] = field(
+        default="auto", metadata={"help": "autocast dtype on CUDA: auto = bf16 on compute capability >= 8, else fp16; "
+                                          "always fp32 on CPU"})
+    point_map: bool = field(default=False, metadata={
+        "help": "also return VGGT's world-points head (n×H×W×3 in the first camera) to the engine"})
+
+    def __post_init__(self):
+        if self.image_width < 14 or self.image_width % 14:
+            raise ValueError(f"vggt.image_width must be a positive multiple of 14 (the patch size), "
+                             f"got {self.image_width}")
+
+
+@dataclass(frozen=True)
+class ColmapConfig:
+    """The pycolmap SfM check (and the SfM/self-calibration helpers other stages call)."""
+
+    mapper: Literal["incremental", "global"] = field(
+        default="incremental", metadata={"help": "pycolmap mapper: incremental (COLMAP) or global (GLOMAP)"})
+    global_fallback: bool = field(default=True, metadata={
+        "help": "when the incremental mapper registers too few images, also try the global mapper and keep "
+                "the model with more registered images"})
+    min_registered_ratio: float = field(default=0.5, metadata={
+        "help": "below this fraction of registered keyframes (or under 3) the SfM check is reported as failed"})
+    max_images: int | None = field(default=None, metadata={
+        "help": "use at most this many keyframes, evenly spaced (None = all)"})
+    max_image_size: int = field(default=1600, metadata={"help": "SIFT on images downscaled to this longest side"})
+    max_num_features: int = field(default=8192, metadata={"help": "SIFT features per image"})
+    overlap: int = field(default=10, metadata={"help": "sequential matching: each image with its next N"})
+    vocab_tree: str | None = field(default=None, metadata={
+        "help": "local COLMAP vocabulary tree file; enables loop detection in sequential matching (never "
+                "downloaded)"})
+    refine_intrinsics: bool = field(default=False, metadata={
+        "help": "refine the focal length even when intrinsics are known"})
+    self_calibration_images: int = field(default=20, metadata={
+        "help": "self-calibration uses the first N images"})
+    num_threads: int = field(default=-1, metadata={"help": "CPU threads for pycolmap (-1 = all)"})
+    seed: int = field(default=0, metadata={"help": "random seed of pycolmap's RANSAC and mappers"})
+
+    def __post_init__(self):
+        if not 0.0 <= self.min_registered_ratio <= 1.0:
+            raise ValueError(f"colmap.min_registered_ratio must be in [0, 1], got {self.min_registered_ratio}")
+        if self.max_images is not None and self.max_images < 2:
+            raise ValueError(f"colmap.max_images must be >= 2 or None, got {self.max_images}")
+        for name in ("max_image_size", "max_num_features", "overlap", "self_calibration_images"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"colmap.{name} must be positive, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -64,4 +110,5 @@ class GeometryConfig:
     max_depth_m: float = field(default=6.0, metadata={"help": "ignore depth beyond this"})
     colmap_check: bool = field(default=True, metadata={"help": "run pycolmap SfM on the keyframes and compare"})
     vggt: VGGTConfig = field(default_factory=VGGTConfig)
+    colmap: ColmapConfig = field(default_factory=ColmapConfig)
     mono: MonoConfig = field(default_factory=MonoConfig)
