@@ -96,6 +96,59 @@ class MonoConfig:
 
 
 @dataclass(frozen=True)
+class RGBDConfig:
+    """The RGB-D predictor: sensor depth + Open3D multi-scale hybrid (photometric + geometric) odometry."""
+
+    odometry_scale: float = field(default=0.5, metadata={
+        "help": "run odometry on images resized by this factor (0.5: 640x480 -> 320x240; as accurate, ~6x faster)"})
+    iterations: tuple[int, ...] = field(default=(10, 5, 3), metadata={
+        "help": "Gauss-Newton iterations per pyramid level, coarse to fine (the level count is its length)"})
+    depth_outlier_trunc_m: float = field(default=0.07, metadata={
+        "help": "depth residuals above this are outliers in the geometric term"})
+    depth_huber_delta_m: float = field(default=0.05, metadata={"help": "Huber delta of the geometric term"})
+    intensity_huber_delta: float = field(default=0.1, metadata={"help": "Huber delta of the photometric term (0..1)"})
+    min_fitness: float = field(default=0.3, metadata={
+        "help": "odometry fitness (inlier fraction) below this -> PredictorFailure"})
+    max_translation_m: float = field(default=0.5, metadata={
+        "help": "a relative motion larger than this between two keyframes -> PredictorFailure"})
+    max_rotation_deg: float = field(default=30.0, metadata={
+        "help": "a relative rotation larger than this between two keyframes -> PredictorFailure"})
+    min_valid_depth: float = field(default=0.1, metadata={
+        "help": "a frame with less than this fraction of valid depth pixels -> PredictorFailure"})
+    edge_rel: float = field(default=0.05, metadata={
+        "help": "confidence = exp(-(relative depth gradient) / edge_rel): depth edges get low confidence"})
+
+    def __post_init__(self):
+        if not 0.1 <= self.odometry_scale <= 1.0:
+            raise ValueError(f"rgbd.odometry_scale must be in [0.1, 1], got {self.odometry_scale}")
+        if not self.iterations or any(i < 1 for i in self.iterations):
+            raise ValueError(f"rgbd.iterations must be positive integers, got {self.iterations}")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop closure (appearance + proximity candidates, feature RANSAC + ICP verification) and the
+    Open3D pose-graph optimisation."""
+
+    min_gap: int = field(default=15, metadata={"help": "only keyframes at least this many keyframes apart"})
+    radius_m: float = field(default=1.5, metadata={
+        "help": "proximity: candidates within this camera-centre distance (current estimate)"})
+    min_similarity: float = field(default=0.6, metadata={
+        "help": "appearance: cosine similarity of the global descriptors needed (with proximity: either)"})
+    max_candidates: int = field(default=3, metadata={"help": "candidates verified per keyframe"})
+    orb_features: int = field(default=1000, metadata={"help": "ORB keypoints per keyframe for verification"})
+    min_inliers: int = field(default=25, metadata={"help": "3D-3D RANSAC inliers needed to accept a loop"})
+    ransac_threshold_m: float = field(default=0.04, metadata={"help": "RANSAC inlier distance (3D)"})
+    icp_min_fitness: float = field(default=0.35, metadata={"help": "ICP fitness needed to accept a loop"})
+    max_correspondence_m: float = field(default=0.05, metadata={
+        "help": "correspondence distance of the loop ICP and of the global optimisation"})
+    edge_prune_threshold: float = field(default=0.25, metadata={
+        "help": "Open3D global optimisation: prune loop edges whose line-process weight falls below this"})
+    preference_loop_closure: float = field(default=0.1, metadata={
+        "help": "Open3D global optimisation: weight of loop edges relative to odometry"})
+
+
+@dataclass(frozen=True)
 class GeometryConfig:
     """Triplet SLAM: windows of keyframes, a predictor per window, chaining, ICP, loop closure, fusion."""
 
@@ -112,3 +165,26 @@ class GeometryConfig:
     vggt: VGGTConfig = field(default_factory=VGGTConfig)
     colmap: ColmapConfig = field(default_factory=ColmapConfig)
     mono: MonoConfig = field(default_factory=MonoConfig)
+    rgbd: RGBDConfig = field(default_factory=RGBDConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    icp_voxel_m: float = field(default=0.025, metadata={"help": "voxel size of the clouds the window ICP aligns"})
+    icp_max_correspondence_m: float = field(default=0.05, metadata={"help": "window ICP correspondence distance"})
+    icp_kernel: Literal["tukey", "huber", "none"] = field(default="tukey", metadata={
+        "help": "robust kernel of the point-to-plane window ICP"})
+    icp_kernel_k_m: float = field(default=0.03, metadata={"help": "scale of the robust kernel"})
+    icp_iterations: int = field(default=30, metadata={"help": "window ICP iterations"})
+    icp_min_fitness: float = field(default=0.3, metadata={
+        "help": "ICP refinement with a lower fitness (overlap ratio) is rejected"})
+    icp_max_rmse_m: float = field(default=0.03, metadata={"help": "ICP refinement with a larger inlier RMSE is rejected"})
+    icp_max_correction_m: float = field(default=0.10, metadata={
+        "help": "ICP refinement moving the predicted pose further than this is rejected (divergence)"})
+    icp_max_correction_deg: float = field(default=5.0, metadata={
+        "help": "ICP refinement rotating the predicted pose more than this is rejected (divergence)"})
+    relocalise_keyframes: int = field(default=4, metadata={
+        "help": "after a failed window, try to re-localise the new keyframe against this many recent keyframes "
+                "before starting a new segment"})
+    scale_min_pixels: int = field(default=500, metadata={
+        "help": "non-metric predictors: shared-frame pixels with valid depth needed to estimate a window's scale"})
+    tsdf_trunc_voxels: float = field(default=4.0, metadata={"help": "TSDF truncation distance in voxels"})
+    num_threads: int = field(default=1, metadata={
+        "help": "OpenMP threads of Open3D (set before it is imported; on a shared 2-core box 1 is fastest)"})
