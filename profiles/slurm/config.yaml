@@ -18,6 +18,9 @@ set-resources:
     mem_mb: 16000
     runtime: 240
     cpus_per_task: 8
+    # GPU rule when geometry.predictor is vggt (the rule then asks for gpu=1): uncomment for a GPU partition
+    # slurm_partition: "gpu"
+    # gres: "gpu:1"
   colmap:
     mem_mb: 16000
     runtime: 240
@@ -25,8 +28,3 @@ set-resources:
   semantics:
     mem_mb: 8000
     cpus_per_task: 4
-# GPU rules: the geometry rule asks for resources gpu=1 when geometry.predictor is vggt; point it at
-# a GPU partition here (uncomment):
-#  geometry:
-#    slurm_partition: "gpu"
-#    gres: "gpu:1"
