@@ -1,0 +1,241 @@
+"""Gravity alignment: the up direction, the floor and ceiling planes, and the floor frame.
+
+The initial up is the mean of the cameras' −y axes (OpenCV cameras: y points down in the image, so a
+roughly level camera's −y is up).  Horizontal surfaces are then found by Open3D RANSAC
+(``segment_plane``) on the points whose normal is close to that up, removing each plane's inliers and
+trying again; the floor is the largest such plane below the cameras, the ceiling the largest above
+them.  The floor normal is the refined up.
+
+The floor frame (``floor_from_world``, 4×4): metres, z up, floor at z = 0.  It is the smallest
+rotation taking the floor normal to +z, then a shift along z; an optional yaw about z (see
+:func:`yaw_transform`) makes the dominant walls run along x and y.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from gasmap.core.transforms import invert
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Plane:
+    """Plane ``normal · p + offset = 0`` (unit ``normal``, world frame) with its RANSAC inlier count."""
+
+    normal: np.ndarray
+    offset: float
+    inliers: int
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        return np.asarray(points) @ self.normal + self.offset
+
+    def to_list(self) -> list[float]:
+        return [*map(float, self.normal), float(self.offset)]
+
+
+@dataclass(frozen=True)
+class FloorFit:
+    """Result of :func:`fit_floor`.  ``up``: refined unit up (world).  ``floor``/``ceiling``: planes with the
+    normal pointing up (``None`` when not found).  ``floor_source``: ``"ransac"`` or ``"percentile"``
+    (no floor plane: the floor is put at the 1st percentile of the point heights along the camera up)."""
+
+    up: np.ndarray
+    up_cameras: np.ndarray
+    floor: Plane
+    ceiling: Plane | None
+    floor_source: str
+    ceiling_height_m: float | None
+
+    @property
+    def refine_angle_deg(self) -> float:
+        """Angle between the camera up and the refined (floor-normal) up."""
+        return float(np.degrees(np.arccos(np.clip(self.up @ self.up_cameras, -1.0, 1.0))))
+
+
+def up_from_cameras(cam_from_world: np.ndarray) -> np.ndarray:
+    """Unit up vector in world: the mean of the cameras' −y axes.
+
+    ``cam_from_world``: K×4×4 (OpenCV).  Row 1 of its rotation is the camera y axis in world coordinates.
+    Raises ``ValueError`` when there are no cameras or their −y axes cancel out.
+    """
+    cam_from_world = np.asarray(cam_from_world, dtype=np.float64).reshape(-1, 4, 4)
+    if len(cam_from_world) == 0:
+        raise ValueError("no camera poses")
+    y_world = cam_from_world[:, 1, :3]
+    up = -y_world.mean(axis=0)
+    norm = np.linalg.norm(up)
+    if norm < 0.1:
+        raise ValueError("the cameras' -y axes cancel out (cameras are not held roughly level)")
+    return up / norm
+
+
+def camera_centres(cam_from_world: np.ndarray) -> np.ndarray:
+    """K×3 camera centres in world."""
+    cam_from_world = np.asarray(cam_from_world, dtype=np.float64).reshape(-1, 4, 4)
+    R, t = cam_from_world[:, :3, :3], cam_from_world[:, :3, 3]
+    return -np.einsum("kji,kj->ki", R, t)
+
+
+def _o3d_cloud(points: np.ndarray):
+    import open3d as o3d
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64))
+    return pcd
+
+
+def thin(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Voxel-downsample N×3 points (Open3D), for plane fitting."""
+    if len(points) == 0:
+        return np.zeros((0, 3))
+    return np.asarray(_o3d_cloud(points).voxel_down_sample(voxel_m).points)
+
+
+def fit_plane_lsq(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares plane of M×3 points: ``(unit normal, offset)`` with ``normal · p + offset = 0``."""
+    c = points.mean(axis=0)
+    _, _, Vt = np.linalg.svd(points - c, full_matrices=False)
+    n = Vt[-1]
+    return n, float(-n @ c)
+
+
+def segment_planes(points: np.ndarray, dist_m: float, iterations: int, min_points: int, max_planes: int,
+                   accept=None, seed: int = 0, max_sample: int = 20000) -> list[tuple[Plane, np.ndarray]]:
+    """Iterative Open3D RANSAC: fit a plane, remove its inliers, repeat.
+
+    The RANSAC hypothesis is found on at most ``max_sample`` random points (speed); inliers are then
+    taken from all remaining points and the plane refitted to them by least squares.
+    ``accept(normal) -> bool`` decides whether a plane is returned; rejected planes are removed too, so
+    the next round sees the rest.  Stops after ``max_planes`` rounds or when fewer than ``min_points``
+    points (or inliers) remain.  Returns ``[(plane, inlier points M×3), ...]`` in the order found.
+    """
+    import open3d as o3d
+    o3d.utility.random.seed(seed)
+    rng = np.random.default_rng(seed)
+    rest = np.asarray(points, dtype=np.float64)
+    found = []
+    for _ in range(max_planes):
+        if len(rest) < max(min_points, 3):
+            break
+        sample = rest if len(rest) <= max_sample else rest[rng.choice(len(rest), max_sample, replace=False)]
+        model, _ = _o3d_cloud(sample).segment_plane(distance_threshold=dist_m, ransac_n=3,
+                                                    num_iterations=iterations, probability=0.9999)
+        n = np.asarray(model[:3], dtype=np.float64)
+        s = np.linalg.norm(n)
+        n, d = n / s, float(model[3] / s)
+        inl = np.abs(rest @ n + d) <= dist_m
+        if inl.sum() < max(min_points, 3):
+            break
+        n2, d2 = fit_plane_lsq(rest[inl])
+        if n2 @ n < 0:
+            n2, d2 = -n2, -d2
+        inl2 = np.abs(rest @ n2 + d2) <= dist_m
+        if inl2.sum() >= inl.sum():
+            n, d, inl = n2, d2, inl2
+        plane = Plane(n, d, int(inl.sum()))
+        if accept is None or accept(plane.normal):
+            found.append((plane, rest[inl]))
+        rest = rest[~inl]
+    return found
+
+
+def _horizontal_candidates(points: np.ndarray, up: np.ndarray, conf) -> list[tuple[Plane, np.ndarray]]:
+    """Horizontal planes of ``points`` (already thinned).  Only points whose local normal is within
+    ``max_up_tilt_deg`` of ``up`` take part, so walls cannot win the RANSAC vote."""
+    import open3d as o3d
+    pcd = _o3d_cloud(points)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4 * conf.ransac_voxel_m, max_nn=30))
+    normals = np.asarray(pcd.normals)
+    cos_tilt = np.cos(np.radians(conf.max_up_tilt_deg))
+    flat = np.abs(normals @ up) >= cos_tilt
+    return segment_planes(points[flat], conf.plane_dist_m, conf.ransac_iterations, conf.min_floor_points,
+                          conf.max_horizontal_planes,
+                          accept=lambda n: abs(float(n @ up)) >= cos_tilt)
+
+
+def fit_floor(points: np.ndarray, up_cameras: np.ndarray, cam_centres: np.ndarray, conf) -> FloorFit:
+    """Find floor and ceiling in ``points`` (N×3, world) given the camera up and the camera centres.
+
+    Raises ``ValueError`` when no floor plane is found and ``conf.require_floor`` is set, or when the
+    map is empty.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) == 0:
+        raise ValueError("the map has no points")
+    up_cameras = np.asarray(up_cameras, dtype=np.float64) / np.linalg.norm(up_cameras)
+    cam_h = float(np.median(cam_centres @ up_cameras)) if len(cam_centres) else float(
+        np.median(points @ up_cameras))
+    thinned = thin(points, conf.ransac_voxel_m)
+    floor = ceiling = None
+    for plane, _ in _horizontal_candidates(thinned, up_cameras, conf):
+        if plane.normal @ up_cameras < 0:  # orient every normal up
+            plane = Plane(-plane.normal, -plane.offset, plane.inliers)
+        height = -plane.offset  # height of the plane along its normal
+        below = height < cam_h
+        if below and (floor is None or plane.inliers > floor.inliers):
+            floor = plane
+        elif not below and (ceiling is None or plane.inliers > ceiling.inliers):
+            ceiling = plane
+    source = "ransac"
+    if floor is None:
+        if conf.require_floor:
+            raise ValueError(f"no floor plane found among {len(thinned)} thinned map points "
+                             f"(fewer than floorplan.min_floor_points={conf.min_floor_points} inliers within "
+                             f"{conf.max_up_tilt_deg} deg of the camera up)")
+        h = float(np.percentile(points @ up_cameras, 1.0))
+        log.warning("no floor plane found: placing the floor at the 1st percentile of point heights (%.3f)", h)
+        floor = Plane(up_cameras.copy(), -h, 0)
+        source = "percentile"
+    up = floor.normal
+    ceiling_h = None
+    if ceiling is not None:
+        if np.degrees(np.arccos(np.clip(ceiling.normal @ up, -1, 1))) > conf.max_up_tilt_deg:
+            ceiling = None
+        else:
+            # height of the ceiling above the floor, measured along the floor normal at the map centre
+            centre = np.median(points, axis=0)
+            foot = centre - floor.signed_distance(centre[None])[0] * up
+            ceiling_h = float(-(ceiling.normal @ foot + ceiling.offset) / (ceiling.normal @ up))
+    return FloorFit(up=up, up_cameras=up_cameras, floor=floor, ceiling=ceiling, floor_source=source,
+                    ceiling_height_m=ceiling_h)
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest rotation taking unit vector ``a`` to unit vector ``b`` (3×3)."""
+    a = np.asarray(a, dtype=np.float64) / np.linalg.norm(a)
+    b = np.asarray(b, dtype=np.float64) / np.linalg.norm(b)
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if c < -1 + 1e-12:  # opposite: rotate by pi about any axis perpendicular to a
+        axis = np.cross(a, [1.0, 0, 0])
+        if np.linalg.norm(axis) < 1e-6:
+            axis = np.cross(a, [0, 1.0, 0])
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1 + c)
+
+
+def floor_from_world_transform(floor: Plane) -> np.ndarray:
+    """4×4 rigid ``floor_from_world``: the floor normal goes to +z and the floor plane to z = 0."""
+    T = np.eye(4)
+    T[:3, :3] = rotation_between(floor.normal, [0.0, 0.0, 1.0])
+    # a point p on the plane has n·p = -offset; after rotation its z is n·p, so shift by +offset
+    T[2, 3] = floor.offset
+    return T
+
+
+def yaw_transform(yaw_rad: float) -> np.ndarray:
+    """4×4 rotation about z by ``yaw_rad``."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
+
+
+def world_from_floor(floor_from_world: np.ndarray) -> np.ndarray:
+    return invert(floor_from_world)

@@ -1,0 +1,83 @@
+"""Small synthetic fixtures for the floorplan tests: point maps of box rooms (z up, floor at z = 0)
+with a door, objects, and level cameras.  Points are sampled on a regular lattice with a little noise
+so expectations can be worked out by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gasmap.core.transforms import invert, make_T
+
+SPACING = 0.04  # metres between sampled points
+CEILING = 2.5
+DOOR = (1.0, 1.9)  # door in the interior wall: y range, 2.0 m high
+
+
+def _rect(x0, x1, y0, y1, z, step=SPACING):
+    xs = np.arange(x0, x1 + 1e-9, step)
+    ys = np.arange(y0, y1 + 1e-9, step)
+    X, Y = np.meshgrid(xs, ys)
+    return np.stack([X.ravel(), Y.ravel(), np.full(X.size, z)], 1)
+
+
+def _wall_x(x, y0, y1, z0=0.0, z1=CEILING, step=SPACING, hole=None):
+    """Points of the wall plane x = const for y in [y0, y1], z in [z0, z1]; ``hole`` = (ya, yb, ztop)."""
+    ys = np.arange(y0, y1 + 1e-9, step)
+    zs = np.arange(z0, z1 + 1e-9, step)
+    Y, Z = np.meshgrid(ys, zs)
+    P = np.stack([np.full(Y.size, x), Y.ravel(), Z.ravel()], 1)
+    if hole is not None:
+        ya, yb, zt = hole
+        P = P[~((P[:, 1] > ya) & (P[:, 1] < yb) & (P[:, 2] < zt))]
+    return P
+
+
+def _wall_y(y, x0, x1, **kw):
+    P = _wall_x(y, x0, x1, **kw)
+    return P[:, [1, 0, 2]]
+
+
+def box_points(x0, x1, y0, y1, z0, z1, step=0.02):
+    """Surface points of an axis-aligned box (top and four sides)."""
+    parts = [_rect(x0, x1, y0, y1, z1, step)]
+    parts.append(_wall_x(x0, y0, y1, z0, z1, step))
+    parts.append(_wall_x(x1, y0, y1, z0, z1, step))
+    parts.append(_wall_y(y0, x0, x1, z0=z0, z1=z1, step=step))
+    parts.append(_wall_y(y1, x0, x1, z0=z0, z1=z1, step=step))
+    return np.concatenate(parts)
+
+
+def two_room_points(seed: int = 0, noise: float = 0.005) -> np.ndarray:
+    """Rooms A = [0, 3.95]×[0, 4] and B = [4.05, 7]×[0, 4] (wall thickness 0.1 m at x = 4), joined by a door
+    at y ∈ [1.0, 1.9] (2.0 m high), ceiling at 2.5 m.  N×3, world = floor frame."""
+    parts = [
+        _rect(0, 3.95, 0, 4, 0.0), _rect(4.05, 7, 0, 4, 0.0), _rect(3.95, 4.05, DOOR[0], DOOR[1], 0.0),
+        _rect(0, 3.95, 0, 4, CEILING), _rect(4.05, 7, 0, 4, CEILING),
+        _wall_x(0.0, 0, 4), _wall_x(7.0, 0, 4),
+        _wall_y(0.0, 0, 3.95), _wall_y(4.0, 0, 3.95), _wall_y(0.0, 4.05, 7), _wall_y(4.0, 4.05, 7),
+        _wall_x(3.95, 0, 4, hole=(DOOR[0], DOOR[1], 2.0)), _wall_x(4.05, 0, 4, hole=(DOOR[0], DOOR[1], 2.0)),
+    ]
+    P = np.concatenate(parts)
+    rng = np.random.default_rng(seed)
+    return P + rng.normal(0, noise, P.shape)
+
+
+def level_cameras(centres, yaws_deg) -> np.ndarray:
+    """K×4×4 ``cam_from_world`` of level cameras (OpenCV: y down = world −z) at ``centres`` looking along ``yaw``."""
+    out = []
+    for c, yaw in zip(centres, yaws_deg):
+        a = np.radians(yaw)
+        fwd = np.array([np.cos(a), np.sin(a), 0.0])
+        down = np.array([0.0, 0.0, -1.0])
+        right = np.cross(down, fwd)
+        R_wc = np.stack([right, down, fwd], axis=1)  # columns: camera axes in world
+        out.append(invert(make_T(R_wc, c)))
+    return np.array(out)
+
+
+@pytest.fixture(scope="session")
+def two_rooms():
+    pts = two_room_points()
+    cams = level_cameras([[2, 2, 1.5], [2.5, 1.5, 1.4], [5.5, 2, 1.5], [5, 3, 1.6]], [0, 90, 180, 270])
+    return pts, cams
