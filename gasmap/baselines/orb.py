@@ -1,0 +1,691 @@
+"""ORB-style sparse visual odometry with a local map: the baseline gasmap is compared against.
+
+In the spirit of ORB-SLAM (tracking + local mapping, no loop closure):
+
+* **Features**: OpenCV ORB, over-detected then bucketed on a ``grid_cols × grid_rows`` grid so that
+  they spread over the image (ORB-SLAM's per-cell FAST detection does the same job).
+* **RGB-D**: the first frame's depth-backed keypoints start the map; every later frame is matched
+  (descriptor ratio test) against the points seen by the last ``local_window`` keyframes and located
+  by ``cv2.solvePnPRansac`` followed by ``cv2.solvePnPRefineLM`` on the inliers.  Unmatched keypoints
+  with valid depth become new map points.
+* **Monocular**: two-view initialisation (``cv2.findEssentialMat`` + ``cv2.recoverPose``, accepted
+  only with enough parallax and triangulated points), then PnP against the map and triangulation of
+  new points against the previous keyframe.  The scale is arbitrary (median initial depth = 1).
+* **Local bundle adjustment** over the last ``local_window`` keyframes and the points they observe,
+  by ``scipy.optimize.least_squares`` with a sparse Jacobian pattern and a Huber loss.  The oldest
+  keyframe of the window is held fixed (two for monocular, which also fixes the scale gauge).
+  RGB-D observations add a disparity residual ``bf·(1/z_pred − 1/z_meas)`` as ORB-SLAM's RGB-D BA does.
+* **Failures**: too few PnP inliers = tracking lost.  The tracker counts the event, tries to
+  relocalise against the whole current map for ``relocalize_tries`` frames, then re-initialises a new
+  map segment anchored at the last tracked pose.  Lost frames get no pose.  It never raises on bad
+  images.
+
+Every frame handed to :meth:`Tracker.track` is a keyframe (the workflow already subsampled them).
+Written by hand because neither OpenCV nor pycolmap ships an incremental feature tracker; all the
+geometric kernels (ORB, PnP, essential matrix, triangulation, least squares) are library calls.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import coo_matrix
+from scipy.spatial.transform import Rotation
+
+from gasmap.core.transforms import invert, make_T
+from gasmap.report.config import BaselineConfig
+
+log = logging.getLogger(__name__)
+
+#: ORB-SLAM's "bf" for RGB-D (focal × virtual stereo baseline): weights the disparity residual in BA.
+VIRTUAL_BASELINE_M = 0.08
+
+
+@dataclass
+class Features:
+    """ORB features of one image: ``uv`` N×2 float64 pixels, ``desc`` N×32 uint8, ``depth_m`` N (nan = none)."""
+
+    uv: np.ndarray
+    desc: np.ndarray
+    depth_m: np.ndarray
+    color: np.ndarray  # N×3 uint8 RGB at the keypoints
+
+
+@dataclass
+class KeyframeState:
+    """One tracked keyframe: its pose, its features and which map point each feature observes (-1: none)."""
+
+    frame: int                 # position in the input order
+    segment: int
+    cam_from_world: np.ndarray
+    feats: Features
+    point_id: np.ndarray       # N int64
+
+
+@dataclass
+class TrackResult:
+    """Outcome of tracking one frame."""
+
+    frame: int
+    ok: bool
+    cam_from_world: np.ndarray | None
+    inliers: int = 0
+    status: str = ""           # "init", "tracked", "relocalized", "reinit", "lost", "no_features", ...
+
+
+@dataclass
+class TrackerStats:
+    tracking_failures: int = 0      # times tracking was lost (events)
+    lost_frames: int = 0            # frames that got no pose
+    reinitializations: int = 0
+    relocalizations: int = 0
+    segments: int = 0
+    ba_runs: int = 0
+    time_features_s: float = 0.0
+    time_tracking_s: float = 0.0
+    time_mapping_s: float = 0.0
+    time_ba_s: float = 0.0
+    inliers: list[int] = field(default_factory=list)
+
+
+class SparseMap:
+    """Map points in growable arrays: ``xyz`` N×3 (world), ``desc`` N×32, ``color`` N×3, ``segment`` N,
+    ``n_obs`` N, ``valid`` N (False once culled as a BA outlier)."""
+
+    def __init__(self):
+        self.xyz = np.zeros((0, 3))
+        self.desc = np.zeros((0, 32), np.uint8)
+        self.color = np.zeros((0, 3), np.uint8)
+        self.segment = np.zeros(0, np.int64)
+        self.n_obs = np.zeros(0, np.int64)
+        self.valid = np.zeros(0, bool)
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    def add(self, xyz: np.ndarray, desc: np.ndarray, color: np.ndarray, segment: int) -> np.ndarray:
+        """Append points; returns their ids."""
+        start = len(self.xyz)
+        n = len(xyz)
+        self.xyz = np.concatenate([self.xyz, xyz.reshape(-1, 3)])
+        self.desc = np.concatenate([self.desc, desc.reshape(-1, 32)])
+        self.color = np.concatenate([self.color, color.reshape(-1, 3)])
+        self.segment = np.concatenate([self.segment, np.full(n, segment, np.int64)])
+        self.n_obs = np.concatenate([self.n_obs, np.ones(n, np.int64)])
+        self.valid = np.concatenate([self.valid, np.ones(n, bool)])
+        return np.arange(start, start + n)
+
+    def good(self) -> np.ndarray:
+        """Ids of the points kept in the output map."""
+        return np.flatnonzero(self.valid)
+
+
+def extract_features(color: np.ndarray, depth_m: np.ndarray | None, conf: BaselineConfig,
+                     orb: cv2.ORB | None = None) -> Features:
+    """ORB keypoints bucketed on a grid (best responses per cell), with descriptors and sampled depth."""
+    gray = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY) if color.ndim == 3 else color
+    H, W = gray.shape
+    if orb is None:
+        orb = cv2.ORB_create(nfeatures=conf.n_features * 3, scaleFactor=conf.scale_factor,
+                             nlevels=conf.n_levels, fastThreshold=10)
+    kps = orb.detect(gray, None)
+    empty = Features(np.zeros((0, 2)), np.zeros((0, 32), np.uint8), np.zeros(0), np.zeros((0, 3), np.uint8))
+    if not kps:
+        return empty
+    # Bucketing: keep the strongest responses of each cell, an equal share per cell.
+    per_cell = max(1, int(np.ceil(conf.n_features / (conf.grid_cols * conf.grid_rows))))
+    pts = np.array([k.pt for k in kps])
+    resp = np.array([k.response for k in kps])
+    cell = (np.minimum((pts[:, 1] * conf.grid_rows / H).astype(int), conf.grid_rows - 1) * conf.grid_cols
+            + np.minimum((pts[:, 0] * conf.grid_cols / W).astype(int), conf.grid_cols - 1))
+    order = np.lexsort((-resp, cell))
+    rank = np.empty(len(order), int)
+    cell_sorted = cell[order]
+    starts = np.searchsorted(cell_sorted, cell_sorted, side="left")
+    rank[order] = np.arange(len(order)) - starts
+    keep = np.flatnonzero(rank < per_cell)
+    kps = [kps[i] for i in keep]
+    kps, desc = orb.compute(gray, kps)
+    if desc is None or not kps:
+        return empty
+    uv = np.array([k.pt for k in kps], dtype=np.float64)
+    ui = np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)
+    vi = np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1)
+    if depth_m is not None:
+        d = depth_m[vi, ui].astype(np.float64)
+        d[~np.isfinite(d) | (d < conf.min_depth_m) | (d > conf.max_depth_m)] = np.nan
+    else:
+        d = np.full(len(uv), np.nan)
+    rgb = color[vi, ui] if color.ndim == 3 else np.repeat(gray[vi, ui][:, None], 3, 1)
+    return Features(uv, desc, d, rgb.astype(np.uint8))
+
+
+def match_descriptors(desc_q: np.ndarray, desc_t: np.ndarray, ratio: float, max_hamming: int,
+                      matcher: cv2.BFMatcher | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Ratio-test matches query→train, one query per train (best distance wins).
+
+    Returns ``(query_idx, train_idx)`` int arrays.
+    """
+    if len(desc_q) < 2 or len(desc_t) < 2:
+        return np.zeros(0, int), np.zeros(0, int)
+    matcher = matcher or cv2.BFMatcher(cv2.NORM_HAMMING)
+    knn = matcher.knnMatch(desc_q, desc_t, k=2)
+    q, t, dist = [], [], []
+    for pair in knn:
+        if len(pair) < 2:
+            continue
+        m, n = pair
+        if m.distance <= max_hamming and m.distance < ratio * n.distance:
+            q.append(m.queryIdx)
+            t.append(m.trainIdx)
+            dist.append(m.distance)
+    if not q:
+        return np.zeros(0, int), np.zeros(0, int)
+    q, t, dist = np.array(q), np.array(t), np.array(dist)
+    order = np.lexsort((dist, t))
+    first = np.ones(len(order), bool)
+    first[1:] = t[order][1:] != t[order][:-1]
+    sel = order[first]
+    return q[sel], t[sel]
+
+
+def _rt_to_T(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    R, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
+    return make_T(R, np.asarray(tvec).reshape(3))
+
+
+def reprojection_errors(cam_from_world: np.ndarray, xyz: np.ndarray, uv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixel distances between the projections of ``xyz`` (world, N×3) and ``uv`` (N×2); inf behind the camera."""
+    pc = xyz @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = np.stack([K[0, 0] * pc[:, 0] / z + K[0, 2], K[1, 1] * pc[:, 1] / z + K[1, 2]], 1)
+    err = np.linalg.norm(proj - uv, axis=1)
+    err[~(z > 1e-6)] = np.inf
+    return err
+
+
+def solve_pnp(xyz: np.ndarray, uv: np.ndarray, K: np.ndarray, conf: BaselineConfig,
+              guess: np.ndarray | None = None) -> tuple[np.ndarray | None, np.ndarray]:
+    """PnP-RANSAC then Levenberg–Marquardt refinement on the inliers.
+
+    Returns ``(cam_from_world or None, inlier indices)``.
+    """
+    if len(xyz) < max(6, conf.min_inliers // 2):
+        return None, np.zeros(0, int)
+    obj = xyz.astype(np.float64).reshape(-1, 1, 3)
+    img = uv.astype(np.float64).reshape(-1, 1, 2)
+    try:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=300,
+                                                 reprojectionError=conf.ransac_reproj_px, confidence=0.999,
+                                                 flags=cv2.SOLVEPNP_EPNP)
+    except cv2.error:
+        return None, np.zeros(0, int)
+    if not ok or inl is None or len(inl) < 6:
+        return None, np.zeros(0, int)
+    inl = inl.reshape(-1)
+    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+    T = _rt_to_T(rvec, tvec)
+    # Re-score every correspondence with the refined pose, and refine once more on that set.
+    err = reprojection_errors(T, xyz, uv, K)
+    inl = np.flatnonzero(err < conf.ransac_reproj_px)
+    if len(inl) >= 6:
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+        T = _rt_to_T(rvec, tvec)
+        inl = np.flatnonzero(reprojection_errors(T, xyz, uv, K) < conf.ransac_reproj_px)
+    if not np.all(np.isfinite(T)):
+        return None, np.zeros(0, int)
+    return T, inl
+
+
+def triangulate(T1: np.ndarray, T2: np.ndarray, uv1: np.ndarray, uv2: np.ndarray, K: np.ndarray,
+                max_err_px: float = 2.0, min_parallax_deg: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate correspondences between two ``cam_from_world`` poses.
+
+    Returns ``(xyz M×3 world, indices of the accepted correspondences)``: in front of both cameras,
+    reprojection error below ``max_err_px`` in both and triangulation angle above ``min_parallax_deg``.
+    """
+    if len(uv1) == 0:
+        return np.zeros((0, 3)), np.zeros(0, int)
+    P1, P2 = K @ T1[:3], K @ T2[:3]
+    X = cv2.triangulatePoints(P1, P2, uv1.T.astype(np.float64), uv2.T.astype(np.float64))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xyz = (X[:3] / X[3]).T
+    ok = np.all(np.isfinite(xyz), axis=1)
+    e1 = reprojection_errors(T1, xyz, uv1, K)
+    e2 = reprojection_errors(T2, xyz, uv2, K)
+    c1, c2 = invert(T1)[:3, 3], invert(T2)[:3, 3]
+    r1, r2 = xyz - c1, xyz - c2
+    with np.errstate(invalid="ignore"):
+        cosang = np.sum(r1 * r2, 1) / (np.linalg.norm(r1, axis=1) * np.linalg.norm(r2, axis=1))
+    ang = np.degrees(np.arccos(np.clip(cosang, -1, 1)))
+    ok &= (e1 < max_err_px) & (e2 < max_err_px) & (ang > min_parallax_deg)
+    idx = np.flatnonzero(ok)
+    return xyz[idx], idx
+
+
+class Tracker:
+    """Incremental ORB tracker.  ``mode`` is ``"rgbd"`` (metric, needs depth) or ``"mono"``.
+
+    Call :meth:`track` once per keyframe in order; read :attr:`results`, :attr:`map`, :attr:`stats`.
+    """
+
+    def __init__(self, K: np.ndarray, mode: str, conf: BaselineConfig | None = None):
+        if mode not in ("rgbd", "mono"):
+            raise ValueError(f"mode must be 'rgbd' or 'mono', got {mode!r}")
+        self.K = np.asarray(K, dtype=np.float64)
+        self.mode = mode
+        self.conf = conf or BaselineConfig()
+        self.map = SparseMap()
+        self.keyframes: list[KeyframeState] = []
+        self.results: list[TrackResult] = []
+        self.stats = TrackerStats()
+        self._orb = cv2.ORB_create(nfeatures=self.conf.n_features * 3, scaleFactor=self.conf.scale_factor,
+                                   nlevels=self.conf.n_levels, fastThreshold=10)
+        self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+        self._state = "init"          # init | tracking | lost
+        self._lost_run = 0
+        self._segment = -1
+        self._last_pose: np.ndarray | None = None     # last tracked cam_from_world (any segment)
+        self._init_ref: tuple[int, Features] | None = None   # monocular initialisation reference
+        self._scale_hint = 1.0        # monocular: median depth the new segment is scaled to
+
+    # ------------------------------------------------------------------------------------------
+    def track(self, frame: int, color: np.ndarray, depth_m: np.ndarray | None = None) -> TrackResult:
+        """Track one keyframe.  ``color`` H×W×3 uint8 RGB; ``depth_m`` H×W metres (RGB-D mode)."""
+        t0 = time.perf_counter()
+        feats = extract_features(color, depth_m if self.mode == "rgbd" else None, self.conf, self._orb)
+        self.stats.time_features_s += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        try:
+            res = self._track(frame, feats)
+        finally:
+            self.stats.time_tracking_s += time.perf_counter() - t0
+        if not res.ok:
+            self.stats.lost_frames += 1
+        else:
+            self._last_pose = res.cam_from_world
+            self.stats.inliers.append(res.inliers)
+        self.results.append(res)
+        return res
+
+    def _track(self, frame: int, feats: Features) -> TrackResult:
+        if self._state == "init":
+            return self._initialize(frame, feats)
+        if self._state == "tracking":
+            res = self._locate(frame, feats, local=True)
+            if res.ok:
+                return res
+            self.stats.tracking_failures += 1
+            self._state = "lost"
+            self._lost_run = 1
+            log.info("frame %d: tracking lost (%s)", frame, res.status)
+            return res
+        # lost: relocalise against the whole segment map, then give up and start a new segment
+        res = self._locate(frame, feats, local=False)
+        if res.ok:
+            self.stats.relocalizations += 1
+            self._state = "tracking"
+            res.status = "relocalized"
+            return res
+        self._lost_run += 1
+        if self._lost_run > self.conf.relocalize_tries:
+            self.stats.reinitializations += 1
+            self._state = "init"
+            self._init_ref = None
+            log.info("frame %d: relocalisation failed %d times; re-initialising", frame, self._lost_run)
+            return self._initialize(frame, feats)
+        return res
+
+    # ------------------------------------------------------------------------------------------
+    def _new_segment(self) -> int:
+        self._segment += 1
+        self.stats.segments += 1
+        return self._segment
+
+    def _initialize(self, frame: int, feats: Features) -> TrackResult:
+        if self.mode == "rgbd":
+            return self._initialize_rgbd(frame, feats)
+        return self._initialize_mono(frame, feats)
+
+    def _initialize_rgbd(self, frame: int, feats: Features) -> TrackResult:
+        has_d = np.isfinite(feats.depth_m)
+        if has_d.sum() < self.conf.min_inliers * 2:
+            return TrackResult(frame, False, None, 0, "init_failed_no_depth_features")
+        # A new segment starts where the previous one was last seen (identity for the first).
+        T = self._last_pose.copy() if self._last_pose is not None else np.eye(4)
+        seg = self._new_segment()
+        kf = KeyframeState(frame, seg, T, feats, np.full(len(feats.uv), -1, np.int64))
+        self._add_depth_points(kf, np.flatnonzero(has_d))
+        self.keyframes.append(kf)
+        self._state = "tracking"
+        return TrackResult(frame, True, T, int(has_d.sum()), "init" if seg == 0 else "reinit")
+
+    def _initialize_mono(self, frame: int, feats: Features) -> TrackResult:
+        conf = self.conf
+        if len(feats.uv) < conf.init_min_points:
+            return TrackResult(frame, False, None, 0, "init_failed_few_features")
+        if self._init_ref is None:
+            self._init_ref = (frame, feats)
+            return TrackResult(frame, False, None, 0, "init_waiting")
+        ref_frame, ref = self._init_ref
+        qi, ti = match_descriptors(feats.desc, ref.desc, conf.ratio, conf.max_hamming, self._matcher)
+        if len(qi) < conf.init_min_points:
+            self._init_ref = (frame, feats)       # too little overlap: this frame becomes the reference
+            return TrackResult(frame, False, None, len(qi), "init_failed_few_matches")
+        p_ref, p_cur = ref.uv[ti], feats.uv[qi]
+        E, mask = cv2.findEssentialMat(p_ref, p_cur, self.K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
+        if E is None or E.shape != (3, 3):
+            self._init_ref = (frame, feats)
+            return TrackResult(frame, False, None, 0, "init_failed_essential")
+        n_good, R, t, mask = cv2.recoverPose(E, p_ref, p_cur, self.K, mask=mask)
+        inl = np.flatnonzero(mask.reshape(-1) > 0)
+        T_ref = np.eye(4)
+        T_cur = make_T(R, t.reshape(3))
+        xyz, ok = triangulate(T_ref, T_cur, p_ref[inl], p_cur[inl], self.K, max_err_px=2.0,
+                              min_parallax_deg=0.25)
+        if len(ok) < conf.init_min_points:
+            # keep the reference: the baseline may still grow with the next frame
+            return TrackResult(frame, False, None, len(ok), "init_failed_few_points")
+        rel = xyz - invert(T_ref)[:3, 3]
+        rel2 = xyz - invert(T_cur)[:3, 3]
+        cosang = np.sum(rel * rel2, 1) / (np.linalg.norm(rel, axis=1) * np.linalg.norm(rel2, axis=1))
+        parallax = float(np.median(np.degrees(np.arccos(np.clip(cosang, -1, 1)))))
+        if parallax < conf.init_min_parallax_deg:
+            return TrackResult(frame, False, None, len(ok), "init_failed_low_parallax")
+        # Scale: median depth in the reference = the scale hint (1 for the first segment).
+        s = self._scale_hint / float(np.median(xyz[:, 2]))
+        xyz = xyz * s
+        T_cur[:3, 3] *= s
+        # Anchor the new segment at the last tracked pose (identity for the first).
+        anchor = self._last_pose.copy() if self._last_pose is not None else np.eye(4)
+        world_from_ref = invert(anchor)
+        T_ref_w = anchor
+        T_cur_w = T_cur @ invert(world_from_ref)
+        xyz_w = xyz @ world_from_ref[:3, :3].T + world_from_ref[:3, 3]
+        seg = self._new_segment()
+        kf_ref = KeyframeState(ref_frame, seg, T_ref_w, ref, np.full(len(ref.uv), -1, np.int64))
+        kf_cur = KeyframeState(frame, seg, T_cur_w, feats, np.full(len(feats.uv), -1, np.int64))
+        sel = inl[ok]
+        ids = self.map.add(xyz_w, feats.desc[qi[sel]], feats.color[qi[sel]], seg)
+        self.map.n_obs[ids] = 2
+        kf_ref.point_id[ti[sel]] = ids
+        kf_cur.point_id[qi[sel]] = ids
+        self.keyframes += [kf_ref, kf_cur]
+        # The reference frame was reported lost while waiting; it now has a pose.
+        for r in self.results:
+            if r.frame == ref_frame and not r.ok:
+                r.ok, r.cam_from_world, r.status = True, T_ref_w, "init_reference"
+                self.stats.lost_frames -= 1
+        self._init_ref = None
+        self._state = "tracking"
+        self._local_ba()
+        log.info("monocular map initialised from frames %d,%d: %d points, parallax %.1f deg",
+                 ref_frame, frame, len(ids), parallax)
+        return TrackResult(frame, True, self.keyframes[-1].cam_from_world, len(ids), "init")
+
+    # ------------------------------------------------------------------------------------------
+    def _segment_keyframes(self) -> list[KeyframeState]:
+        return [k for k in self.keyframes if k.segment == self._segment]
+
+    def _locate(self, frame: int, feats: Features, local: bool) -> TrackResult:
+        conf = self.conf
+        if len(feats.uv) < conf.min_inliers:
+            return TrackResult(frame, False, None, 0, "lost_few_features")
+        seg_kfs = self._segment_keyframes()
+        window = seg_kfs[-conf.local_window:] if local else seg_kfs
+        ids = np.unique(np.concatenate([k.point_id[k.point_id >= 0] for k in window]))
+        ids = ids[self.map.valid[ids]]
+        if len(ids) < conf.min_inliers:
+            return TrackResult(frame, False, None, 0, "lost_empty_map")
+        qi, ti = match_descriptors(feats.desc, self.map.desc[ids], conf.ratio, conf.max_hamming, self._matcher)
+        T, inl = solve_pnp(self.map.xyz[ids[ti]], feats.uv[qi], self.K, conf)
+        if T is None or len(inl) < conf.min_inliers:
+            return TrackResult(frame, False, None, len(inl), "lost_pnp")
+        point_id = np.full(len(feats.uv), -1, np.int64)
+        point_id[qi[inl]] = ids[ti[inl]]
+        # Guided search: project the local map and match the unmatched keypoints near each projection.
+        T, point_id = self._guided_search(T, feats, point_id, ids)
+        n_inl = int((point_id >= 0).sum())
+        t0 = time.perf_counter()
+        kf = KeyframeState(frame, self._segment, T, feats, point_id)
+        matched = point_id[point_id >= 0]
+        self.map.n_obs[matched] += 1
+        self.map.desc[matched] = feats.desc[point_id >= 0]   # latest appearance matches best next time
+        self.keyframes.append(kf)
+        if self.mode == "rgbd":
+            self._add_depth_points(kf, np.flatnonzero((point_id < 0) & np.isfinite(feats.depth_m)))
+        else:
+            self._triangulate_new(kf)
+        self.stats.time_mapping_s += time.perf_counter() - t0
+        self._local_ba()
+        return TrackResult(frame, True, kf.cam_from_world, n_inl, "tracked")
+
+    def _guided_search(self, T: np.ndarray, feats: Features, point_id: np.ndarray,
+                       ids: np.ndarray, radius_px: float = 6.0) -> tuple[np.ndarray, np.ndarray]:
+        conf = self.conf
+        free = np.flatnonzero(point_id < 0)
+        taken = np.zeros(len(self.map), bool)
+        taken[point_id[point_id >= 0]] = True
+        cand = ids[~taken[ids]]
+        if len(free) == 0 or len(cand) == 0:
+            return T, point_id
+        H_est = 2 * self.K[1, 2] + 1
+        W_est = 2 * self.K[0, 2] + 1
+        pc = self.map.xyz[cand] @ T[:3, :3].T + T[:3, 3]
+        front = pc[:, 2] > 1e-3
+        cand, pc = cand[front], pc[front]
+        uv = np.stack([self.K[0, 0] * pc[:, 0] / pc[:, 2] + self.K[0, 2],
+                       self.K[1, 1] * pc[:, 1] / pc[:, 2] + self.K[1, 2]], 1)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < W_est) & (uv[:, 1] >= 0) & (uv[:, 1] < H_est)
+        cand, uv = cand[inside], uv[inside]
+        if len(cand) == 0:
+            return T, point_id
+        from scipy.spatial import cKDTree
+        tree = cKDTree(feats.uv[free])
+        neigh = tree.query_ball_point(uv, r=radius_px)
+        best_for_kp: dict[int, tuple[int, int]] = {}
+        bits = np.unpackbits(feats.desc[free], axis=1)
+        cand_bits = np.unpackbits(self.map.desc[cand], axis=1)
+        for j, nb in enumerate(neigh):
+            if not nb:
+                continue
+            d = np.count_nonzero(bits[nb] != cand_bits[j], axis=1)
+            k = int(np.argmin(d))
+            if d[k] > conf.max_hamming * 0.8:
+                continue
+            kp = free[nb[k]]
+            if kp not in best_for_kp or d[k] < best_for_kp[kp][1]:
+                best_for_kp[kp] = (int(cand[j]), int(d[k]))
+        if not best_for_kp:
+            return T, point_id
+        new_kp = np.array(list(best_for_kp))
+        new_pt = np.array([v[0] for v in best_for_kp.values()])
+        all_kp = np.concatenate([np.flatnonzero(point_id >= 0), new_kp])
+        all_pt = np.concatenate([point_id[point_id >= 0], new_pt])
+        obj = self.map.xyz[all_pt].reshape(-1, 1, 3)
+        img = feats.uv[all_kp].reshape(-1, 1, 2)
+        rvec, _ = cv2.Rodrigues(T[:3, :3])
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, self.K, None, rvec, T[:3, 3].reshape(3, 1).copy())
+        T2 = _rt_to_T(rvec, tvec)
+        err = reprojection_errors(T2, self.map.xyz[all_pt], feats.uv[all_kp], self.K)
+        good = err < conf.ransac_reproj_px
+        if good.sum() < (point_id >= 0).sum():  # the refinement made things worse: keep the PnP result
+            return T, point_id
+        out = np.full(len(point_id), -1, np.int64)
+        out[all_kp[good]] = all_pt[good]
+        return T2, out
+
+    # ------------------------------------------------------------------------------------------
+    def _add_depth_points(self, kf: KeyframeState, kp_idx: np.ndarray) -> None:
+        if len(kp_idx) == 0:
+            return
+        uv, z = kf.feats.uv[kp_idx], kf.feats.depth_m[kp_idx]
+        pc = np.stack([(uv[:, 0] - self.K[0, 2]) / self.K[0, 0] * z,
+                       (uv[:, 1] - self.K[1, 2]) / self.K[1, 1] * z, z], 1)
+        world_from_cam = invert(kf.cam_from_world)
+        xyz = pc @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+        ids = self.map.add(xyz, kf.feats.desc[kp_idx], kf.feats.color[kp_idx], kf.segment)
+        kf.point_id[kp_idx] = ids
+
+    def _triangulate_new(self, kf: KeyframeState) -> None:
+        """Monocular mapping: match unmatched keypoints with the previous keyframes' unmatched ones."""
+        conf = self.conf
+        prev = [k for k in self._segment_keyframes()[:-1]][-2:]
+        for other in reversed(prev):
+            free_c = np.flatnonzero(kf.point_id < 0)
+            free_o = np.flatnonzero(other.point_id < 0)
+            if len(free_c) < 8 or len(free_o) < 8:
+                continue
+            qi, ti = match_descriptors(kf.feats.desc[free_c], other.feats.desc[free_o], conf.ratio,
+                                       conf.max_hamming, self._matcher)
+            if len(qi) < 8:
+                continue
+            ic, io = free_c[qi], free_o[ti]
+            xyz, ok = triangulate(other.cam_from_world, kf.cam_from_world, other.feats.uv[io],
+                                  kf.feats.uv[ic], self.K, max_err_px=2.0, min_parallax_deg=0.5)
+            if len(ok) == 0:
+                continue
+            ids = self.map.add(xyz, kf.feats.desc[ic[ok]], kf.feats.color[ic[ok]], kf.segment)
+            self.map.n_obs[ids] = 2
+            kf.point_id[ic[ok]] = ids
+            other.point_id[io[ok]] = ids
+
+    # ------------------------------------------------------------------------------------------
+    def _local_ba(self) -> None:
+        """Bundle-adjust the last ``local_window`` keyframes of the segment and the points they see."""
+        conf = self.conf
+        if not conf.local_ba:
+            return
+        window = self._segment_keyframes()[-conf.local_window:]
+        n_fixed = 2 if self.mode == "mono" else 1
+        if len(window) <= n_fixed:
+            return
+        t0 = time.perf_counter()
+        obs_kf, obs_pt, obs_uv, obs_z = [], [], [], []
+        for i, k in enumerate(window):
+            sel = np.flatnonzero(k.point_id >= 0)
+            sel = sel[self.map.valid[k.point_id[sel]]]
+            obs_kf.append(np.full(len(sel), i))
+            obs_pt.append(k.point_id[sel])
+            obs_uv.append(k.feats.uv[sel])
+            obs_z.append(k.feats.depth_m[sel])
+        obs_kf = np.concatenate(obs_kf)
+        obs_pt_global = np.concatenate(obs_pt)
+        obs_uv = np.concatenate(obs_uv)
+        obs_z = np.concatenate(obs_z) if self.mode == "rgbd" else np.full(len(obs_kf), np.nan)
+        pts, obs_pt = np.unique(obs_pt_global, return_inverse=True)
+        # Only points seen at least twice inside the window constrain the poses; others just follow.
+        counts = np.bincount(obs_pt, minlength=len(pts))
+        keep = counts[obs_pt] >= 2
+        if keep.sum() < 20:
+            self.stats.time_ba_s += time.perf_counter() - t0
+            return
+        obs_kf, obs_uv, obs_z = obs_kf[keep], obs_uv[keep], obs_z[keep]
+        pts, obs_pt = np.unique(obs_pt_global[keep], return_inverse=True)
+        n_free = len(window) - n_fixed
+        # Pose parameters are left increments (dω, dt) on the tracked poses: R = exp(dω)·R0, t = t0 + dt.
+        R0 = np.stack([k.cam_from_world[:3, :3] for k in window])
+        t0_ = np.stack([k.cam_from_world[:3, 3] for k in window])
+        x0 = np.concatenate([np.zeros(6 * n_free), self.map.xyz[pts].ravel()])
+        K = self.K
+        bf = K[0, 0] * VIRTUAL_BASELINE_M
+        z_idx = np.flatnonzero(np.isfinite(obs_z))
+        m = len(obs_kf)
+        free_obs = obs_kf >= n_fixed
+
+        def camera_points(x):
+            d = np.zeros((len(window), 6))
+            d[n_fixed:] = x[:6 * n_free].reshape(-1, 6)
+            R = Rotation.from_rotvec(d[:, :3]).as_matrix() @ R0
+            t = t0_ + d[:, 3:]
+            X = x[6 * n_free:].reshape(-1, 3)
+            RX = np.einsum("nij,nj->ni", R[obs_kf], X[obs_pt])
+            return RX, RX + t[obs_kf], R
+
+        def residuals(x):
+            _, pc, _ = camera_points(x)
+            z = np.maximum(pc[:, 2], 1e-6)
+            r_uv = np.stack([K[0, 0] * pc[:, 0] / z + K[0, 2] - obs_uv[:, 0],
+                             K[1, 1] * pc[:, 1] / z + K[1, 2] - obs_uv[:, 1]], 1).ravel()
+            r_z = bf * (1.0 / z[z_idx] - 1.0 / obs_z[z_idx])
+            return np.concatenate([r_uv, r_z])
+
+        def jacobian(x):
+            RX, pc, R = camera_points(x)
+            z = np.maximum(pc[:, 2], 1e-6)
+            # d(u,v)/d(pc): 2×3 per observation; d(disparity)/d(pc) = [0, 0, -bf/z²]
+            J_proj = np.zeros((m, 3, 3))
+            J_proj[:, 0, 0] = K[0, 0] / z
+            J_proj[:, 0, 2] = -K[0, 0] * pc[:, 0] / z ** 2
+            J_proj[:, 1, 1] = K[1, 1] / z
+            J_proj[:, 1, 2] = -K[1, 1] * pc[:, 1] / z ** 2
+            J_proj[:, 2, 2] = -bf / z ** 2
+            J_pt = J_proj @ R[obs_kf]                                  # m×3×3, d/dX
+            skew = np.zeros((m, 3, 3))                                  # d(pc)/d(dω) ≈ -[R X]ₓ
+            skew[:, 0, 1], skew[:, 0, 2] = RX[:, 2], -RX[:, 1]
+            skew[:, 1, 0], skew[:, 1, 2] = -RX[:, 2], RX[:, 0]
+            skew[:, 2, 0], skew[:, 2, 1] = RX[:, 1], -RX[:, 0]
+            J_rot = J_proj @ skew
+            J_tr = J_proj
+            rows, cols, vals = [], [], []
+            row_of = [2 * np.arange(m), 2 * np.arange(m) + 1]
+            for r in range(2):
+                for c in range(3):
+                    rows.append(row_of[r]); cols.append(6 * n_free + 3 * obs_pt + c); vals.append(J_pt[:, r, c])
+                    fo = np.flatnonzero(free_obs)
+                    pc_col = 6 * (obs_kf[fo] - n_fixed)
+                    rows.append(row_of[r][fo]); cols.append(pc_col + c); vals.append(J_rot[fo, r, c])
+                    rows.append(row_of[r][fo]); cols.append(pc_col + 3 + c); vals.append(J_tr[fo, r, c])
+            zr = 2 * m + np.arange(len(z_idx))
+            rows.append(zr); cols.append(6 * n_free + 3 * obs_pt[z_idx] + 2); vals.append(J_pt[z_idx, 2, 2])
+            for c in range(3):
+                rows.append(zr); cols.append(6 * n_free + 3 * obs_pt[z_idx] + c)
+                vals.append(J_pt[z_idx, 2, c] * (c != 2))
+            fz = np.flatnonzero(free_obs[z_idx])
+            zc = 6 * (obs_kf[z_idx[fz]] - n_fixed)
+            for c in range(3):
+                rows.append(zr[fz]); cols.append(zc + c); vals.append(J_rot[z_idx[fz], 2, c])
+                rows.append(zr[fz]); cols.append(zc + 3 + c); vals.append(J_tr[z_idx[fz], 2, c])
+            return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                              shape=(2 * m + len(z_idx), len(x0))).tocsr()
+
+        try:
+            sol = least_squares(residuals, x0, jac=jacobian, method="trf", loss="huber", f_scale=2.0,
+                                x_scale="jac", max_nfev=conf.ba_iterations, tr_solver="lsmr", verbose=0)
+        except (ValueError, np.linalg.LinAlgError) as exc:   # degenerate window: keep the tracked poses
+            log.debug("local BA skipped: %s", exc)
+            self.stats.time_ba_s += time.perf_counter() - t0
+            return
+        x = sol.x
+        if np.all(np.isfinite(x)):
+            _, _, R = camera_points(x)
+            d = x[:6 * n_free].reshape(-1, 6)
+            for i, k in enumerate(window[n_fixed:], start=n_fixed):
+                k.cam_from_world = make_T(R[i], t0_[i] + d[i - n_fixed, 3:])
+            self.map.xyz[pts] = x[6 * n_free:].reshape(-1, 3)
+            # Cull points whose observations stay far off after BA (outliers).
+            r = residuals(x)[:2 * m].reshape(-1, 2)
+            bad = np.linalg.norm(r, axis=1) > 3 * conf.ransac_reproj_px
+            if bad.any():
+                self.map.valid[pts[np.unique(obs_pt[bad])]] = False
+            self.stats.ba_runs += 1
+        self.stats.time_ba_s += time.perf_counter() - t0
+
+    # ------------------------------------------------------------------------------------------
+    def poses(self) -> dict[int, np.ndarray]:
+        """Final ``cam_from_world`` per tracked frame (after BA), keyed by input position."""
+        out = {r.frame: r.cam_from_world for r in self.results if r.ok and r.cam_from_world is not None}
+        for k in self.keyframes:      # BA-refined poses win
+            out[k.frame] = k.cam_from_world
+        return out
+
+    def map_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(xyz N×3 world, rgb N×3 uint8)`` of the kept map points."""
+        ids = self.map.good()
+        return self.map.xyz[ids], self.map.color[ids]
