@@ -5,17 +5,73 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+#: Default indoor classes kept from the COCO label map (names after synonym merging, see
+#: :data:`gasmap.semantics.labels.SYNONYMS`).
+INDOOR_CLASSES = (
+    "chair", "sofa", "bed", "dining table", "toilet", "tv", "laptop", "potted plant", "refrigerator",
+    "oven", "microwave", "sink", "book", "clock", "vase", "bottle", "cup", "bench", "keyboard", "mouse",
+    "backpack", "suitcase", "teddy bear", "bowl", "toaster", "hair drier", "umbrella", "handbag",
+)
+
 
 @dataclass(frozen=True)
 class SemanticsConfig:
     """Detect objects, segment each box, lift masks to 3D and fuse instances by voxel IoU (GAS)."""
 
     detector: Literal["auto", "ssd_coco", "frcnn", "gt"] = field(
-        default="auto", metadata={"help": "auto = gt on synthetic scenes, ssd_coco otherwise"})
-    segmenter: Literal["depth_grabcut", "sam", "box"] = "depth_grabcut"
+        default="auto", metadata={"help": "auto = gt when the sequence has instance masks, ssd_coco otherwise"})
+    segmenter: Literal["depth_grabcut", "sam", "box"] = field(
+        default="depth_grabcut", metadata={"help": "per-box segmenter: depth_grabcut (weight-free), sam, box"})
     min_score: float = field(default=0.5, metadata={"help": "detection score threshold (GAS: 0.5)"})
+    classes: tuple[str, ...] = field(
+        default=INDOOR_CLASSES,
+        metadata={"help": "COCO classes kept (after synonyms: couch->sofa, tvmonitor->tv, ...); empty = all"})
+    frame_step: int = field(
+        default=10, metadata={"help": "process a keyframe when its frame index is >= this many frames after "
+                                      "the last processed one (GAS: every 10th frame); 1 = every keyframe"})
+    ssd_tiles: int = field(
+        default=2, metadata={"help": "ssd_coco: also run on an N×N grid of overlapping tiles (0 = whole image "
+                                     "only); finds small/far objects the 300×300 input misses"})
+    ssd_nms_iou: float = field(default=0.5, metadata={"help": "ssd_coco: NMS IoU over whole-image + tile boxes"})
+    min_box_px: int = field(default=16, metadata={"help": "drop boxes whose shorter side is below this (pixels)"})
     voxel_size_m: float = field(default=0.05, metadata={"help": "voxel size for instance IoU (GAS: 5 cm)"})
+    merge_criterion: Literal["iou", "overlap"] = field(
+        default="overlap", metadata={"help": "iou = |A∩B|/|A∪B| (GAS); overlap = |A∩B|/min(|A|,|B|) "
+                                             "(robust to partial views)"})
     merge_iou: float = field(default=0.3, metadata={"help": "merge observations above this voxel IoU (GAS: 0.3)"})
+    merge_overlap: float = field(
+        default=0.5, metadata={"help": "merge above this overlap ratio when merge_criterion = overlap"})
+    final_merge: bool = field(default=True, metadata={"help": "final pass merging over-split instances"})
+    min_observations: int = field(default=1, metadata={"help": "drop instances seen in fewer keyframes"})
+    min_points: int = field(default=50, metadata={"help": "skip an observation with fewer 3D points"})
+    depth_edge_rel: float = field(
+        default=0.05, metadata={"help": "depth discontinuity: neighbour depth differs by more than this fraction"})
+    edge_erode_px: int = field(default=2, metadata={"help": "remove mask pixels this close to a depth edge"})
+    outlier_neighbors: int = field(default=20, metadata={"help": "statistical outlier removal: neighbours"})
+    outlier_std: float = field(default=2.0, metadata={"help": "statistical outlier removal: std ratio"})
+    keep_largest_cluster: bool = field(
+        default=True, metadata={"help": "keep the largest DBSCAN cluster of an observation (drops background "
+                                        "seen through or behind the object)"})
+    floor: bool = field(
+        default=True, metadata={"help": "find the floor plane (RANSAC): refines up and removes floor pixels "
+                                        "from masks"})
+    floor_tol_m: float = field(default=0.04, metadata={"help": "pixels within this of the floor are floor"})
+    max_depth_m: float = field(default=8.0, metadata={"help": "ignore depth beyond this"})
+    grabcut_iters: int = field(default=3, metadata={"help": "depth_grabcut: GrabCut iterations"})
+    overlays: int = field(default=6, metadata={"help": "write overlay PNGs for this many keyframes"})
     frcnn_weights: str | None = field(default=None, metadata={"help": "local torchvision Faster R-CNN weights"})
     sam_checkpoint: str | None = field(default=None, metadata={"help": "local Segment Anything checkpoint"})
-    sam_model_type: str = "vit_h"
+    sam_model_type: str = field(default="vit_h", metadata={"help": "Segment Anything model type (vit_h/l/b)"})
+    device: str = field(default="cpu", metadata={"help": "torch device for frcnn/sam"})
+
+    def __post_init__(self):
+        if not 0.0 <= self.min_score <= 1.0:
+            raise ValueError(f"min_score must be in [0, 1], got {self.min_score}")
+        if self.voxel_size_m <= 0:
+            raise ValueError(f"voxel_size_m must be > 0, got {self.voxel_size_m}")
+        if not 0.0 < self.merge_iou <= 1.0 or not 0.0 < self.merge_overlap <= 1.0:
+            raise ValueError("merge_iou and merge_overlap must be in (0, 1]")
+        if self.frame_step < 1:
+            raise ValueError(f"frame_step must be >= 1, got {self.frame_step}")
+        if self.ssd_tiles < 0 or self.ssd_tiles == 1:
+            raise ValueError(f"ssd_tiles must be 0 (off) or >= 2, got {self.ssd_tiles}")

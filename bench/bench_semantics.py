@@ -1,0 +1,158 @@
+"""Benchmarks of the semantics stage (not a test; numbers go in the report, never in assertions).
+
+    .venv/bin/python bench/bench_semantics.py detector   [--frames 10]   # ssd_coco ms/frame (SUN3D)
+    .venv/bin/python bench/bench_semantics.py segmenter  [--frames 5]    # ms/object per segmenter (SUN3D)
+    .venv/bin/python bench/bench_semantics.py fusion     [--objects 5 10 20 40]  # fusion ms/frame vs instances
+    .venv/bin/python bench/bench_semantics.py sun3d -o /tmp/sem_sun3d  # whole stage on SUN3D fragment 2
+                                                                       # (keyframes from GT poses + depth)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+SHARED = Path(os.environ.get("GASMAP_SHARED_DATA", REPO.parent / "shared" / "data"))
+FRAG2 = SHARED / "sun3d_3dmatch_fusion_demo" / "fragment-2-rgbd-frames"
+
+
+def sun3d_frames(folder: Path = FRAG2):
+    """Yield ``(index, frame_id, rgb, depth_m, K, world_from_cam)`` of a 3DMatch/SUN3D fragment folder."""
+    import cv2
+
+    from gasmap.io import read_matrix
+    K = read_matrix(folder.parent / "camera-intrinsics.txt", (3, 3))
+    for i, color_path in enumerate(sorted(folder.glob("frame-*.color.png"))):
+        stem = color_path.name[: -len(".color.png")]
+        rgb = cv2.imread(str(color_path), cv2.IMREAD_COLOR)[:, :, ::-1].copy()
+        depth = cv2.imread(str(folder / f"{stem}.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
+        pose = read_matrix(folder / f"{stem}.pose.txt", (4, 4), rigid=True)
+        yield i, stem, rgb, depth, K, pose
+
+
+def write_sun3d_keyframes(geometry_dir: Path, step: int = 1) -> int:
+    """Keyframes from GT poses + sensor depth (a stand-in for the geometry stage)."""
+    from gasmap.core.transforms import invert
+    from gasmap.io import Keyframe, write_keyframe
+    n = 0
+    for i, stem, rgb, depth, K, pose in sun3d_frames():
+        if i % step:
+            continue
+        write_keyframe(geometry_dir / "keyframes", Keyframe(n, i, stem, i / 30.0, rgb, depth,
+                                                            np.ones_like(depth), K, invert(pose)))
+        n += 1
+    return n
+
+
+def bench_detector(args):
+    from gasmap.semantics.config import SemanticsConfig
+    from gasmap.semantics.detectors import get_detector
+    frames = [f[2] for _, f in zip(range(args.frames), sun3d_frames())]
+    for tiles in (0, args.tiles):
+        det = get_detector("ssd_coco", SemanticsConfig(ssd_tiles=tiles))
+        det.detect(frames[0])
+        t = time.perf_counter()
+        n = sum(len(det.detect(f)) for f in frames)
+        ms = 1000 * (time.perf_counter() - t) / len(frames)
+        print(f"ssd_coco ssd_tiles={tiles}: {ms:.1f} ms/frame ({n} detections in {len(frames)} frames)")
+
+
+def bench_segmenter(args):
+    from gasmap.semantics.config import SemanticsConfig
+    from gasmap.semantics.detectors import get_detector
+    from gasmap.semantics.segmenters import get_segmenter
+    conf = SemanticsConfig()
+    det = get_detector("ssd_coco", conf)
+    data = [(f[2], f[3]) for k, f in zip(range(args.frames * 10), sun3d_frames()) if k % 10 == 0]
+    dets = [det.detect(rgb) for rgb, _ in data]
+    for name in ("box", "depth_grabcut"):
+        seg = get_segmenter(name, conf)
+        t = time.perf_counter()
+        n = 0
+        for (rgb, depth), d in zip(data, dets):
+            seg.segment(rgb, depth, d)
+            n += len(d)
+        print(f"segmenter {name}: {1000 * (time.perf_counter() - t) / max(1, n):.1f} ms/object ({n} objects)")
+
+
+def bench_fusion(args):
+    """Fusion cost per frame: a synthetic room of N box-shaped objects, each frame observing every object
+    partially (60 % of its surface points, 1 cm noise), after a warm-up frame creates the instances."""
+    from gasmap.semantics.fusion import InstanceMap, Observation
+    rng = np.random.default_rng(0)
+    for n_obj in args.objects:
+        centers = rng.uniform([-5, -5, 0.5], [5, 5, 1.0], (n_obj, 3))
+        surf = []
+        for c in centers:
+            p = rng.uniform(-0.3, 0.3, (4000, 3))
+            ax = rng.integers(0, 3, len(p))
+            p[np.arange(len(p)), ax] = np.sign(p[np.arange(len(p)), ax]) * 0.3
+            surf.append(p + c)
+        imap = InstanceMap(0.05, args.criterion, 0.3 if args.criterion == "iou" else 0.5)
+        frames = []
+        for _ in range(args.iters + 1):
+            obs = []
+            for k, s in enumerate(surf):
+                sel = rng.random(len(s)) < 0.6
+                obs.append(Observation((s[sel] + rng.normal(0, 0.01, (sel.sum(), 3))).astype(np.float32),
+                                       "chair", 62, 0.9, 0))
+            frames.append(obs)
+        for o in frames[0]:
+            imap.add(o)
+        t = time.perf_counter()
+        for obs in frames[1:]:
+            for o in obs:
+                imap.add(o)
+        ms = 1000 * (time.perf_counter() - t) / args.iters
+        print(f"fusion ({args.criterion}): {n_obj:3d} instances -> {ms:.2f} ms/frame "
+              f"({ms / n_obj:.3f} ms/observation, {len(imap.instances)} instances after {args.iters} frames)")
+
+
+def bench_sun3d(args):
+    import logging
+    from gasmap.scenes import SceneSpec
+    from gasmap.semantics.config import SemanticsConfig
+    from gasmap.semantics.stage import run
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    out = Path(args.out)
+    geo = out / "geometry"
+    if not (geo / "keyframes").is_dir():
+        write_sun3d_keyframes(geo, step=1)
+    raw = json.loads(args.conf)
+    conf = SemanticsConfig(**{"detector": "ssd_coco", **raw})
+    run(SceneSpec("sun3d_frag2", str(FRAG2), "sun3d"), geo, out / "semantics", conf)
+    m = json.loads((out / "semantics" / "metrics.json").read_text())
+    print(json.dumps({k: m[k] for k in ("num_instances", "instances_per_class", "detections",
+                                        "observations_fused", "observations_skipped", "detector_ms_per_frame",
+                                        "segmenter_ms_per_object", "fusion_ms_per_frame", "runtime_s")}, indent=1))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    p = sub.add_parser("detector")
+    p.add_argument("--frames", type=int, default=10)
+    p.add_argument("--tiles", type=int, default=2)
+    p = sub.add_parser("segmenter")
+    p.add_argument("--frames", type=int, default=5)
+    p = sub.add_parser("fusion")
+    p.add_argument("--objects", type=int, nargs="+", default=[5, 10, 20, 40])
+    p.add_argument("--iters", type=int, default=20)
+    p.add_argument("--criterion", choices=["iou", "overlap"], default="overlap")
+    p = sub.add_parser("sun3d")
+    p.add_argument("-o", "--out", default="/tmp/sem_sun3d")
+    p.add_argument("--conf", default="{}", help="semantics config overrides as JSON")
+    args = ap.parse_args()
+    {"detector": bench_detector, "segmenter": bench_segmenter, "fusion": bench_fusion, "sun3d": bench_sun3d}[args.what](args)
+
+
+if __name__ == "__main__":
+    main()

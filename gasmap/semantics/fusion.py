@@ -1,0 +1,225 @@
+"""Instance fusion by voxel overlap (GAS): each observation (one mask lifted to 3D) is voxelised at
+``voxel_size_m`` and merged into the existing instance of the same class with the highest overlap
+above the threshold, else it starts a new instance.
+
+Voxel sets are sorted unique int64 keys (``i, j, k`` packed 21 bits each), so intersections are one
+``np.searchsorted`` per candidate and nothing loops over voxels in Python.  Candidates are pre-filtered
+with the instances' voxel bounding boxes (one vectorised test over all instances).
+
+Two criteria (``semantics.merge_criterion``):
+
+- ``iou``: |A∩B| / |A∪B| > ``merge_iou`` (GAS's rule, 0.3).  A partial view of a large object (a third
+  of a table) has a small IoU with the whole table even when it lies entirely inside it.
+- ``overlap``: |A∩B| / min(|A|, |B|) > ``merge_overlap``: a partial view inside an instance scores 1.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+_BITS = 21
+_OFFSET = 1 << (_BITS - 1)
+_MASK = (1 << _BITS) - 1
+
+
+def voxel_indices(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """N×3 int64 voxel indices ``floor(p / voxel_size_m)``."""
+    return np.floor(np.asarray(points, dtype=np.float64) / voxel_size_m).astype(np.int64)
+
+
+def pack_keys(ijk: np.ndarray) -> np.ndarray:
+    """Pack N×3 voxel indices into int64 keys (each index in [-2^20, 2^20))."""
+    ijk = np.asarray(ijk, dtype=np.int64)
+    if ijk.size and (ijk.min() < -_OFFSET or ijk.max() >= _OFFSET):
+        raise ValueError(f"voxel index outside ±{_OFFSET}: points too far from the origin for this voxel size")
+    u = ijk + _OFFSET
+    return (u[:, 0] << (2 * _BITS)) | (u[:, 1] << _BITS) | u[:, 2]
+
+
+def unpack_keys(keys: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`pack_keys`: N int64 keys -> N×3 voxel indices."""
+    keys = np.asarray(keys, dtype=np.int64)
+    return np.stack([(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK], axis=1) - _OFFSET
+
+
+def voxel_keys(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """Sorted unique int64 keys of the voxels occupied by N×3 ``points``."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.unique(pack_keys(voxel_indices(points, voxel_size_m)))
+
+
+def intersection_count(a: np.ndarray, b: np.ndarray) -> int:
+    """|A∩B| of two sorted unique key arrays (searches the smaller one in the larger)."""
+    if len(a) == 0 or len(b) == 0:
+        return 0
+    if len(a) > len(b):
+        a, b = b, a
+    idx = np.searchsorted(b, a)
+    idx[idx == len(b)] = len(b) - 1
+    return int(np.count_nonzero(b[idx] == a))
+
+
+def voxel_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """|A∩B| / |A∪B| of two sorted unique key arrays (0 when both are empty)."""
+    inter = intersection_count(a, b)
+    union = len(a) + len(b) - inter
+    return inter / union if union else 0.0
+
+
+def overlap_ratio(a: np.ndarray, b: np.ndarray) -> float:
+    """|A∩B| / min(|A|, |B|) of two sorted unique key arrays (0 when one is empty)."""
+    m = min(len(a), len(b))
+    return intersection_count(a, b) / m if m else 0.0
+
+
+@dataclass
+class Observation:
+    """One detection lifted to 3D: world points (N×3), its class, COCO id, score and keyframe."""
+
+    points: np.ndarray
+    class_name: str
+    coco_id: int
+    score: float
+    kf: int = -1
+
+
+@dataclass(eq=False)
+class Instance:
+    """A fused 3D object.  ``keys``: sorted unique voxel keys; ``points``: world points (deduplicated on
+    a grid of voxel_size/4); ``class_scores``: class -> summed detection score (weighted vote)."""
+
+    id: int
+    keys: np.ndarray
+    points: np.ndarray
+    class_scores: dict[str, float]
+    class_ids: dict[str, int]
+    scores: list[float] = field(default_factory=list)
+    keyframes: list[int] = field(default_factory=list)
+    lo: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))
+    hi: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))
+
+    @property
+    def class_name(self) -> str:
+        return max(self.class_scores.items(), key=lambda kv: (kv[1], kv[0]))[0]
+
+    @property
+    def coco_id(self) -> int:
+        return self.class_ids[self.class_name]
+
+    @property
+    def score(self) -> float:
+        """Mean detection score of the observations voting for the winning class."""
+        return float(np.mean(self.scores)) if self.scores else 0.0
+
+    @property
+    def observations(self) -> int:
+        """Number of distinct keyframes that saw this instance."""
+        return len(set(self.keyframes))
+
+    def update_bounds(self) -> None:
+        ijk = unpack_keys(self.keys)
+        self.lo, self.hi = ijk.min(0), ijk.max(0)
+
+
+def _dedupe_points(points: np.ndarray, cell_m: float) -> np.ndarray:
+    """Keep one point per ``cell_m`` grid cell (the first), vectorised."""
+    if len(points) == 0:
+        return points
+    _, first = np.unique(pack_keys(voxel_indices(points, cell_m)), return_index=True)
+    return points[np.sort(first)]
+
+
+class InstanceMap:
+    """The growing set of instances.
+
+    ``criterion``: ``"iou"`` or ``"overlap"``; ``threshold``: merge when the score is above it.
+    """
+
+    def __init__(self, voxel_size_m: float = 0.05, criterion: str = "iou", threshold: float = 0.3):
+        if criterion not in ("iou", "overlap"):
+            raise ValueError(f"criterion must be 'iou' or 'overlap', got {criterion!r}")
+        self.voxel_size_m = float(voxel_size_m)
+        self.criterion = criterion
+        self.threshold = float(threshold)
+        self.instances: list[Instance] = []
+        self._next_id = 0
+
+    def score(self, a: np.ndarray, b: np.ndarray) -> float:
+        return voxel_iou(a, b) if self.criterion == "iou" else overlap_ratio(a, b)
+
+    def _candidates(self, lo: np.ndarray, hi: np.ndarray, class_name: str) -> list[Instance]:
+        if not self.instances:
+            return []
+        los = np.stack([i.lo for i in self.instances])
+        his = np.stack([i.hi for i in self.instances])
+        touch = np.all((los <= hi) & (his >= lo), axis=1)
+        return [self.instances[k] for k in np.flatnonzero(touch) if self.instances[k].class_name == class_name]
+
+    def add(self, obs: Observation) -> tuple[int, float]:
+        """Fuse one observation; returns ``(instance id, best score)`` (score 0 for a new instance)."""
+        keys = voxel_keys(obs.points, self.voxel_size_m)
+        if len(keys) == 0:
+            raise ValueError("observation without points")
+        ijk = unpack_keys(keys)
+        lo, hi = ijk.min(0), ijk.max(0)
+        best, best_s = None, 0.0
+        for inst in self._candidates(lo, hi, obs.class_name):
+            s = self.score(keys, inst.keys)
+            if s > best_s:
+                best, best_s = inst, s
+        if best is not None and best_s > self.threshold:
+            self._absorb(best, keys, obs.points, {obs.class_name: obs.score}, {obs.class_name: obs.coco_id},
+                         [obs.score], [obs.kf])
+            return best.id, best_s
+        inst = Instance(self._next_id, keys, _dedupe_points(np.asarray(obs.points, np.float32),
+                                                            self.voxel_size_m / 4),
+                        {obs.class_name: obs.score}, {obs.class_name: obs.coco_id}, [obs.score], [obs.kf])
+        inst.lo, inst.hi = lo, hi
+        self._next_id += 1
+        self.instances.append(inst)
+        return inst.id, 0.0
+
+    def _absorb(self, inst: Instance, keys, points, class_scores, class_ids, scores, kfs) -> None:
+        inst.keys = np.union1d(inst.keys, keys)
+        inst.points = _dedupe_points(np.concatenate([inst.points, np.asarray(points, np.float32)]),
+                                     self.voxel_size_m / 4)
+        for c, s in class_scores.items():
+            inst.class_scores[c] = inst.class_scores.get(c, 0.0) + s
+        for c, cid in class_ids.items():
+            inst.class_ids.setdefault(c, cid)
+        inst.scores.extend(scores)
+        inst.keyframes.extend(kfs)
+        inst.update_bounds()
+
+    def merge_oversplit(self) -> int:
+        """Final pass: merge pairs of same-class instances whose overlap exceeds the threshold, repeatedly
+        (largest first), until none is left.  Returns the number of merges."""
+        merges = 0
+        changed = True
+        while changed:
+            changed = False
+            order = sorted(self.instances, key=lambda i: -len(i.keys))
+            for a in order:
+                if a not in self.instances:
+                    continue
+                for b in self._candidates(a.lo, a.hi, a.class_name):
+                    if b is a:
+                        continue
+                    if self.score(a.keys, b.keys) > self.threshold:
+                        self._absorb(a, b.keys, b.points, b.class_scores, b.class_ids, b.scores, b.keyframes)
+                        self.instances.remove(b)
+                        merges += 1
+                        changed = True
+        return merges
+
+    def prune(self, min_observations: int) -> int:
+        """Drop instances seen in fewer than ``min_observations`` keyframes; returns how many."""
+        before = len(self.instances)
+        self.instances = [i for i in self.instances if i.observations >= min_observations]
+        return before - len(self.instances)

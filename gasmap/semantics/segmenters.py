@@ -1,0 +1,267 @@
+"""Box-prompted segmenters, chosen by name (``semantics.segmenter``).
+
+``segment(color, depth_m, detections)`` returns one H×W bool mask per detection (an empty mask is
+allowed: the stage skips that observation with a logged reason).
+
+- ``depth_grabcut`` (default, no weights): OpenCV GrabCut initialised from the box and seeded with
+  depth.  The dominant depth mode inside the box (a centre-weighted histogram) is the object: pixels
+  in a band around it are probable foreground, pixels clearly behind it are background.  GrabCut's
+  pairwise term sees only colour, so depth discontinuities are applied afterwards as hard boundaries:
+  the mask is cut along them and only the component holding the depth seed is kept.
+- ``sam``: Segment Anything (``segment_anything`` package + local checkpoint), one image embedding
+  per frame shared by all its boxes.
+- ``box``: the whole box (the ablation GAS reports as worse).
+"""
+
+from __future__ import annotations
+
+import abc
+import importlib
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from gasmap.errors import ConfigError, DependencyError
+from gasmap.semantics.config import SemanticsConfig
+from gasmap.semantics.detectors import Detection
+
+log = logging.getLogger(__name__)
+
+
+def box_pixels(box_xyxy: np.ndarray, width: int, height: int) -> tuple[int, int, int, int]:
+    """Integer pixel range ``x0, y0, x1, y1`` (exclusive ends) covered by a float box, clipped."""
+    x0 = int(np.clip(np.floor(box_xyxy[0]), 0, width))
+    y0 = int(np.clip(np.floor(box_xyxy[1]), 0, height))
+    x1 = int(np.clip(np.ceil(box_xyxy[2]), 0, width))
+    y1 = int(np.clip(np.ceil(box_xyxy[3]), 0, height))
+    return x0, y0, x1, y1
+
+
+def depth_edges(depth_m: np.ndarray, rel: float) -> np.ndarray:
+    """H×W bool: pixels next to a depth discontinuity (a 4-neighbour whose depth differs by more than
+    ``rel`` × depth) or next to a valid/invalid transition."""
+    d = np.asarray(depth_m, dtype=np.float32)
+    valid = np.isfinite(d) & (d > 0)
+    d = np.where(valid, d, 0.0)
+    edges = np.zeros(d.shape, dtype=bool)
+    for axis in (0, 1):
+        a = d[:-1, :] if axis == 0 else d[:, :-1]
+        b = d[1:, :] if axis == 0 else d[:, 1:]
+        va = valid[:-1, :] if axis == 0 else valid[:, :-1]
+        vb = valid[1:, :] if axis == 0 else valid[:, 1:]
+        jump = (va & vb & (np.abs(a - b) > rel * np.minimum(a, b))) | (va ^ vb)
+        if axis == 0:
+            edges[:-1, :] |= jump
+            edges[1:, :] |= jump
+        else:
+            edges[:, :-1] |= jump
+            edges[:, 1:] |= jump
+    return edges
+
+
+def dominant_depth(depth_box: np.ndarray, bin_m: float = 0.05) -> float | None:
+    """Dominant depth (m) of the valid pixels of a box crop: peak of a centre-weighted, smoothed
+    histogram (objects are centred in their boxes; background fills the corners).  None when the box
+    has no valid depth."""
+    h, w = depth_box.shape
+    valid = np.isfinite(depth_box) & (depth_box > 0)
+    if valid.sum() < 10:
+        return None
+    yy, xx = np.mgrid[0:h, 0:w]
+    wgt = np.exp(-(((xx + 0.5) / w - 0.5) ** 2 + ((yy + 0.5) / h - 0.5) ** 2) / (2 * 0.25 ** 2))
+    d = depth_box[valid]
+    lo, hi = float(d.min()), float(d.max())
+    nb = max(1, int(np.ceil((hi - lo) / bin_m)) + 1)
+    hist, edges = np.histogram(d, bins=nb, range=(lo, lo + nb * bin_m), weights=wgt[valid])
+    if nb >= 3:
+        hist = np.convolve(hist, [0.25, 0.5, 0.25], mode="same")
+    k = int(np.argmax(hist))
+    in_bin = (d >= edges[max(0, k - 1)]) & (d <= edges[min(nb, k + 2)])
+    return float(np.median(d[in_bin])) if in_bin.any() else float(edges[k] + bin_m / 2)
+
+
+class Segmenter(abc.ABC):
+    name: str = ""
+
+    def __init__(self, conf: SemanticsConfig):
+        self.conf = conf
+
+    @abc.abstractmethod
+    def segment(self, color: np.ndarray, depth_m: np.ndarray | None, detections: list[Detection],
+                background: np.ndarray | None = None) -> list[np.ndarray]:
+        """One H×W bool mask per detection (same order).  ``background``: optional H×W bool of pixels
+        known not to belong to any object (the floor); segmenters that can use it do."""
+
+
+class BoxSegmenter(Segmenter):
+    """The whole box is the object."""
+
+    name = "box"
+
+    def segment(self, color, depth_m, detections, background=None):
+        H, W = color.shape[:2]
+        masks = []
+        for det in detections:
+            x0, y0, x1, y1 = box_pixels(det.box_xyxy, W, H)
+            m = np.zeros((H, W), dtype=bool)
+            m[y0:y1, x0:x1] = True
+            masks.append(m)
+        return masks
+
+
+class DepthGrabCutSegmenter(Segmenter):
+    """GrabCut from the box, seeded and cut by depth (weight-free)."""
+
+    name = "depth_grabcut"
+    #: half-width of the foreground depth band: max(band_min_m, band_rel × mode depth)
+    band_min_m = 0.25
+    band_rel = 0.12
+    #: beyond mode + behind_m (+ behind_rel × mode) a pixel is definite background
+    behind_m = 0.4
+    behind_rel = 0.1
+    margin_px = 8
+
+    def __init__(self, conf: SemanticsConfig):
+        super().__init__(conf)
+        import cv2
+        self.cv2 = cv2
+
+    def segment(self, color, depth_m, detections, background=None):
+        cv2 = self.cv2
+        H, W = color.shape[:2]
+        edges = depth_edges(depth_m, self.conf.depth_edge_rel) if depth_m is not None else None
+        bgr = np.ascontiguousarray(color[:, :, ::-1])
+        masks = []
+        for det in detections:
+            x0, y0, x1, y1 = box_pixels(det.box_xyxy, W, H)
+            out = np.zeros((H, W), dtype=bool)
+            if x1 - x0 < 4 or y1 - y0 < 4:
+                masks.append(out)
+                continue
+            # work on the box plus a margin (everything outside the box is background anyway)
+            X0, Y0 = max(0, x0 - self.margin_px), max(0, y0 - self.margin_px)
+            X1, Y1 = min(W, x1 + self.margin_px), min(H, y1 + self.margin_px)
+            gc = np.full((Y1 - Y0, X1 - X0), cv2.GC_BGD, dtype=np.uint8)
+            bx0, by0, bx1, by1 = x0 - X0, y0 - Y0, x1 - X0, y1 - Y0
+            gc[by0:by1, bx0:bx1] = cv2.GC_PR_BGD
+            seed = None
+            if depth_m is not None:
+                dbox = depth_m[y0:y1, x0:x1]
+                bg_box = background[y0:y1, x0:x1] if background is not None else None
+                mode = dominant_depth(np.where(bg_box, 0.0, dbox) if bg_box is not None else dbox)
+                if mode is not None:
+                    band = max(self.band_min_m, self.band_rel * mode)
+                    valid = np.isfinite(dbox) & (dbox > 0)
+                    seed = valid & (np.abs(dbox - mode) <= band)
+                    behind = valid & (dbox > mode + self.behind_m + self.behind_rel * mode)
+                    if bg_box is not None:
+                        behind |= bg_box
+                        seed &= ~bg_box
+                    sub = gc[by0:by1, bx0:bx1]
+                    sub[seed] = cv2.GC_PR_FGD
+                    sub[behind] = cv2.GC_BGD
+            if seed is None:
+                # no depth in the box: colour-only GrabCut from the rectangle (the lift step will
+                # still skip it if no 3D point survives)
+                sub = gc[by0:by1, bx0:bx1]
+                ih, iw = sub.shape
+                sub[ih // 4: ih - ih // 4, iw // 4: iw - iw // 4] = cv2.GC_PR_FGD
+            roi = np.ascontiguousarray(bgr[Y0:Y1, X0:X1])
+            fg_init = (gc == cv2.GC_PR_FGD) | (gc == cv2.GC_FGD)
+            bg_init = (gc == cv2.GC_BGD) | (gc == cv2.GC_PR_BGD)
+            if fg_init.sum() >= 10 and bg_init.sum() >= 10:
+                bgd_model = np.zeros((1, 65), np.float64)
+                fgd_model = np.zeros((1, 65), np.float64)
+                try:
+                    cv2.grabCut(roi, gc, None, bgd_model, fgd_model, self.conf.grabcut_iters,
+                                cv2.GC_INIT_WITH_MASK)
+                except cv2.error as exc:  # degenerate colour models (e.g. a flat image)
+                    log.debug("grabCut failed (%s); using the depth seed", exc)
+            fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
+            fg[:by0, :] = False
+            fg[by1:, :] = False
+            fg[:, :bx0] = False
+            fg[:, bx1:] = False
+            if seed is not None:
+                box_fg = fg[by0:by1, bx0:bx1]
+                if box_fg.sum() < 0.1 * seed.sum():
+                    box_fg = seed.copy()  # GrabCut collapsed: trust the depth band
+                if bg_box is not None:
+                    box_fg &= ~bg_box
+                box_fg = self._cut_at_depth_edges(box_fg, seed, edges[y0:y1, x0:x1])
+                out[y0:y1, x0:x1] = box_fg
+            else:
+                out[Y0:Y1, X0:X1] = fg
+            masks.append(out)
+        return masks
+
+    def _cut_at_depth_edges(self, fg: np.ndarray, seed: np.ndarray, edges: np.ndarray) -> np.ndarray:
+        """Remove depth-edge pixels from ``fg`` and keep the connected components that hold most of the
+        depth seed (the object), dropping regions only connected to it across a discontinuity."""
+        cv2 = self.cv2
+        cut = fg & ~edges
+        n, labels = cv2.connectedComponents(cut.astype(np.uint8), connectivity=4)
+        if n <= 1:
+            return cut
+        lab = labels.ravel()
+        seed_counts = np.bincount(lab[seed.ravel() & cut.ravel()], minlength=n)
+        seed_counts[0] = 0
+        if seed_counts.max() == 0:
+            return cut
+        # keep components carrying at least 10 % of the largest seed overlap (a chair's legs and seat
+        # may be separate components)
+        keep = seed_counts >= max(1, 0.1 * seed_counts.max())
+        keep[0] = False
+        return keep[labels]
+
+
+class SAMSegmenter(Segmenter):
+    """Segment Anything with a local checkpoint; one embedding per frame, one mask per box."""
+
+    name = "sam"
+
+    def __init__(self, conf: SemanticsConfig):
+        super().__init__(conf)
+        try:
+            from segment_anything import SamPredictor, sam_model_registry
+        except ImportError as exc:
+            raise DependencyError(f"segmenter sam needs the segment_anything package ({exc}); it imports "
+                                  "torchvision, which is not installable here: use semantics.segmenter="
+                                  "depth_grabcut") from None
+        if not conf.sam_checkpoint:
+            raise DependencyError("segmenter sam needs semantics.sam_checkpoint (a local sam_vit_*.pth file)")
+        path = Path(conf.sam_checkpoint)
+        if not path.is_file():
+            raise DependencyError(f"{path}: SAM checkpoint not found (set semantics.sam_checkpoint)")
+        if conf.sam_model_type not in sam_model_registry:
+            raise ConfigError(f"semantics.sam_model_type: {conf.sam_model_type!r} is not one of "
+                              f"{', '.join(sam_model_registry)}")
+        model = sam_model_registry[conf.sam_model_type](checkpoint=str(path)).to(conf.device)
+        self.predictor = SamPredictor(model)
+
+    def segment(self, color, depth_m, detections, background=None):
+        H, W = color.shape[:2]
+        if not detections:
+            return []
+        self.predictor.set_image(color)  # RGB, one embedding for every box of the frame
+        masks = []
+        for det in detections:
+            m, _, _ = self.predictor.predict(box=np.asarray(det.box_xyxy, dtype=np.float32),
+                                             multimask_output=False)
+            masks.append(np.asarray(m[0], dtype=bool).reshape(H, W))
+        return masks
+
+
+SEGMENTERS: dict[str, str] = {
+    "depth_grabcut": "gasmap.semantics.segmenters:DepthGrabCutSegmenter",
+    "sam": "gasmap.semantics.segmenters:SAMSegmenter",
+    "box": "gasmap.semantics.segmenters:BoxSegmenter",
+}
+
+
+def get_segmenter(name: str, conf: SemanticsConfig) -> Segmenter:
+    if name not in SEGMENTERS:
+        raise ConfigError(f"semantics.segmenter: unknown segmenter {name!r} (known: {', '.join(SEGMENTERS)})")
+    module, cls = SEGMENTERS[name].split(":")
+    return getattr(importlib.import_module(module), cls)(conf)

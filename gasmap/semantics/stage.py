@@ -1,0 +1,293 @@
+"""The semantics stage: keyframes -> 2D detections -> box-prompted masks -> world points -> fused 3D
+instances (GAS), plus evaluation against synthetic ground truth.
+
+``python -m gasmap.semantics --scene SCENE_JSON --geometry GEOMETRY_DIR -o OUT --conf SEMANTICS_JSON``
+
+Outputs (``OUT/``): ``objects.json``, ``instances.ply`` (points coloured by instance),
+``objects/obj_NNNN.ply``, ``overlays/kf_NNNNNN.png``, ``metrics.json``.
+
+The "up" direction: the GT floorplan's ``up`` (brought into the map frame with
+``geometry/alignment.json``) when the scene has one, else the mean of the keyframe cameras' −y axes
+(:func:`gasmap.semantics.boxes.estimate_up`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from gasmap.core.transforms import invert, invert_sim3
+from gasmap.errors import ConfigError, InputError
+from gasmap.io import atomic_path, list_keyframes, read_json, read_keyframe, staged_dir, write_json
+from gasmap.progress import progress
+from gasmap.scenes import SceneSpec
+from gasmap.semantics.boxes import estimate_up, gravity_box, plane_basis
+from gasmap.semantics.config import SemanticsConfig
+from gasmap.semantics.detectors import get_detector, resolve_detector_name
+from gasmap.semantics.floor import estimate_floor, sample_points
+from gasmap.semantics.fusion import InstanceMap, Observation
+from gasmap.semantics.lift import lift_mask
+from gasmap.semantics.overlays import instance_color, write_overlay
+from gasmap.semantics.segmenters import depth_edges, get_segmenter
+
+log = logging.getLogger(__name__)
+
+
+def select_keyframes(frame_indices: Sequence[int], frame_step: int) -> list[int]:
+    """Positions of the keyframes to process: the first, then each one at least ``frame_step`` frames
+    after the last one taken (GAS processes every 10th frame; keyframes may already be sparser)."""
+    chosen, last = [], None
+    for pos, fi in enumerate(frame_indices):
+        if last is None or fi - last >= frame_step:
+            chosen.append(pos)
+            last = fi
+    return chosen
+
+
+def _gt_paths(scene: SceneSpec | None) -> tuple[Path | None, Path | None]:
+    if scene is None:
+        return None, None
+    gt = Path(scene.path) / "gt"
+    objs, plan = gt / "objects.json", gt / "floorplan.json"
+    return (objs if objs.is_file() else None), (plan if plan.is_file() else None)
+
+
+def _open_sequence(scene: SceneSpec | None, needed: bool):
+    if scene is None:
+        if needed:
+            raise ConfigError("semantics: detector auto/gt needs --scene")
+        return None
+    try:
+        return scene.open()
+    except ImportError as exc:
+        if needed:
+            raise
+        log.warning("cannot open scene %s (%s); continuing without it", scene.path, exc)
+        return None
+
+
+def write_ply(path: Path, points: np.ndarray, colors_u8: np.ndarray) -> Path:
+    """Binary PLY of N×3 points with N×3 uint8 colours (Open3D), written atomically."""
+    import open3d as o3d
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64).reshape(-1, 3)))
+    pcd.colors = o3d.utility.Vector3dVector(np.asarray(colors_u8, np.float64).reshape(-1, 3) / 255.0)
+    with atomic_path(path) as tmp:
+        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
+            raise OSError(f"cannot write {path}")
+    return path
+
+
+def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
+        conf: SemanticsConfig = SemanticsConfig(), sequence=None) -> Path:
+    """Run the semantics stage on ``geometry_dir/keyframes``; returns ``out``.
+
+    ``scene``: the scene (for ``gt``/``auto`` detection, GT objects and the GT up axis); ``sequence``:
+    an already opened sequence (tests), else opened from ``scene`` when needed.
+    """
+    geometry_dir, out = Path(geometry_dir), Path(out)
+    kf_paths = list_keyframes(geometry_dir / "keyframes")
+    if not kf_paths:
+        raise InputError("no keyframes (kf_*.npz)", geometry_dir / "keyframes", fix="re-run the geometry stage")
+    t_start = time.perf_counter()
+    needs_seq = conf.detector in ("gt", "auto")
+    if sequence is None and needs_seq:
+        sequence = _open_sequence(scene, conf.detector == "gt")
+    det_name = resolve_detector_name(conf.detector, sequence)
+    detector = get_detector(det_name, conf, sequence)
+    segmenter = get_segmenter(conf.segmenter, conf)
+    log.info("semantics: detector %s, segmenter %s, %d keyframes", det_name, conf.segmenter, len(kf_paths))
+
+    # keyframe metadata first (poses for "up", frame indices for selection) — cheap, one pass
+    metas, samples = [], []
+    sample_every = max(1, len(kf_paths) // 20)
+    for k, p in enumerate(kf_paths):
+        kf = read_keyframe(p)
+        metas.append((p, kf.frame_index, kf.world_from_cam))
+        if conf.floor and k % sample_every == 0:
+            samples.append(sample_points(kf.depth_m, kf.K, kf.world_from_cam, max_depth_m=conf.max_depth_m))
+    chosen = select_keyframes([m[1] for m in metas], conf.frame_step)
+
+    gt_objects_path, gt_plan_path = _gt_paths(scene)
+    align_path = geometry_dir / "alignment.json"
+    gt_from_world = None
+    alignment_note = "none"
+    if align_path.is_file():
+        from gasmap.semantics.evaluate import read_alignment
+        gt_from_world = read_alignment(align_path)
+        alignment_note = str(align_path)
+    if gt_from_world is None and (gt_objects_path or gt_plan_path):
+        gt_from_world = np.eye(4)
+        alignment_note = "identity (no geometry/alignment.json: the map is assumed to be in the GT frame)"
+        log.warning("semantics: %s", alignment_note)
+    up_source = "cameras (mean of -y axes)"
+    if gt_plan_path is not None:
+        plan = read_json(gt_plan_path)
+        up_gt = np.asarray(plan.get("up", [0, 0, 1]), dtype=np.float64)
+        world_from_gt = invert_sim3(gt_from_world)
+        up = world_from_gt[:3, :3] @ up_gt
+        up /= np.linalg.norm(up)
+        up_source = f"{gt_plan_path} via alignment"
+    else:
+        up = estimate_up(np.stack([m[2] for m in metas]))
+    floor = estimate_floor(samples, up) if conf.floor else None
+    if floor is not None and gt_plan_path is None:
+        up = floor.up
+        up_source = "floor plane (RANSAC), seeded by the cameras' mean -y axis"
+    log.info("semantics: up = %s (%s)", np.round(up, 3).tolist(), up_source)
+
+    imap = InstanceMap(conf.voxel_size_m, conf.merge_criterion,
+                       conf.merge_iou if conf.merge_criterion == "iou" else conf.merge_overlap)
+    skipped: Counter = Counter()
+    t_det = t_seg = t_lift = t_fuse = 0.0
+    n_det = n_obs = n_frames_nodet = 0
+    per_frame = []
+    with staged_dir(out) as tmp:
+        overlays_written = 0
+        for pos in progress(chosen, desc="semantics", total=len(chosen)):
+            kf = read_keyframe(metas[pos][0])
+            if kf.depth_m.shape != kf.color.shape[:2]:
+                raise InputError(f"depth {kf.depth_m.shape} and colour {kf.color.shape[:2]} differ in size",
+                                 metas[pos][0], fix="re-run the geometry stage")
+            t0 = time.perf_counter()
+            dets = detector.detect(kf.color, kf.frame_index)
+            t1 = time.perf_counter()
+            t_det += t1 - t0
+            if not dets:
+                n_frames_nodet += 1
+                log.info("keyframe %d (frame %d): no detections, skipped", kf.kf, kf.frame_index)
+                per_frame.append({"kf": kf.kf, "frame_index": kf.frame_index, "detections": 0})
+                continue
+            n_det += len(dets)
+            world_from_cam = kf.world_from_cam
+            floor_px = floor.pixel_mask(kf.depth_m, kf.K, world_from_cam, conf.floor_tol_m) \
+                if floor is not None else None
+            masks = segmenter.segment(kf.color, kf.depth_m, dets, floor_px)
+            t2 = time.perf_counter()
+            t_seg += t2 - t1
+            edges = depth_edges(kf.depth_m, conf.depth_edge_rel)
+            labels = []
+            for det, mask in zip(dets, masks):
+                t3 = time.perf_counter()
+                if floor_px is not None:
+                    mask = mask & ~floor_px
+                pts, reason = lift_mask(mask, kf.depth_m, kf.K, world_from_cam, conf, edges)
+                t4 = time.perf_counter()
+                t_lift += t4 - t3
+                if reason:
+                    skipped["too few 3D points" if reason.startswith("only") else reason] += 1
+                    log.info("keyframe %d: %s %.2f skipped: %s", kf.kf, det.class_name, det.score, reason)
+                    labels.append(f"{det.class_name} {det.score:.2f} (skipped)")
+                    continue
+                iid, s = imap.add(Observation(pts, det.class_name, det.coco_id, det.score, kf.kf))
+                t_fuse += time.perf_counter() - t4
+                n_obs += 1
+                labels.append(f"{det.class_name} {det.score:.2f} -> #{iid}")
+            per_frame.append({"kf": kf.kf, "frame_index": kf.frame_index, "detections": len(dets)})
+            if overlays_written < conf.overlays:
+                write_overlay(tmp / "overlays" / f"kf_{kf.kf:06d}.png", kf.color, dets, masks, labels)
+                overlays_written += 1
+
+        t5 = time.perf_counter()
+        final_merges = imap.merge_oversplit() if conf.final_merge else 0
+        pruned = imap.prune(conf.min_observations)
+        t_fuse += time.perf_counter() - t5
+        objects = _write_objects(tmp, imap, up, det_name, conf)
+
+        metrics = {
+            "detector": det_name, "segmenter": conf.segmenter, "merge_criterion": conf.merge_criterion,
+            "merge_threshold": imap.threshold, "voxel_size_m": conf.voxel_size_m,
+            "keyframes_total": len(kf_paths), "keyframes_processed": len(chosen),
+            "keyframes_without_detections": n_frames_nodet, "detections": n_det,
+            "observations_fused": n_obs, "observations_skipped": dict(skipped),
+            "final_pass_merges": final_merges, "instances_pruned": pruned,
+            "num_instances": len(objects), "instances_per_class": dict(Counter(o["class"] for o in objects)),
+            "up": up, "up_source": up_source,
+            "floor_height_m": floor.height_m if floor is not None else None,
+            "detector_ms_per_frame": 1000 * t_det / max(1, len(chosen)),
+            "segmenter_ms_per_object": 1000 * t_seg / max(1, n_det),
+            "lift_ms_per_object": 1000 * t_lift / max(1, n_det),
+            "fusion_ms_per_frame": 1000 * t_fuse / max(1, len(chosen)),
+            "runtime_s": time.perf_counter() - t_start,
+            "frames": per_frame,
+        }
+        if gt_objects_path is not None:
+            from gasmap.semantics.evaluate import evaluate, read_gt_objects
+            gt = read_gt_objects(gt_objects_path)
+            up_gt = np.asarray(read_json(gt_plan_path).get("up", [0, 0, 1]), np.float64) if gt_plan_path \
+                else np.array([0.0, 0.0, 1.0])
+            ev = evaluate([i.points for i in imap.instances], [i.class_name for i in imap.instances], gt,
+                          gt_from_world, up_gt)
+            ev["gt_objects"] = str(gt_objects_path)
+            ev["alignment"] = alignment_note
+            metrics["eval"] = ev
+            for key in ("precision_iou25", "recall_iou25", "precision_iou50", "recall_iou50",
+                        "duplicates", "merges"):
+                metrics[key] = ev[key]
+            log.info("semantics eval: P/R@0.25 %.3f/%.3f, P/R@0.5 %.3f/%.3f, duplicates %d, merges %d",
+                     ev["precision_iou25"], ev["recall_iou25"], ev["precision_iou50"], ev["recall_iou50"],
+                     ev["duplicates"], ev["merges"])
+        write_json(tmp / "metrics.json", metrics)
+    log.info("semantics: %d instances from %d observations (%d keyframes) -> %s",
+             len(objects), n_obs, len(chosen), out)
+    return out
+
+
+def _write_objects(tmp: Path, imap: InstanceMap, up: np.ndarray, det_name: str, conf: SemanticsConfig) -> list:
+    e1, e2 = plane_basis(up)
+    objects, all_pts, all_col = [], [], []
+    for k, inst in enumerate(imap.instances):
+        b = gravity_box(inst.points, up)
+        rel = f"objects/obj_{k:04d}.ply"
+        col = np.tile(instance_color(k), (len(inst.points), 1))
+        write_ply(tmp / rel, inst.points, col)
+        all_pts.append(inst.points)
+        all_col.append(col)
+        objects.append({
+            "id": k, "class": inst.class_name, "coco_id": inst.coco_id, "score": inst.score,
+            "observations": inst.observations, "num_points": int(len(inst.points)), "voxels": int(len(inst.keys)),
+            "aabb": {"min": b["aabb_min"], "max": b["aabb_max"]},
+            "obb": {"center": b["center"], "extent": b["extent"], "R": b["R"]},
+            "footprint": b["footprint"], "height_range": b["height_range"], "points_file": rel,
+            "class_votes": {c: round(s, 4) for c, s in sorted(inst.class_scores.items(), key=lambda t: -t[1])},
+        })
+    if all_pts:
+        write_ply(tmp / "instances.ply", np.concatenate(all_pts), np.concatenate(all_col))
+    else:
+        write_ply(tmp / "instances.ply", np.zeros((0, 3)), np.zeros((0, 3)))
+    write_json(tmp / "objects.json", {
+        "objects": objects, "up": up, "footprint_basis": [e1, e2],
+        "footprint_note": "footprint and obb are gravity-aligned; footprint = [p·e1, p·e2] with footprint_basis",
+        "voxel_size_m": conf.voxel_size_m, "detector": det_name, "segmenter": conf.segmenter,
+    })
+    return objects
+
+
+def _scene_arg(text: str) -> SceneSpec:
+    p = Path(text)
+    try:
+        data = json.loads(p.read_text()) if p.is_file() else json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"--scene: neither a JSON file nor JSON text ({exc})") from None
+    if not isinstance(data, dict) or "scene" not in data or "path" not in data:
+        raise ConfigError("--scene: expected a scene spec with at least 'scene' and 'path'")
+    return SceneSpec.from_dict(data)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from gasmap.cli import add_conf_argument, conf_from_args
+    parser = argparse.ArgumentParser(prog="gasmap semantics", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scene", required=True, help="scene spec as JSON text or a JSON file")
+    parser.add_argument("--geometry", required=True, type=Path, help="geometry stage output folder")
+    parser.add_argument("-o", "--out", required=True, type=Path, help="output folder")
+    add_conf_argument(parser, "semantics")
+    args = parser.parse_args(argv)
+    conf = conf_from_args(args, "semantics")
+    run(_scene_arg(args.scene), args.geometry, args.out, conf)
+    return 0
