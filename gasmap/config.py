@@ -22,7 +22,7 @@ import yaml
 from gasmap.errors import ConfigError
 from gasmap.floorplan.config import FloorplanConfig
 from gasmap.geometry.config import GeometryConfig
-from gasmap.report.config import ReportConfig
+from gasmap.report.config import BaselineConfig, ReportConfig
 from gasmap.semantics.config import SemanticsConfig
 from gasmap.subsample_config import SubsampleConfig
 from gasmap.synth.config import SynthConfig
@@ -34,6 +34,7 @@ SECTIONS: dict[str, type] = {
     "geometry": GeometryConfig,
     "semantics": SemanticsConfig,
     "floorplan": FloorplanConfig,
+    "baseline": BaselineConfig,
     "report": ReportConfig,
 }
 
