@@ -81,3 +81,63 @@ def two_rooms():
     pts = two_room_points()
     cams = level_cameras([[2, 2, 1.5], [2.5, 1.5, 1.4], [5.5, 2, 1.5], [5, 3, 1.6]], [0, 90, 180, 270])
     return pts, cams
+
+
+#: objects of the two-room fixture: (class, coco_id, x0, x1, y0, y1, height)
+OBJECTS = [("dining table", 67, 1.0, 2.0, 2.5, 3.2, 0.75), ("chair", 62, 2.3, 2.75, 0.5, 0.95, 0.9),
+           ("bed", 65, 5.5, 6.8, 0.2, 2.2, 0.5)]
+GT_ROOMS = [[[0, 0], [3.95, 0], [3.95, 4], [0, 4]], [[4.05, 0], [7, 0], [7, 4], [4.05, 4]]]
+GT_WALLS = [[[0, 0], [0, 4]], [[7, 0], [7, 4]], [[0, 0], [7, 0]], [[0, 4], [7, 4]],
+            [[4, 0], [4, 1.0]], [[4, 1.9], [4, 4]]]
+
+
+def write_scene(root, transform=None, with_objects=True, with_gt=True):
+    """Write geometry/, semantics/ and scene/gt/ for the two-room fixture under ``root``.
+
+    ``transform``: optional 4×4 world_from_floor applied to every point and camera (the GT stays in the
+    floor frame; alignment.json then holds gt_from_world = its inverse).  Returns (scene_dir, geometry, semantics).
+    """
+    import json
+    from pathlib import Path
+
+    import open3d as o3d
+
+    from gasmap.core.transforms import transform_points
+
+    root = Path(root)
+    T = np.eye(4) if transform is None else np.asarray(transform)
+    geo, sem, scene = root / "geometry", root / "semantics", root / "scene"
+    for d in (geo, sem / "objects", scene / "gt"):
+        d.mkdir(parents=True, exist_ok=True)
+    room = two_room_points()
+    objs = [box_points(x0, x1, y0, y1, 0.0, h) for _, _, x0, x1, y0, y1, h in OBJECTS]
+    pts = np.concatenate([room, *objs]) if with_objects else room
+
+    def save(path, P):
+        pc = o3d.t.geometry.PointCloud(o3d.core.Tensor(transform_points(T, P).astype(np.float32)))
+        pc.point["colors"] = o3d.core.Tensor(np.full((len(P), 3), 0.5, np.float32))
+        pc.point["confidence"] = o3d.core.Tensor(np.ones((len(P), 1), np.float32))
+        o3d.t.io.write_point_cloud(str(path), pc)
+
+    save(geo / "map.ply", pts)
+    cams = level_cameras([[2, 2, 1.5], [2.5, 1.5, 1.4], [5.5, 2, 1.5], [5, 3, 1.6]], [0, 90, 180, 270])
+    cams = np.array([C @ invert(T) for C in cams])
+    np.savez(geo / "cam_from_world.npz", cam_from_world=cams, timestamps=np.arange(len(cams), dtype=float),
+             frame_index=np.arange(len(cams)))
+    if transform is not None:
+        (geo / "alignment.json").write_text(json.dumps({"gt_from_world": invert(T).tolist()}))
+    records = []
+    if with_objects:
+        for k, ((cls, coco, *_), P) in enumerate(zip(OBJECTS, objs)):
+            save(sem / "objects" / f"obj_{k:04d}.ply", P)
+            records.append({"id": k, "class": cls, "coco_id": coco, "score": 0.9,
+                            "points_file": f"objects/obj_{k:04d}.ply"})
+    (sem / "objects.json").write_text(json.dumps({"objects": records, "up": [0, 0, 1]}))
+    if with_gt:
+        (scene / "gt" / "floorplan.json").write_text(json.dumps(
+            {"rooms": [{"id": i, "polygon": p} for i, p in enumerate(GT_ROOMS)],
+             "walls": [{"start": a, "end": b} for a, b in GT_WALLS], "up": [0, 0, 1], "floor_height": 0.0}))
+        (scene / "gt" / "objects.json").write_text(json.dumps({"objects": [
+            {"id": k, "class": cls, "coco_id": coco, "footprint": [[x0, y0], [x1, y0], [x1, y1], [x0, y1]],
+             "height_range": [0, h]} for k, (cls, coco, x0, x1, y0, y1, h) in enumerate(OBJECTS)]}))
+    return scene, geo, sem
