@@ -27,11 +27,11 @@ import logging
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
-from gasmap.core.transforms import R_to_quat_wxyz, is_rigid, make_T, orthonormalize, quat_wxyz_to_R
+from gasmap.core.transforms import R_to_quat_wxyz, is_rigid, orthonormalize
 from gasmap.errors import DependencyError, InputError
 
 log = logging.getLogger(__name__)
@@ -258,3 +258,606 @@ def read_text_model(folder: str | Path) -> ColmapModel:
     except (ValueError, RuntimeError, IndexError, KeyError) as exc:
         raise InputError(f"pycolmap cannot read this model ({exc})", folder) from None
     return _model_from_reconstruction(rec)
+
+
+# ----------------------------------------------------------------------------------------------
+# Structure from motion
+
+class SfMResult(NamedTuple):
+    """What :func:`run_sfm` returns (unpacks as ``registered, cam_from_world, K, stats``).
+
+    ``registered``: N bool, one per input image.  ``cam_from_world``: N×4×4 in the SfM model's own
+    (arbitrary-scale) world frame, NaN for unregistered images.  ``K``: 3×3 pinhole part of the
+    estimated (or fixed) camera, NaN when nothing was reconstructed.  ``stats``: JSON-serialisable
+    numbers (``num_images``, ``num_registered``, ``registered_ratio``, ``num_points3D``,
+    ``mean_reprojection_error_px``, ``mean_track_length``, ``num_models``, ``mapper``, ``camera_model``,
+    ``camera_params``, ``runtime_s`` and per-step times, ``failure``: None or the reason).
+    """
+
+    registered: np.ndarray
+    cam_from_world: np.ndarray
+    K: np.ndarray
+    stats: dict
+
+
+def _failure_result(n: int, K: np.ndarray | None, stats: dict, reason: str) -> SfMResult:
+    log.warning("SfM failed: %s", reason)
+    stats = dict(stats)
+    stats.update(failure=reason, num_registered=0, registered_ratio=0.0)
+    stats.setdefault("num_points3D", 0)
+    K_out = np.asarray(K, dtype=np.float64) if K is not None else np.full((3, 3), np.nan)
+    return SfMResult(np.zeros(n, dtype=bool), np.full((n, 4, 4), np.nan), K_out, stats)
+
+
+def _stage_images(image_paths: Sequence[Path], image_dir: Path) -> list[str]:
+    """Link (or copy) the images into one folder as ``NNNNNN_<name>`` so pycolmap sees them in order
+    and names stay unique when the inputs come from several folders."""
+    import shutil
+
+    image_dir.mkdir(parents=True, exist_ok=True)
+    names = []
+    for i, src in enumerate(image_paths):
+        stem = re.sub(r"[^A-Za-z0-9._-]", "_", src.stem)
+        name = f"{i:06d}_{stem}{src.suffix.lower() or '.png'}"
+        dst = image_dir / name
+        if dst.exists() or dst.is_symlink():
+            dst.unlink()
+        try:
+            dst.symlink_to(src.resolve())
+        except OSError:
+            shutil.copyfile(src, dst)
+        names.append(name)
+    return names
+
+
+def _pick_images(n: int, max_images: int | None) -> np.ndarray:
+    if max_images is None or n <= max_images:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, max_images)).astype(int))
+
+
+def _mapping(pycolmap, mapper: str, database: Path, image_dir: Path, out_dir: Path, known_K: bool,
+             refine_intrinsics: bool, conf) -> dict:
+    """Run one pycolmap mapper; returns ``{index: Reconstruction}`` (empty when nothing was built)."""
+    fix_intrinsics = known_K and not refine_intrinsics
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if mapper == "incremental":
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.num_threads = conf.num_threads
+        opts.random_seed = conf.seed
+        opts.min_model_size = 3
+        opts.extract_colors = True
+        if fix_intrinsics:
+            opts.ba_refine_focal_length = False
+            opts.ba_refine_principal_point = False
+            opts.ba_refine_extra_params = False
+            opts.mapper.abs_pose_refine_focal_length = False
+            opts.mapper.abs_pose_refine_extra_params = False
+        return dict(pycolmap.incremental_mapping(database, image_dir, out_dir, options=opts))
+    opts = pycolmap.GlobalPipelineOptions()
+    opts.num_threads = conf.num_threads
+    opts.random_seed = conf.seed
+    opts.min_model_size = 3
+    opts.mapper.global_positioning.use_gpu = False
+    opts.mapper.bundle_adjustment.ceres.use_gpu = False
+    if fix_intrinsics:
+        opts.mapper.bundle_adjustment.refine_focal_length = False
+        opts.mapper.bundle_adjustment.refine_principal_point = False
+        opts.mapper.bundle_adjustment.refine_extra_params = False
+    return dict(pycolmap.global_mapping(database, image_dir, out_dir, options=opts))
+
+
+def run_sfm(image_paths: Sequence[str | Path], K: np.ndarray | None, workdir: str | Path,
+            conf=None, camera_model: str = "SIMPLE_RADIAL") -> SfMResult:
+    """pycolmap SfM on ``image_paths`` (in sequence order).
+
+    ``K``: known 3×3 intrinsics (a fixed PINHOLE camera shared by all images; every image must have
+    the same size) or None (one shared ``camera_model`` camera, SIMPLE_RADIAL or PINHOLE, initialised
+    from the image size and refined by bundle adjustment).  ``workdir``: scratch folder (database,
+    image links, models); the largest reconstruction is written there as text under ``sfm/``.
+    ``conf``: :class:`~gasmap.geometry.config.ColmapConfig` (defaults when None).
+
+    Too few images or too few registered images is not an error: it is reported in
+    ``stats["failure"]`` (see :class:`SfMResult`).
+    """
+    import time
+
+    from gasmap.geometry.config import ColmapConfig
+
+    conf = conf or ColmapConfig()
+    pycolmap = require_pycolmap()
+    t0 = time.perf_counter()
+    paths = [Path(p) for p in image_paths]
+    n = len(paths)
+    for p in paths:
+        if not p.is_file():
+            raise InputError("image not found", p, fix="check the image list given to the SfM check")
+    if K is not None:
+        K = np.asarray(K, dtype=np.float64)
+        _as_per_image_K(K, 1)  # validates
+        if K.shape != (3, 3):
+            raise InputError(f"run_sfm: K must be 3×3, got shape {K.shape}")
+        camera_model = "PINHOLE"
+    elif camera_model not in ("SIMPLE_RADIAL", "PINHOLE", "SIMPLE_PINHOLE", "RADIAL", "OPENCV"):
+        raise InputError(f"run_sfm: unsupported camera model {camera_model!r}",
+                         fix="use SIMPLE_RADIAL or PINHOLE")
+    mapper_name = conf.mapper
+    stats: dict[str, Any] = {"num_images": n, "mapper": mapper_name, "camera_model": camera_model,
+                             "intrinsics_known": K is not None, "num_models": 0, "image_names": []}
+    if n < 2:
+        stats["runtime_s"] = time.perf_counter() - t0
+        return _failure_result(n, K, stats, f"SfM needs at least 2 images, got {n}")
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    image_dir = workdir / "images"
+    names = _stage_images(paths, image_dir)
+    stats["image_names"] = names
+    database = workdir / "database.db"
+    if database.exists():
+        database.unlink()
+    pycolmap.set_random_seed(conf.seed)
+
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = camera_model
+    if K is not None:
+        reader.camera_params = ",".join(f"{float(v):.17g}" for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.use_gpu = False
+    extraction.num_threads = conf.num_threads
+    extraction.max_image_size = conf.max_image_size
+    extraction.sift.max_num_features = conf.max_num_features
+    pycolmap.extract_features(database, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+    t_extract = time.perf_counter()
+    with pycolmap.Database.open(database) as db:
+        num_keypoints = {img.name: int(db.num_keypoints_for_image(img.image_id)) for img in db.read_all_images()}
+    stats["num_keypoints_median"] = float(np.median(list(num_keypoints.values()))) if num_keypoints else 0.0
+    stats["num_images_with_features"] = int(sum(v > 0 for v in num_keypoints.values()))
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.use_gpu = False
+    matching.num_threads = conf.num_threads
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = conf.overlap
+    pairing.loop_detection = False
+    if conf.vocab_tree is not None:
+        vocab = Path(conf.vocab_tree)
+        if not vocab.is_file():
+            raise DependencyError(f"geometry.colmap.vocab_tree: {vocab} not found; download a COLMAP vocabulary "
+                                  "tree there on a machine with internet, or set vocab_tree: null")
+        pairing.loop_detection = True
+        pairing.vocab_tree_path = vocab
+    pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing,
+                              device=pycolmap.Device.cpu)
+    t_match = time.perf_counter()
+    stats.update(extract_s=t_extract - t0, match_s=t_match - t_extract)
+
+    def mapped(mapper: str) -> dict:
+        try:
+            return _mapping(pycolmap, mapper, database, image_dir, workdir / f"models_{mapper}",
+                            K is not None, conf.refine_intrinsics, conf)
+        except (RuntimeError, ValueError) as exc:  # pycolmap raises these for degenerate input
+            log.warning("pycolmap %s mapping raised: %s", mapper, exc)
+            return {}
+
+    def best(recs: dict):
+        return max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()), default=None)
+
+    min_registered = max(3, int(np.ceil(conf.min_registered_ratio * n)))
+    recs = mapped(mapper_name)
+    rec = best(recs)
+    if (mapper_name == "incremental" and conf.global_fallback
+            and (rec is None or rec.num_reg_images() < min_registered)):
+        log.info("incremental mapping registered %d of %d images; trying the global mapper",
+                 0 if rec is None else rec.num_reg_images(), n)
+        recs_g = mapped("global")
+        rec_g = best(recs_g)
+        if rec_g is not None and (rec is None or rec_g.num_reg_images() > rec.num_reg_images()):
+            rec, recs, mapper_name = rec_g, recs_g, "global"
+    t_map = time.perf_counter()
+    stats.update(map_s=t_map - t_match, runtime_s=t_map - t0, mapper=mapper_name, num_models=len(recs))
+    if rec is None:
+        return _failure_result(n, K, stats, "pycolmap reconstructed no model (too few features or matches)")
+
+    index_of = {name: i for i, name in enumerate(names)}
+    registered = np.zeros(n, dtype=bool)
+    poses = np.full((n, 4, 4), np.nan)
+    for image_id in rec.reg_image_ids():
+        image = rec.images[image_id]
+        i = index_of[image.name]
+        registered[i] = True
+        poses[i] = _rigid3d_to_T(image.cam_from_world())
+    cams = {rec.images[i].camera_id for i in rec.reg_image_ids()}
+    camera = rec.cameras[sorted(cams)[0]]
+    K_est = _camera_K(camera)
+    rec.write_text(str(_mkdir(workdir / "sfm")))
+    num_reg = int(registered.sum())
+    stats.update(num_registered=num_reg, registered_ratio=num_reg / n, num_points3D=int(rec.num_points3D()),
+                 mean_reprojection_error_px=float(rec.compute_mean_reprojection_error()),
+                 mean_track_length=float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0,
+                 camera_model=str(camera.model.name), camera_params=[float(p) for p in camera.params],
+                 model_dir=str(workdir / "sfm"), failure=None)
+    if num_reg < min_registered:
+        stats["failure"] = (f"only {num_reg} of {n} images registered (needs {min_registered}: "
+                            f"colmap.min_registered_ratio = {conf.min_registered_ratio})")
+        log.warning("SfM check: %s", stats["failure"])
+    log.info("SfM (%s): %d/%d images registered, %d points, %.2f px mean reprojection error, %.1f s",
+             mapper_name, num_reg, n, stats["num_points3D"], stats["mean_reprojection_error_px"], stats["runtime_s"])
+    return SfMResult(registered, poses, K_est, stats)
+
+
+def _mkdir(path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def self_calibrate(image_paths: Sequence[str | Path], workdir: str | Path | None = None, conf=None,
+                   camera_model: str = "SIMPLE_RADIAL") -> np.ndarray:
+    """Estimate 3×3 pinhole intrinsics of a sequence with unknown calibration.
+
+    Runs :func:`run_sfm` without K on the first ``conf.self_calibration_images`` images with one shared
+    ``camera_model`` camera (SIMPLE_RADIAL: one focal length plus radial distortion, the COLMAP default;
+    PINHOLE: fx and fy) refined by bundle adjustment; the principal point stays at the image centre
+    (refining it from a short sequence is ill-conditioned).  Returns the pinhole part of the camera;
+    a SIMPLE_RADIAL distortion term is logged but not returned (the rest of gasmap is pinhole).
+    Raises :class:`InputError` when SfM cannot register enough images to calibrate.
+    """
+    import tempfile
+
+    from gasmap.geometry.config import ColmapConfig
+
+    conf = conf or ColmapConfig()
+    if camera_model not in ("SIMPLE_RADIAL", "PINHOLE"):
+        raise InputError(f"self_calibrate: camera_model must be SIMPLE_RADIAL or PINHOLE, got {camera_model!r}")
+    paths = [Path(p) for p in image_paths][: conf.self_calibration_images]
+    with tempfile.TemporaryDirectory(prefix="gasmap_selfcalib_") as tmp:
+        result = run_sfm(paths, None, workdir if workdir is not None else tmp, conf, camera_model=camera_model)
+    stats = result.stats
+    if stats.get("failure") or not np.all(np.isfinite(result.K)):
+        where = paths[0] if paths else None
+        raise InputError(f"self-calibration failed on the first {len(paths)} images: "
+                         f"{stats.get('failure') or 'no camera estimated'}", where,
+                         fix="give the intrinsics in the scene sheet (fx,fy,cx,cy,width,height)")
+    if camera_model == "SIMPLE_RADIAL":
+        k1 = stats["camera_params"][3]
+        if abs(k1) > 0.1:
+            log.warning("self-calibration: strong radial distortion k1 = %.3f; gasmap models a pinhole camera, "
+                        "so undistort the images first for best results", k1)
+    log.info("self-calibrated %s from %d/%d images: fx=%.1f fy=%.1f cx=%.1f cy=%.1f", camera_model,
+             stats["num_registered"], len(paths), result.K[0, 0], result.K[1, 1], result.K[0, 2], result.K[1, 2])
+    return result.K
+
+
+# ----------------------------------------------------------------------------------------------
+# Bundle adjustment on our own tracks
+
+class BAResult(NamedTuple):
+    """What :func:`bundle_adjust` returns.
+
+    ``cam_from_world``: N×4×4 refined; ``points``: P×3 refined; ``K``: 3×3 (refined when asked);
+    ``stats``: ``initial_rmse_px``, ``final_rmse_px``, ``num_residuals``, ``termination``, ``usable``,
+    ``iterations``, ``num_points`` (adjusted), ``num_skipped_points`` (seen by one image, unchanged).
+    """
+
+    cam_from_world: np.ndarray
+    points: np.ndarray
+    K: np.ndarray
+    stats: dict
+
+
+def _reprojection_rmse(K: np.ndarray, poses: np.ndarray, points: np.ndarray, obs: np.ndarray) -> float:
+    img, pid = obs[:, 0].astype(np.int64), obs[:, 1].astype(np.int64)
+    R, t = poses[img, :3, :3], poses[img, :3, 3]
+    pc = np.einsum("nij,nj->ni", R, points[pid]) + t
+    uv = pc[:, :2] / pc[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+    return float(np.sqrt(np.mean(np.sum((uv - obs[:, 2:4]) ** 2, axis=1))))
+
+
+def bundle_adjust(K: np.ndarray, cam_from_world: np.ndarray, observations: np.ndarray, points: np.ndarray, *,
+                  width: int | None = None, height: int | None = None, refine_focal_length: bool = False,
+                  refine_principal_point: bool = False, loss: str = "cauchy", loss_scale_px: float = 1.0,
+                  max_iterations: int = 100, num_threads: int = -1) -> BAResult:
+    """pycolmap (Ceres) bundle adjustment of poses and points from our own matches.
+
+    ``K``: 3×3 shared PINHOLE camera.  ``cam_from_world``: N×4×4 initial poses (OpenCV).
+    ``observations``: M×4 rows ``(image_index, point_index, u, v)`` (pixels, pixel centres at integers,
+    at most one observation of a point per image).  ``points``: P×3 initial world points.
+    The gauge is fixed as COLMAP does it (``TWO_CAMS_FROM_WORLD``): the first pose is held constant and
+    one translation coordinate of the second, which fixes the scale; so at least 2 images are needed.
+    Points observed by a single image are left out (COLMAP needs tracks of two or more) and returned
+    unchanged; the RMSEs in ``stats`` are over the observations of the adjusted points.  ``loss``: ``trivial`` | ``huber`` | ``cauchy``
+    (robust scale ``loss_scale_px``).  ``width``/``height`` default to ``2·cx``/``2·cy``.
+    """
+    pycolmap = require_pycolmap()
+    K = np.asarray(K, dtype=np.float64)
+    poses = np.asarray(cam_from_world, dtype=np.float64)
+    obs = np.asarray(observations, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise InputError(f"bundle_adjust: K must be 3×3, got {K.shape}")
+    _as_per_image_K(K, 1)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) < 2:
+        raise InputError(f"bundle_adjust: cam_from_world must be N×4×4 with N >= 2, got {poses.shape}")
+    bad = [i for i, T in enumerate(poses) if not is_rigid(T, tol=1e-4)]
+    if bad:
+        raise InputError(f"bundle_adjust: cam_from_world[{bad[0]}] is not a finite rigid transform")
+    if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
+        raise InputError(f"bundle_adjust: points must be a finite P×3 array, got shape {pts.shape}")
+    if obs.ndim != 2 or obs.shape[1] != 4 or len(obs) == 0 or not np.all(np.isfinite(obs)):
+        raise InputError("bundle_adjust: observations must be a finite M×4 array (image_index, point_index, u, v)")
+    img_idx, pt_idx = obs[:, 0].astype(np.int64), obs[:, 1].astype(np.int64)
+    if np.any(img_idx != obs[:, 0]) or np.any(pt_idx != obs[:, 1]):
+        raise InputError("bundle_adjust: image_index and point_index must be integers")
+    if img_idx.min() < 0 or img_idx.max() >= len(poses) or pt_idx.min() < 0 or pt_idx.max() >= len(pts):
+        raise InputError(f"bundle_adjust: an observation refers to an image outside 0..{len(poses) - 1} "
+                         f"or a point outside 0..{len(pts) - 1}")
+    pairs = img_idx * len(pts) + pt_idx
+    if len(np.unique(pairs)) != len(pairs):
+        raise InputError("bundle_adjust: a point is observed twice in one image")
+    loss_types = {"trivial": "TRIVIAL", "huber": "HUBER", "cauchy": "CAUCHY"}
+    if loss not in loss_types:
+        raise InputError(f"bundle_adjust: loss must be one of {', '.join(loss_types)}, got {loss!r}")
+
+    w = int(width) if width is not None else max(1, int(round(2 * K[0, 2])))
+    h = int(height) if height is not None else max(1, int(round(2 * K[1, 2])))
+    rec = pycolmap.Reconstruction()
+    camera = pycolmap.Camera(camera_id=1, model="PINHOLE", width=w, height=h,
+                             params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+    rec.add_camera_with_trivial_rig(camera)
+    tracks: dict[int, list] = {}
+    for i in range(len(poses)):
+        rows = np.flatnonzero(img_idx == i)
+        image = pycolmap.Image(name=f"{i:06d}", keypoints=obs[rows, 2:4], camera_id=1, image_id=i + 1)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(poses[i, :3, :]))
+        for k, r in enumerate(rows):
+            tracks.setdefault(int(pt_idx[r]), []).append(pycolmap.TrackElement(i + 1, k))
+    # COLMAP's BA needs every point in at least two images; points seen once are left out (unchanged).
+    point_ids: dict[int, int] = {}
+    for p, elements in sorted(tracks.items()):
+        if len(elements) >= 2:
+            point_ids[p] = rec.add_point3D(pts[p], pycolmap.Track(elements))
+    if not point_ids:
+        raise InputError("bundle_adjust: no point is observed by two or more images")
+    used = np.isin(pt_idx, np.fromiter(point_ids, dtype=np.int64))
+
+    config = pycolmap.BundleAdjustmentConfig()
+    for i in range(len(poses)):
+        config.add_image(i + 1)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    options = pycolmap.BundleAdjustmentOptions()
+    options.print_summary = False
+    options.refine_focal_length = refine_focal_length
+    options.refine_principal_point = refine_principal_point
+    options.refine_extra_params = False
+    options.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, loss_types[loss])
+    options.ceres.loss_function_scale = float(loss_scale_px)
+    options.ceres.solver_options.max_num_iterations = int(max_iterations)
+    options.ceres.solver_options.num_threads = int(num_threads)
+    options.ceres.use_gpu = False
+    if not (refine_focal_length or refine_principal_point):
+        config.set_constant_cam_intrinsics(1)
+
+    initial = _reprojection_rmse(K, poses, pts, obs[used])
+    summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    ceres_summary = summary.ceres_summary
+    out_poses = np.stack([_rigid3d_to_T(rec.images[i + 1].cam_from_world()) for i in range(len(poses))])
+    out_pts = pts.copy()
+    for p, pid in point_ids.items():
+        out_pts[p] = rec.points3D[pid].xyz
+    K_out = _camera_K(rec.cameras[1])
+    final = _reprojection_rmse(K_out, out_poses, out_pts, obs[used])
+    stats = {"initial_rmse_px": initial, "final_rmse_px": final, "num_residuals": int(summary.num_residuals),
+             "termination": str(summary.termination_type.name), "usable": bool(summary.is_solution_usable()),
+             "iterations": int(ceres_summary.num_successful_steps + ceres_summary.num_unsuccessful_steps),
+             "num_points": len(point_ids), "num_skipped_points": int(len(tracks) - len(point_ids))}
+    log.debug("bundle adjustment: %.3f -> %.3f px over %d residuals (%s)", initial, final,
+              stats["num_residuals"], stats["termination"])
+    return BAResult(out_poses, out_pts, K_out, stats)
+
+
+# ----------------------------------------------------------------------------------------------
+# The colmap stage: SfM on the geometry stage's keyframes, compared with our trajectory and GT
+
+def _load_trajectory(geometry_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(frame_index K, cam_from_world K×4×4)`` from ``geometry/cam_from_world.npz``."""
+    path = geometry_dir / "cam_from_world.npz"
+    if not path.is_file():
+        raise InputError("trajectory file not found", path, fix="re-run the geometry stage")
+    try:
+        with np.load(path) as z:
+            poses = np.asarray(z["cam_from_world"], dtype=np.float64)
+            index = np.asarray(z["frame_index"], dtype=np.int64)
+    except (KeyError, ValueError, OSError) as exc:
+        raise InputError(f"not a trajectory archive with cam_from_world and frame_index ({exc})", path,
+                         fix="re-run the geometry stage") from None
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(index) != len(poses):
+        raise InputError(f"cam_from_world must be K×4×4 with one frame_index each, got {poses.shape} and "
+                         f"{index.shape}", path, fix="re-run the geometry stage")
+    return index, poses
+
+
+def _gt_poses(spec, frame_index: np.ndarray) -> tuple[np.ndarray | None, object]:
+    """Ground-truth ``world_from_cam`` per keyframe (NaN where missing) and the sequence (or None)."""
+    try:
+        seq = spec.open()
+    except InputError as exc:
+        log.warning("cannot open the scene (%s); no ground truth for the SfM check", exc)
+        return None, None
+    gt = np.full((len(frame_index), 4, 4), np.nan)
+    for k, i in enumerate(frame_index):
+        if 0 <= i < len(seq.infos) and seq.infos[i].world_from_cam is not None:
+            gt[k] = seq.infos[i].world_from_cam
+    return (gt if np.any(np.isfinite(gt[:, 0, 0])) else None), seq
+
+
+def _sim3_ate(est_world_from_cam: np.ndarray, ref_world_from_cam: np.ndarray) -> dict | None:
+    """Sim(3) ATE of ``est`` against ``ref`` (both N×4×4 world_from_cam); None with fewer than 3 poses."""
+    from gasmap.eval.trajectory import trajectory_metrics
+
+    if len(est_world_from_cam) < 3:
+        return None
+    try:
+        return trajectory_metrics(est_world_from_cam, ref_world_from_cam)
+    except ValueError as exc:
+        log.warning("trajectory alignment failed: %s", exc)
+        return None
+
+
+def run(spec, frames_csv: str | Path, geometry_dir: str | Path, out: str | Path, conf) -> Path:
+    """The SfM check of one scene; writes ``out/metrics.json``, ``out/sfm/`` and ``out/config.json``.
+
+    ``spec``: :class:`~gasmap.scenes.SceneSpec`; ``frames_csv``: the subsample stage's ``frames.csv``;
+    ``geometry_dir``: the geometry stage's folder (``keyframes/kf_*.npz``, ``cam_from_world.npz``);
+    ``conf``: :class:`~gasmap.geometry.config.GeometryConfig` (its ``colmap`` section drives pycolmap).
+    Metrics: ``colmap_registered_ratio``, ``colmap_agreement_ate_m`` (RMSE of the SfM camera centres
+    after a Sim(3) alignment to our trajectory, in our map units), ``colmap_ate_sim3_rmse_m`` (pycolmap
+    against GT), ``geometry_ate_sim3_rmse_m_on_registered`` (ours against GT on the same keyframes),
+    ``colmap_runtime_s`` and pycolmap's model statistics.  An SfM failure is reported
+    (``colmap_failure``), not raised.
+    """
+    import tempfile
+
+    import cv2
+
+    from gasmap.config import to_dict
+    from gasmap.core.transforms import invert
+    from gasmap.io import list_keyframes, read_keyframe, staged_dir, write_json
+    from gasmap.subsample import read_frames_csv
+
+    geometry_dir, out = Path(geometry_dir), Path(out)
+    cconf = conf.colmap
+    if not conf.colmap_check:
+        log.info("geometry.colmap_check is off; writing an empty SfM check")
+        with staged_dir(out) as tmp_out:
+            (tmp_out / "sfm").mkdir()
+            write_json(tmp_out / "metrics.json", {"colmap_skipped": True})
+        return out
+    rows = read_frames_csv(frames_csv)
+    frame_ids = {r["index"]: r["frame_id"] for r in rows}
+    kf_paths = list_keyframes(geometry_dir / "keyframes")
+    if not kf_paths:
+        raise InputError("no keyframes (kf_*.npz)", geometry_dir / "keyframes", fix="re-run the geometry stage")
+    traj_index, traj_cam_from_world = _load_trajectory(geometry_dir)
+    traj_by_index = {int(i): T for i, T in zip(traj_index, traj_cam_from_world)}
+
+    with staged_dir(out) as tmp_out, tempfile.TemporaryDirectory(prefix="gasmap_colmap_") as work:
+        work = Path(work)
+        picked = _pick_images(len(kf_paths), cconf.max_images)
+        image_paths, frame_index, ours, Ks, sizes = [], [], [], [], set()
+        for j in picked:
+            kf = read_keyframe(kf_paths[j])
+            if kf.frame_index not in frame_ids:
+                raise InputError(f"keyframe {kf_paths[j].name} is frame {kf.frame_index}, which {Path(frames_csv).name} "
+                                 "does not list", frames_csv, fix="re-run the geometry stage after subsample")
+            if kf.frame_index not in traj_by_index:
+                raise InputError(f"keyframe {kf_paths[j].name} (frame {kf.frame_index}) has no pose in "
+                                 "cam_from_world.npz", geometry_dir, fix="re-run the geometry stage")
+            path = work / "keyframes" / f"kf_{kf.kf:06d}.png"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            if not cv2.imwrite(str(path), cv2.cvtColor(np.ascontiguousarray(kf.color), cv2.COLOR_RGB2BGR)):
+                raise InputError("cannot write the keyframe image for pycolmap", path)
+            image_paths.append(path)
+            frame_index.append(kf.frame_index)
+            ours.append(traj_by_index[kf.frame_index])
+            Ks.append(np.asarray(kf.K, dtype=np.float64))
+            sizes.add(kf.color.shape[:2])
+        frame_index = np.array(frame_index)
+        ours_world_from_cam = np.stack([invert(T) for T in ours])
+
+        gt, seq = _gt_poses(spec, frame_index)
+        known = spec.intrinsics is not None or (seq is not None and seq.intrinsics is not None)
+        K = None
+        if known and len(sizes) == 1:
+            K = Ks[0]
+            if any(not np.allclose(Kj, K, rtol=1e-6) for Kj in Ks):
+                log.warning("keyframes carry different K; the SfM check fixes the first keyframe's K")
+        elif known:
+            log.warning("keyframes have different sizes %s; SfM estimates the camera", sorted(sizes))
+        result = run_sfm(image_paths, K, work / "sfm_work", cconf)
+        reg = result.registered
+        stats = result.stats
+
+        metrics: dict[str, Any] = {
+            "colmap_num_keyframes": int(len(image_paths)),
+            "colmap_num_keyframes_total": int(len(kf_paths)),
+            "colmap_num_registered": int(reg.sum()),
+            "colmap_registered_ratio": float(reg.mean()) if len(reg) else 0.0,
+            "colmap_failure": stats.get("failure"),
+            "colmap_mapper": stats.get("mapper"),
+            "colmap_num_models": stats.get("num_models", 0),
+            "colmap_intrinsics_known": K is not None,
+            "colmap_K": [float(result.K[0, 0]), float(result.K[1, 1]), float(result.K[0, 2]), float(result.K[1, 2])],
+            "colmap_camera_model": stats.get("camera_model"),
+            "colmap_camera_params": stats.get("camera_params"),
+            "colmap_num_points3D": stats.get("num_points3D", 0),
+            "colmap_mean_reprojection_error_px": stats.get("mean_reprojection_error_px", float("nan")),
+            "colmap_mean_track_length": stats.get("mean_track_length", float("nan")),
+            "colmap_runtime_s": stats.get("runtime_s", float("nan")),
+            "colmap_extract_s": stats.get("extract_s", float("nan")),
+            "colmap_match_s": stats.get("match_s", float("nan")),
+            "colmap_map_s": stats.get("map_s", float("nan")),
+            "colmap_unregistered_frame_index": [int(i) for i in frame_index[~reg]],
+            "colmap_agreement_ate_m": float("nan"),
+            "colmap_agreement_scale": float("nan"),
+            "colmap_ate_sim3_rmse_m": float("nan"),
+            "colmap_ate_num_poses": 0,
+            "geometry_ate_sim3_rmse_m_on_registered": float("nan"),
+        }
+        sfm_world_from_cam = np.stack([invert(T) if r else np.full((4, 4), np.nan)
+                                       for T, r in zip(result.cam_from_world, reg)])
+        agreement = _sim3_ate(sfm_world_from_cam[reg], ours_world_from_cam[reg])
+        if agreement is not None:
+            metrics["colmap_agreement_ate_m"] = agreement["ate_sim3_rmse_m"]
+            metrics["colmap_agreement_scale"] = agreement["sim3_scale"]
+        if gt is not None:
+            both = reg & np.isfinite(gt[:, 0, 0])
+            vs_gt = _sim3_ate(sfm_world_from_cam[both], gt[both])
+            ours_vs_gt = _sim3_ate(ours_world_from_cam[both], gt[both])
+            if vs_gt is not None:
+                metrics["colmap_ate_sim3_rmse_m"] = vs_gt["ate_sim3_rmse_m"]
+                metrics["colmap_ate_num_poses"] = int(both.sum())
+            if ours_vs_gt is not None:
+                metrics["geometry_ate_sim3_rmse_m_on_registered"] = ours_vs_gt["ate_sim3_rmse_m"]
+
+        sfm_dir = tmp_out / "sfm"
+        sfm_dir.mkdir()
+        model_dir = stats.get("model_dir")
+        if model_dir:
+            import shutil
+            for f in Path(model_dir).iterdir():
+                shutil.copyfile(f, sfm_dir / f.name)
+            (sfm_dir / "image_names.csv").write_text(
+                "sfm_name,frame_index,frame_id,registered\n" + "".join(
+                    f"{name},{fi},{frame_ids[int(fi)]},{int(r)}\n"
+                    for name, fi, r in zip(stats["image_names"], frame_index, reg)))
+        write_json(tmp_out / "metrics.json", metrics)
+        write_json(tmp_out / "config.json", {"geometry": {"colmap": to_dict(cconf)}})
+        log.info("colmap check: %d/%d keyframes registered, agreement ATE %.4f, pycolmap ATE vs GT %.4f",
+                 metrics["colmap_num_registered"], metrics["colmap_num_keyframes"],
+                 metrics["colmap_agreement_ate_m"], metrics["colmap_ate_sim3_rmse_m"])
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    import argparse
+
+    from gasmap.cli import add_conf_argument, conf_from_args
+    from gasmap.scenes import SceneSpec
+
+    parser = argparse.ArgumentParser(prog="gasmap colmap",
+                                     description="pycolmap SfM check of the geometry stage's keyframes.")
+    parser.add_argument("--scene", required=True, help="scene spec as JSON (scene, path, layout, modality, intrinsics)")
+    parser.add_argument("--frames", required=True, type=Path, help="frames.csv of the subsample stage")
+    parser.add_argument("--geometry", required=True, type=Path, help="the geometry stage's output folder")
+    parser.add_argument("-o", "--output", required=True, type=Path, help="output folder (metrics.json, sfm/)")
+    add_conf_argument(parser, "geometry")
+    args = parser.parse_args(argv)
+    conf = conf_from_args(args, "geometry")
+    run(SceneSpec.from_json(args.scene), args.frames, args.geometry, args.output, conf)
+    return 0
+
+
+if __name__ == "__main__":
+    from gasmap.cli import entry
+    entry(main)
