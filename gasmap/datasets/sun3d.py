@@ -74,7 +74,7 @@ class SUN3DSequence(IndexedSequence):
                 what = (f"frame-{missing[0]:06d}.{fname} missing" if missing
                         else f"frame-{extra[0]:06d}.{fname} has no colour image")
                 raise InputError(f"{len(color)} colour vs {len(table)} {kind} files ({what})", self.root,
-                                 fix=f"every frame needs a {fname}, or remove all {kind} files")
+                                 fix=f"every frame needs a frame-NNNNNN.{fname}, or remove all {kind} files")
         self._has_depth = bool(depth)
         if not depth:
             self.depth_scale = None
