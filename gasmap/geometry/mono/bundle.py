@@ -90,7 +90,7 @@ class BAResult:
 
 def bundle_adjust(cam_from_first: np.ndarray, points: np.ndarray, obs_view: np.ndarray, obs_point: np.ndarray,
                   obs_xy: np.ndarray, K: np.ndarray, *, refine_focal: bool = False, huber_px: float = 1.0,
-                  max_nfev: int = 50) -> BAResult:
+                  max_nfev: int = 100) -> BAResult:
     """Jointly refine views 1..n-1, the points and (optionally) the focal length.
 
     ``cam_from_first``: n×4×4 initial poses (view 0 identity).  ``points``: P×3.  ``obs_view``,

@@ -41,6 +41,26 @@ def rotation_compensated_flow(xa: np.ndarray, xb: np.ndarray, K_a: np.ndarray, K
     return np.where(np.isfinite(d), d, np.inf)
 
 
+def _check_rotation_only(xa, xb, K, ransac_px: float, min_parallax_px: float, what: str) -> None:
+    """Raise when a homography of the form ``K R K⁻¹`` (a rotation about the camera centre) explains
+    the matches with less than ``min_parallax_px`` median residual flow.  Tested before the essential
+    matrix, which is undefined for pure rotation (its RANSAC then returns an arbitrary translation)."""
+    Hm, mask = cv2.findHomography(xa, xb, cv2.RANSAC, ransac_px)
+    if Hm is None or mask is None or mask.sum() < 0.5 * len(xa):
+        return
+    A = np.linalg.inv(K) @ Hm @ K
+    U, sv, Vt = np.linalg.svd(A)
+    if sv[2] / sv[0] < 0.98:        # a plane seen from two centres: not a rotation
+        return
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        return
+    par = float(np.median(rotation_compensated_flow(xa, xb, K, K, R)))
+    if par < min_parallax_px:
+        raise PredictorFailure(f"{what}: pure rotation or too small baseline (median parallax {par:.2f} px "
+                               f"< {min_parallax_px} px after removing the best rotation)")
+
+
 def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: float = 1.0,
                   min_matches: int = 40, min_inliers: int = 30, min_parallax_px: float = 2.0,
                   what: str = "pair") -> TwoViewResult:
@@ -56,6 +76,7 @@ def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: f
     flow = np.linalg.norm(xb - xa, axis=1)
     if np.median(flow) < 0.25 * min_parallax_px:
         raise PredictorFailure(f"{what}: zero baseline (median flow {np.median(flow):.2f} px; identical frames?)")
+    _check_rotation_only(xa, xb, K, ransac_px, min_parallax_px, what)
     E, mask = cv2.findEssentialMat(xa, xb, K, method=cv2.RANSAC, prob=0.9999, threshold=ransac_px, maxIters=5000)
     if E is None or E.shape != (3, 3):
         raise PredictorFailure(f"{what}: essential matrix estimation failed ({n} matches)")

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 
@@ -29,9 +30,12 @@ class SweepResult:
     n_sources: np.ndarray
 
 
-def _box(x, k: int):
-    import torch.nn.functional as F
-    return F.avg_pool2d(x, k, stride=1, padding=k // 2, count_include_pad=False)
+def _box(x: np.ndarray, k: int) -> np.ndarray:
+    """Mean over a k×k window of an H×W or H×W×C float32 array (C <= 512; OpenCV's SIMD box filter,
+    border replicated).  ``torch.avg_pool2d`` costs k² per pixel and dominated the sweep."""
+    if k <= 1:
+        return x
+    return cv2.boxFilter(x, -1, (k, k), normalize=True, borderType=cv2.BORDER_REPLICATE)
 
 
 def plane_sweep(ref: np.ndarray, sources: list[np.ndarray], K: np.ndarray, src_from_ref: list[np.ndarray],
@@ -41,65 +45,72 @@ def plane_sweep(ref: np.ndarray, sources: list[np.ndarray], K: np.ndarray, src_f
 
     ``src_from_ref``: 4×4 ``cam_src_from_cam_ref`` per source.  Depths in the units of the translations.
     Pixels whose ZNCC window has a grey standard deviation below ``min_texture`` are invalid.
+    Cost volumes are H×W×D (planes last) so that OpenCV filters all planes in one call.
     """
     import torch
-    import torch.nn.functional as F
 
     if not (0 < depth_min < depth_max):
         raise ValueError(f"plane_sweep: need 0 < depth_min < depth_max, got {depth_min}, {depth_max}")
+    if num_planes > 512:
+        raise ValueError("plane_sweep: at most 512 planes")
     H, W = ref.shape
-    Kt = torch.as_tensor(K, dtype=torch.float64)
-    Kinv = torch.linalg.inv(Kt)
-    inv_d = torch.linspace(1.0 / depth_min, 1.0 / depth_max, num_planes, dtype=torch.float64)
-    depths = 1.0 / inv_d                                            # D
-    I = torch.as_tensor(ref, dtype=torch.float32)[None, None]       # 1×1×H×W
-    mI = _box(I, window)
-    varI = (_box(I * I, window) - mI * mI).clamp_min(0)
-    textured = varI[0, 0] > min_texture ** 2
-    vs, us = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64),
-                            indexing="ij")
-    pix = torch.stack([us.ravel(), vs.ravel(), torch.ones(H * W, dtype=torch.float64)], 0)   # 3×HW
-    rays = Kinv @ pix                                                                     # 3×HW
+    D = num_planes
+    r = window // 2
+    Kinv = np.linalg.inv(K)
+    inv_d = np.linspace(1.0 / depth_min, 1.0 / depth_max, D)
+    depths = torch.from_numpy((1.0 / inv_d).astype(np.float32))                 # D
+    ref = np.ascontiguousarray(ref, dtype=np.float32)
+    mI_np = _box(ref, window)
+    varI_np = np.maximum(_box(ref * ref, window) - mI_np * mI_np, 0)
+    textured = varI_np > min_texture ** 2
+    I = torch.from_numpy(ref)[..., None]                                         # H×W×1
+    mI = torch.from_numpy(mI_np)[..., None]
+    sdI = torch.from_numpy(np.sqrt(varI_np))[..., None]
+    vs, us = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([us, vs, np.ones_like(us)], -1) @ Kinv.T                     # H×W×3
 
-    cost_sum = torch.zeros(num_planes, H, W)
-    cost_n = torch.zeros(num_planes, H, W)
+    cost_sum = torch.zeros(H, W, D)
+    cost_n = torch.zeros(H, W, D)
     for src, T in zip(sources, src_from_ref):
-        T = torch.as_tensor(T, dtype=torch.float64)
-        A = Kt @ T[:3, :3] @ rays                        # 3×HW
-        b = Kt @ T[:3, 3]                                # 3
-        proj = depths[:, None, None] * A[None] + b[None, :, None]     # D×3×HW
-        z = proj[:, 2]
-        u = proj[:, 0] / z
-        v = proj[:, 1] / z
-        inside = (z > 1e-9) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
-        grid = torch.stack([2 * u / (W - 1) - 1, 2 * v / (H - 1) - 1], -1).float().reshape(num_planes, H, W, 2)
-        S = torch.as_tensor(src, dtype=torch.float32)[None, None].expand(num_planes, 1, H, W)
-        Sw = F.grid_sample(S, grid, mode="bilinear", padding_mode="border", align_corners=True)  # D×1×H×W
-        valid = _box(inside.reshape(num_planes, 1, H, W).float(), window) > 0.999
-        mS = _box(Sw, window)
-        varS = (_box(Sw * Sw, window) - mS * mS).clamp_min(0)
-        cov = _box(Sw * I, window) - mS * mI
-        zncc = cov / torch.sqrt(varS * varI + 1e-12)
-        zncc = torch.where(varS > min_texture ** 2, zncc, torch.zeros_like(zncc))
-        c = (1.0 - zncc.clamp(-1, 1))[:, 0]
-        v_ = valid[:, 0].float()
-        cost_sum += c * v_
-        cost_n += v_
-        del Sw, mS, varS, cov, zncc, proj, grid
+        src = np.ascontiguousarray(src, dtype=np.float32)
+        A = torch.from_numpy((rays @ (K @ T[:3, :3]).T).astype(np.float32)).permute(2, 0, 1)   # 3×H×W
+        b = torch.from_numpy((K @ T[:3, 3]).astype(np.float32))
+        dd = depths[:, None, None]
+        # x_src(d) ~ d·K R K⁻¹ x + K t : the homography of the fronto-parallel plane at depth d
+        z = dd * A[2] + b[2]                                                     # D×H×W
+        u = (dd * A[0] + b[0]) / z
+        v = (dd * A[1] + b[1]) / z
+        inside = ((z > 1e-6) & (u >= r) & (u <= W - 1 - r) & (v >= r) & (v <= H - 1 - r)).permute(1, 2, 0)
+        un, vn = u.numpy(), v.numpy()
+        Sw_np = np.empty((H, W, D), np.float32)
+        for d in range(D):   # one remap per plane (not per pixel)
+            Sw_np[:, :, d] = cv2.remap(src, un[d], vn[d], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        Sw = torch.from_numpy(Sw_np)
+        mS = torch.from_numpy(_box(Sw_np, window))
+        varS = (torch.from_numpy(_box(Sw_np * Sw_np, window)) - mS * mS).clamp_min_(0)
+        cov = torch.from_numpy(_box((Sw * I).numpy(), window)) - mS * mI
+        sdS = varS.sqrt_()
+        zncc = cov.div_(sdS * sdI + 1e-6).clamp_(-1, 1)
+        zncc = torch.where(sdS > min_texture, zncc, torch.zeros_like(zncc))
+        valid = inside.float()
+        cost_sum += (1.0 - zncc) * valid
+        cost_n += valid
+        del Sw, Sw_np, mS, varS, cov, zncc, u, v, z
     cost = torch.where(cost_n > 0, cost_sum / cost_n.clamp_min(1), torch.full_like(cost_sum, 2.0))
     if aggregation > 1:
-        cost = _box(cost[:, None], aggregation)[:, 0]
-    best = torch.argmin(cost, 0)                          # H×W
-    cmin = torch.gather(cost, 0, best[None])[0]
-    lo = torch.gather(cost, 0, (best - 1).clamp_min(0)[None])[0]
-    hi = torch.gather(cost, 0, (best + 1).clamp_max(num_planes - 1)[None])[0]
+        cost = torch.from_numpy(_box(cost.numpy(), aggregation))
+    best = torch.argmin(cost, -1, keepdim=True)                 # H×W×1
+    cmin = torch.gather(cost, -1, best)[..., 0]
+    lo = torch.gather(cost, -1, (best - 1).clamp_min(0))[..., 0]
+    hi = torch.gather(cost, -1, (best + 1).clamp_max(D - 1))[..., 0]
+    n_src = torch.gather(cost_n, -1, best)[..., 0]
+    best = best[..., 0]
     denom = lo - 2 * cmin + hi
-    off = torch.where(denom > 1e-9, 0.5 * (lo - hi) / denom, torch.zeros_like(denom)).clamp(-0.5, 0.5)
-    interior = (best > 0) & (best < num_planes - 1)
-    step = (inv_d[1] - inv_d[0]).item()
-    inv = inv_d[best].float() + off * step
-    n_src = torch.gather(cost_n, 0, best[None])[0]
-    ok = interior & textured & (n_src > 0) & (inv > 0)
+    off = torch.where(denom > 1e-9, 0.5 * (lo - hi) / denom.clamp_min(1e-9), torch.zeros_like(denom)).clamp(-0.5, 0.5)
+    interior = (best > 0) & (best < D - 1)
+    step = float(inv_d[1] - inv_d[0])
+    inv = torch.from_numpy(inv_d.astype(np.float32))[best] + off * step
+    ok = interior & torch.from_numpy(textured) & (n_src > 0) & (inv > 0)
     depth = torch.where(ok, 1.0 / inv.clamp_min(1e-12), torch.zeros_like(inv))
     return SweepResult(depth.numpy().astype(np.float32), (1.0 - cmin).numpy().astype(np.float32),
                        n_src.numpy().astype(np.int32))
