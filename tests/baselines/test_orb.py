@@ -1,0 +1,157 @@
+"""ORB baseline: geometric kernels on hand-made data, tracking on a real SUN3D slice, honest failures."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from gasmap.baselines.orb import Tracker, extract_features, solve_pnp, triangulate
+from gasmap.core.transforms import invert, make_T
+from gasmap.io import read_tum
+from gasmap.report.config import BaselineConfig
+from gasmap.scenes import SceneSpec
+
+K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+
+
+def _rot(axis, deg):
+    return cv2.Rodrigues(np.asarray(axis, float) * np.radians(deg) / np.linalg.norm(axis))[0]
+
+
+def _project(T, X):
+    pc = X @ T[:3, :3].T + T[:3, 3]
+    return np.stack([K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2], K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]], 1)
+
+
+def test_bucketing_spreads_features_over_the_grid():
+    rng = np.random.default_rng(0)
+    img = (rng.random((240, 320)) * 255).astype(np.uint8)
+    img[:, 160:] = cv2.GaussianBlur(img[:, 160:], (0, 0), 6)      # right half nearly textureless
+    conf = BaselineConfig(n_features=400, grid_cols=4, grid_rows=2)
+    f = extract_features(np.dstack([img] * 3), None, conf)
+    per_cell = int(np.ceil(400 / 8))
+    cells = (f.uv[:, 1] * 2 / 240).astype(int) * 4 + (f.uv[:, 0] * 4 / 320).astype(int)
+    counts = np.bincount(cells, minlength=8)
+    assert len(f.uv) <= 400 + 8                       # compute() may keep a few extra border points
+    assert counts.max() <= per_cell + 2
+    assert (counts[[0, 1, 4, 5]] >= per_cell - 5).all()   # the textured half fills its cells
+    assert np.isnan(f.depth_m).all() and f.desc.shape[1] == 32
+
+
+def test_pnp_recovers_a_composed_pose_despite_outliers():
+    rng = np.random.default_rng(1)
+    X = rng.uniform([-2, -1.5, 2], [2, 1.5, 6], (200, 3))
+    T = make_T(_rot([0.2, 1, 0.1], 12), [0.3, -0.1, 0.25])
+    uv = _project(T, X) + rng.normal(0, 0.3, (200, 2))
+    uv[:40] = rng.uniform([0, 0], [640, 480], (40, 2))   # 20 % gross outliers
+    T_est, inl = solve_pnp(X, uv, K, BaselineConfig())
+    assert T_est is not None
+    assert np.abs(T_est[:3, 3] - T[:3, 3]).max() < 0.01
+    assert np.degrees(np.arccos((np.trace(T_est[:3, :3].T @ T[:3, :3]) - 1) / 2)) < 0.2
+    assert set(range(40, 200)) - set(inl) == set() or len(set(inl) & set(range(40))) <= 2
+
+
+def test_triangulate_two_views_and_reject_low_parallax():
+    X = np.array([[0.0, 0, 4], [1, -0.5, 5], [-1, 0.5, 3]])
+    T1 = np.eye(4)
+    T2 = make_T(_rot([0, 1, 0], -5), [-0.5, 0, 0])
+    xyz, ok = triangulate(T1, T2, _project(T1, X), _project(T2, X), K)
+    assert list(ok) == [0, 1, 2]
+    np.testing.assert_allclose(xyz, X, atol=1e-6)
+    # the same camera twice: no parallax, nothing accepted
+    _, ok = triangulate(T1, T1, _project(T1, X), _project(T1, X), K)
+    assert len(ok) == 0
+
+
+def _sun3d_frames(root, stride):
+    seq = SceneSpec("s", str(root), "sun3d", "rgbd").open()
+    return seq, [seq[i] for i in range(0, len(seq), stride)]
+
+
+def test_garbage_images_are_counted_failures_not_crashes(sun3d_fragment):
+    seq, frames = _sun3d_frames(sun3d_fragment, 5)
+    tr = Tracker(seq.intrinsics.K, "rgbd", BaselineConfig(relocalize_tries=1))
+    rng = np.random.default_rng(0)
+    H, W = frames[0].color.shape[:2]
+    stream = [(f.color, f.depth_m) for f in frames[:3]]
+    stream += [((rng.random((H, W, 3)) * 255).astype(np.uint8), rng.uniform(1, 3, (H, W)).astype(np.float32)),
+               (np.zeros((H, W, 3), np.uint8), np.zeros((H, W), np.float32)),
+               ((rng.random((H, W, 3)) * 255).astype(np.uint8), np.zeros((H, W), np.float32))]
+    stream += [(f.color, f.depth_m) for f in frames[3:6]]
+    status = [tr.track(i, c, d).status for i, (c, d) in enumerate(stream)]
+    assert tr.stats.tracking_failures == 1           # one loss event ...
+    assert tr.stats.lost_frames >= 3                 # ... and the three garbage frames have no pose
+    assert status[:3] == ["init", "tracked", "tracked"]
+    assert not any(tr.results[i].ok for i in (3, 4, 5))
+    assert tr.results[-1].ok                         # relocalised or re-initialised on real frames again
+    assert set(tr.poses()) == {i for i, r in enumerate(tr.results) if r.ok}
+
+
+def test_rgbd_stage_on_sun3d_fragment(sun3d_fragment, tmp_path):
+    from gasmap.baselines.stage import run
+    from gasmap.subsample import run as subsample
+    from gasmap.subsample_config import SubsampleConfig
+
+    spec = SceneSpec("sun3d_f2", str(sun3d_fragment), "sun3d", "rgbd")
+    frames = subsample(spec.open(), tmp_path / "frames.csv", SubsampleConfig(stride=3))
+    out = run(spec, frames, tmp_path / "baseline", BaselineConfig())
+    m = json.loads((out / "metrics.json").read_text())
+    # measured 2026-12-12: ATE 0.018 m (SE3), 17/17 tracked, ~15k points
+    assert m["tracking_failures"] == 0 and m["tracked_keyframes"] == 17
+    assert m["ate_rmse_m"] < 0.05
+    assert 0.9 < m["sim3_scale"] < 1.1
+    assert m["rpe_rot_deg"] < 2.0
+    for key in ("ate_sim3_rmse_m", "rpe_trans_m", "recon_accuracy_m", "recon_completion_m",
+                "recon_completion_ratio_5cm", "keyframes_per_s", "points"):
+        assert m[key] is not None, key
+    assert m["recon_reference"] == "fused_gt_depth"
+    assert 0.0 < m["recon_completion_ratio_5cm"] < 1.0
+    stamps, poses = read_tum(out / "trajectory.tum")
+    assert len(stamps) == 17
+    import open3d as o3d
+    assert len(o3d.io.read_point_cloud(str(out / "sparse_map.ply")).points) == m["points"] > 1000
+
+
+def test_mono_stage_initialises_and_tracks_or_reports(sun3d_fragment, tmp_path):
+    from gasmap.baselines.stage import run
+    from gasmap.subsample import run as subsample
+    from gasmap.subsample_config import SubsampleConfig
+
+    spec = SceneSpec("sun3d_f2_mono", str(sun3d_fragment), "sun3d", "mono")
+    frames = subsample(spec.open(), tmp_path / "frames.csv", SubsampleConfig(stride=3))
+    out = run(spec, frames, tmp_path / "baseline", BaselineConfig())
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["segments"] >= 1                         # the two-view initialisation succeeded
+    assert m["tracked_keyframes"] + m["lost_frames"] == 17
+    assert m["tracked_keyframes"] >= 10
+    # measured 2026-12-12: Sim(3) ATE ≈ 0.08 m over a 0.75 m path (monocular scale drift)
+    assert m["ate_sim3_rmse_m"] < 0.25
+    assert len(read_tum(out / "trajectory.tum")[0]) == m["tracked_keyframes"]
+
+
+def test_stage_refuses_bad_inputs(sun3d_fragment, tmp_path):
+    from gasmap.baselines.stage import run
+    from gasmap.errors import InputError
+
+    spec = SceneSpec("s", str(sun3d_fragment), "sun3d", "rgbd")
+    csv = tmp_path / "frames.csv"
+    csv.write_text("index,frame_id,timestamp,source_path\n0,a,0.0,x\n999,b,1.0,y\n")
+    with pytest.raises(InputError, match="999"):
+        run(spec, csv, tmp_path / "out", BaselineConfig())
+    assert not (tmp_path / "out").exists()
+    csv.write_text("index,frame_id\n0,a\n")
+    with pytest.raises(InputError, match="header"):
+        run(spec, csv, tmp_path / "out", BaselineConfig())
+
+
+def test_baseline_config_is_strict():
+    from gasmap import config
+    from gasmap.errors import ConfigError
+    with pytest.raises(ConfigError, match="n_featurez"):
+        config.parse_section("baseline", {"n_featurez": 10})
+    with pytest.raises(ConfigError):
+        config.parse_section("baseline", {"min_depth_m": 7.0})
+    assert config.parse_section("baseline", '{"local_window": 4}').local_window == 4
