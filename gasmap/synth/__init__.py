@@ -1,1 +1,1 @@
-"""synth."""
+"""Synthetic indoor scenes with full ground truth (``gasmap synth OUT --seed N``)."""

@@ -16,3 +16,4 @@ class SynthConfig:
     width: int = 640
     height: int = 480
     fov_deg: float = field(default=70.0, metadata={"help": "horizontal field of view"})
+    jpeg_quality: int = field(default=95, metadata={"help": "JPEG quality of the colour frames (95-100)"})
