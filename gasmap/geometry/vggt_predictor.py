@@ -363,6 +363,9 @@ class VGGTPredictor(Predictor):
             K_out = np.broadcast_to(np.asarray(K, dtype=np.float64), (S, 3, 3)).copy()
             info["focal_pred_over_known"] = float(info["focal_pred_px"] / np.mean([K[0][0], K[1][1]]))
         else:
+            if not np.all(np.isfinite(K_pred)) or np.any(K_pred[:, [0, 1], [0, 1]] <= 0):
+                raise PredictorFailure("VGGT predicted a non-finite or non-positive focal length for this "
+                                       "window (set geometry.vggt.use_known_intrinsics with known intrinsics)")
             K_out = K_pred
         depth, conf = [], []
         for i, g in enumerate(geoms):

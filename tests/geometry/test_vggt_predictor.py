@@ -12,7 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from gasmap.core.camera import project
-from gasmap.core.transforms import invert, is_rigid, make_T
+from gasmap.core.transforms import is_rigid, make_T
 from gasmap.datasets.base import Frame, FrameInfo
 from gasmap.errors import DependencyError, PredictorFailure
 from gasmap.geometry import vggt_predictor as vp
@@ -237,6 +237,15 @@ def test_predictor_plumbing_with_standin_model(monkeypatch, tmp_path):
         "depth": np.ones((3, 392, 518)), "depth_conf": np.ones((3, 392, 518))})
     with pytest.raises(PredictorFailure, match="non-finite"):
         pred.predict(_frames(), None)
+    # a negative predicted focal length is a failed window unless known intrinsics replace it
+    neg = np.tile(np.diag([-300.0, -300.0, 1.0]), (3, 1, 1))
+    monkeypatch.setattr(pred, "_forward", lambda images: {
+        "extrinsic": poses, "intrinsic": neg, "depth": np.ones((3, 392, 518)), "depth_conf": np.ones((3, 392, 518))})
+    pred.conf = VGGTConfig(weights=str(weights), use_known_intrinsics=False)
+    with pytest.raises(PredictorFailure, match="focal length"):
+        pred.predict(_frames(), K_known)
+    pred.conf = VGGTConfig(weights=str(weights), use_known_intrinsics=True)
+    assert pred.predict(_frames(), K_known).K.shape == (3, 3, 3)
     assert torch.is_tensor(next(pred.model.parameters()))
 
 
@@ -261,14 +270,17 @@ def test_real_vggt_random_init_end_to_end():
     from vggt.models.vggt import VGGT
 
     torch.manual_seed(0)
-    conf = GeometryConfig(vggt=VGGTConfig(device="cpu", use_known_intrinsics=False))
+    conf = GeometryConfig(vggt=VGGTConfig(device="cpu"))
     model = vp.build_model(VGGT, torch, conf.vggt, None)
     pred = vp.VGGTPredictor(conf, model=model)
-    out = pred.predict(_frames(3, 320, 240), None)
+    K = np.array([[250.0, 0, 159.5], [0, 250.0, 119.5], [0, 0, 1]])
+    out = pred.predict(_frames(3, 320, 240), K)  # random weights: the predicted focal may be anything
     assert out.cam_from_first.shape == (3, 4, 4) and out.K.shape == (3, 3, 3)
     assert out.depth_m.shape == (3, 240, 320) and out.conf.shape == (3, 240, 320)
     np.testing.assert_array_equal(out.cam_from_first[0], np.eye(4))
     assert all(is_rigid(T, tol=1e-5) for T in out.cam_from_first)
     assert np.all(np.isfinite(out.depth_m)) and np.all(np.isfinite(out.conf)) and np.all(np.isfinite(out.K))
     assert np.all(out.depth_m >= 0) and np.all(out.conf >= 0)
-    assert invert(out.cam_from_first[1]).shape == (4, 4)
+    np.testing.assert_array_equal(out.K[0], K)
+    assert np.isfinite(out.info["focal_pred_px"])
+    assert 0 < out.info["valid_depth_ratio"] <= 1
