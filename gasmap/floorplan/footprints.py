@@ -36,9 +36,9 @@ class ObjectFootprint:
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        from gasmap.floorplan.rooms import polygon_coords
+        from gasmap.floorplan.rooms import polygon_coords, rounded_area
         out = {"id": self.id, "class": self.cls, "coco_id": self.coco_id, "score": self.score,
-               "polygon": polygon_coords(self.polygon), "area_m2": round(float(self.polygon.area), 4),
+               "polygon": polygon_coords(self.polygon), "area_m2": rounded_area(self.polygon),
                "height_range": [round(float(v), 4) for v in self.height_range], "points": int(self.points)}
         out.update(self.extra)
         return out

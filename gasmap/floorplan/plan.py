@@ -25,7 +25,7 @@ from shapely.geometry import Polygon
 
 from gasmap.errors import InputError
 from gasmap.floorplan.footprints import ObjectFootprint
-from gasmap.floorplan.rooms import polygon_coords
+from gasmap.floorplan.rooms import polygon_coords, rounded_area
 from gasmap.floorplan.walls import WallSegment
 from gasmap.io import read_json, write_json
 
@@ -56,7 +56,7 @@ class Floorplan:
             "floor_source": self.floor_source,
             "ceiling_height_m": self.ceiling_height_m,
             "resolution_m": self.resolution_m,
-            "rooms": [{"id": i, "polygon": polygon_coords(p), "area_m2": round(float(p.area), 4)}
+            "rooms": [{"id": i, "polygon": polygon_coords(p), "area_m2": rounded_area(p)}
                       for i, p in enumerate(self.rooms)],
             "walls": [{"id": i, **w.to_dict()} for i, w in enumerate(self.walls)],
             "objects": [o.to_dict() for o in self.objects],

@@ -136,3 +136,9 @@ def polygon_coords(poly) -> list[list[float]]:
         poly = poly.convex_hull
     coords = np.asarray(poly.exterior.coords)[:-1]
     return [[round(float(x), 4), round(float(y), 4)] for x, y in coords]
+
+
+def rounded_area(poly) -> float:
+    """Area of the polygon as written (from the rounded coordinates), so write -> read -> write is stable."""
+    coords = polygon_coords(poly)
+    return round(float(Polygon(coords).area), 4) if len(coords) >= 3 else 0.0

@@ -1,0 +1,71 @@
+import numpy as np
+import pytest
+from shapely.geometry import box
+
+from gasmap.floorplan import gravity
+from gasmap.floorplan.config import FloorplanConfig
+from gasmap.floorplan.evaluate import iou
+from gasmap.floorplan.occupancy import FREE, OCCUPIED, UNKNOWN, Grid, occupancy_grid
+from gasmap.floorplan.rooms import door_closures, extract_rooms
+from gasmap.floorplan.walls import WallSegment, extract_walls
+
+from conftest import CEILING, two_room_points
+
+
+def test_room_iou_of_two_known_polygons():
+    a, b = box(0, 0, 2, 2), box(1, 0, 3, 2)  # overlap 2, union 6
+    assert iou(a, b) == pytest.approx(1 / 3)
+    assert iou(a, a) == pytest.approx(1.0)
+    assert iou(a, box(5, 5, 6, 6)) == 0.0
+
+
+def test_grid_and_occupancy_cells():
+    g = Grid((0.0, 0.0), 0.5, (4, 6))
+    rows, cols = g.cell_of(np.array([[0.1, 0.1], [2.9, 1.9], [1.0, 0.5]]))
+    assert rows.tolist() == [0, 3, 1] and cols.tolist() == [0, 5, 2]
+    np.testing.assert_allclose(g.centre_xy(np.array([0]), np.array([1])), [[0.75, 0.25]])
+    pts = np.array([[0.1, 0.1, 0.0], [0.1, 0.1, 0.01], [1.2, 0.2, 0.5], [2.2, 0.2, 2.4]])
+    occ = occupancy_grid(pts, g, FloorplanConfig(), ceiling_height_m=2.5)
+    assert occ.state[0, 0] == FREE and occ.state[0, 2] == OCCUPIED
+    assert occ.state[0, 4] == UNKNOWN  # 2.4 m: above the obstacle band
+    assert occ.floor_count[0, 0] == 2
+
+
+def test_door_closure_between_collinear_walls():
+    n = np.array([1.0, 0.0])
+    a = WallSegment(np.array([4.0, 0.0]), np.array([4.0, 1.0]), n, 2.5, 1)
+    b = WallSegment(np.array([4.0, 1.9]), np.array([4.0, 4.0]), n, 2.5, 1)
+    pieces = door_closures([a, b], 1.2)
+    assert any(np.allclose(p, [4, 1]) and np.allclose(q, [4, 1.9]) for p, q in pieces)
+    assert door_closures([a, b], 0.5) == []
+
+
+@pytest.fixture(scope="module")
+def two_room_layers():
+    conf = FloorplanConfig()
+    pts = two_room_points()
+    walls = extract_walls(gravity.thin(pts, conf.ransac_voxel_m), conf, CEILING)
+    occ = occupancy_grid(pts, Grid.around(pts[:, :2], conf.resolution_m), conf, CEILING)
+    return occ, walls
+
+
+def test_two_rooms_joined_by_a_door_come_out_as_two(two_room_layers):
+    occ, walls = two_room_layers
+    rooms = extract_rooms(occ, walls, FloorplanConfig())
+    assert len(rooms) == 2
+    truth = [box(0, 0, 3.95, 4), box(4.05, 0, 7, 4)]
+    for r, t in zip(sorted(rooms, key=lambda p: p.centroid.x), truth):
+        assert iou(r, t) > 0.95
+
+
+def test_without_door_closing_the_rooms_merge(two_room_layers):
+    occ, walls = two_room_layers
+    rooms = extract_rooms(occ, walls, FloorplanConfig(door_close_width_m=0.5))
+    assert len(rooms) == 1
+    assert rooms[0].area == pytest.approx(3.95 * 4 + 2.95 * 4 + 0.1 * 0.9, rel=0.03)
+
+
+def test_no_observed_space_gives_no_rooms():
+    g = Grid((0.0, 0.0), 0.05, (20, 20))
+    occ = occupancy_grid(np.zeros((0, 3)), g, FloorplanConfig())
+    assert extract_rooms(occ, [], FloorplanConfig()) == []
