@@ -169,6 +169,12 @@ class GeometryConfig:
     loop: LoopConfig = field(default_factory=LoopConfig)
     icp_voxel_m: float = field(default=0.025, metadata={"help": "voxel size of the clouds the window ICP aligns"})
     icp_max_correspondence_m: float = field(default=0.05, metadata={"help": "window ICP correspondence distance"})
+    icp_metric_predictors: bool = field(default=False, metadata={
+        "help": "also ICP-refine windows of metric (sensor-depth) predictors; off by default because on SUN3D "
+                "the RGB-D odometry alone is more accurate (ATE 1.5 cm vs 3.9 cm with ICP)"})
+    icp_method: Literal["point_to_plane", "colored"] = field(default="point_to_plane", metadata={
+        "help": "window ICP: point-to-plane, or coloured ICP (Park et al. 2017: geometry + photometry, robust "
+                "where walls and floor leave the geometry degenerate)"})
     icp_kernel: Literal["tukey", "huber", "none"] = field(default="tukey", metadata={
         "help": "robust kernel of the point-to-plane window ICP"})
     icp_kernel_k_m: float = field(default=0.03, metadata={"help": "scale of the robust kernel"})

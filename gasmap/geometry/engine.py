@@ -1,0 +1,575 @@
+"""Triplet SLAM engine: sliding windows of keyframes, a predictor per window, chaining, scale, ICP.
+
+What VGGT-SLAM does
+-------------------
+VGGT-SLAM (Maggio et al., 2025) runs the VGGT feed-forward network on short overlapping submaps of
+keyframes, aligns each new submap to the previous one through the frames they share and, because a
+monocular reconstruction is only defined up to a projective (SL(4)) ambiguity, estimates a 15-DoF
+homography per submap; loop closures add edges to a factor graph optimised on the SL(4) manifold.
+Overlapping frames are predicted twice and both copies of their points are kept in the map.
+
+What we do (and where we differ)
+--------------------------------
+- Windows of ``geometry.window`` keyframes (default 3) slide by **one** keyframe.  Window ``i`` holds
+  keyframes ``i .. i+w-1``; all but the last already have poses, the last is new.
+- A :class:`~gasmap.geometry.predictor.Predictor` returns ``E_j = cam_j_from_first`` for every frame of the
+  window, depth, confidence and ``metric``.  Any backend plugs in unchanged (``rgbd``, ``vggt``,
+  ``mono_mvs``): the engine never looks inside it.
+- **Chaining convention.**  ``T = world_from_cam`` (4×4, OpenCV camera).  For the window's first frame,
+  ``T_first`` comes from the frames the window shares with the past (see below); a frame ``j`` of the window
+  then gets ``T_j = T_first · E_j⁻¹`` — i.e. ``T_new = T_prev · E⁻¹`` with ``E = cam_new_from_prev``.
+  ``T_first`` is the mean (rotation: chordal mean, translation: arithmetic) of ``T_k · S(E_k)`` over the
+  shared frames ``k`` (for ``k = first`` that is just the stored pose).  World = the first keyframe's camera.
+- **Per-window scale, Sim(3) instead of SL(4).**  With ``metric = False`` the window's translations and
+  depth share one unknown scale.  We estimate it from the shared frames: the median ratio of stored depth
+  (world scale) to predicted depth over pixels valid in both, falling back to the ratio of shared relative
+  translations; ``S(E)`` scales ``E``'s translation, the depth is multiplied by ``s``.  We use Sim(3) because
+  our predictors return calibrated-camera geometry (known or self-calibrated K), where SL(4) only adds
+  degrees of freedom to fit noise.
+- **ICP refinement** (for up-to-scale predictors; for metric ones only with
+  ``geometry.icp_metric_predictors``, because dense RGB-D odometry already aligns depth and colour and, on
+  SUN3D, ICP on top of it made ATE worse: 3.9 cm instead of 1.5 cm).  The new keyframe's (confidence-filtered, voxel-downsampled) points are aligned to the
+  shared frames' points in the world by Open3D point-to-plane ICP with a robust kernel (Tukey/Huber).
+  The refinement is rejected (the predicted pose is kept, ``icp_status = rejected``) when fitness,
+  inlier RMSE or the size of the correction say it failed.
+- **Duplicate removal.**  Each keyframe's depth is stored **once** — from the first window that places it —
+  and the dense map is fused from the keyframe store with a TSDF and a voxel grid
+  (:mod:`gasmap.geometry.fusion`), instead of stacking every window's point cloud.
+- **Loop closure** (:mod:`gasmap.geometry.loop`) is our own: appearance + proximity candidates, feature
+  RANSAC + ICP verification, Open3D pose-graph optimisation.
+- **Failures.**  A window that fails (``PredictorFailure``, no depth, no scale, ICP divergence) is recorded
+  and the new keyframe is **re-localised** against each of the last ``geometry.relocalise_keyframes``
+  keyframes (a 2-frame window).  A keyframe that cannot be placed at all is **dropped** (never given a
+  guessed pose).  After ``relocalise_keyframes`` consecutive drops tracking is lost and a **new segment**
+  starts at the next keyframe; its pose continues from the last pose of the previous segment and is marked
+  as such (``segment`` in ``windows.csv``), so evaluation and loop closure know the two are unrelated.
+- **Flat memory.**  Keyframes are streamed to a working keyframe store (uncompressed, same format as
+  :func:`gasmap.io.write_keyframe`) as soon as they are placed, and rewritten compressed with the refined
+  poses after loop closure; the engine keeps only the frames of the current window plus the re-localisation
+  candidates, and a few numbers per keyframe.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from gasmap.core.camera import backproject
+from gasmap.core.transforms import invert, make_T, rotation_angle_deg
+from gasmap.datasets.base import Frame
+from gasmap.errors import InputError, PredictorFailure
+from gasmap.geometry.predictor import Predictor, WindowPrediction
+from gasmap.io import Keyframe, atomic_path
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------------------------
+# pure helpers (unit-tested on hand-composed poses)
+
+def scale_translation(T: np.ndarray, s: float) -> np.ndarray:
+    """``S(T)``: the rigid transform with its translation multiplied by ``s``."""
+    out = np.array(T, dtype=np.float64)
+    out[:3, 3] *= s
+    return out
+
+
+def chain(world_from_first: np.ndarray, cam_from_first: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """``world_from_cam = world_from_first · S(cam_from_first)⁻¹`` (the chaining rule ``T_new = T_prev · E⁻¹``)."""
+    return np.asarray(world_from_first, dtype=np.float64) @ invert(scale_translation(cam_from_first, scale))
+
+
+def mean_pose(poses: list[np.ndarray]) -> np.ndarray:
+    """Average of rigid transforms: chordal mean rotation, arithmetic mean translation."""
+    if len(poses) == 1:
+        return np.array(poses[0], dtype=np.float64)
+    R = Rotation.from_matrix(np.stack([P[:3, :3] for P in poses])).mean().as_matrix()
+    return make_T(R, np.mean([P[:3, 3] for P in poses], axis=0))
+
+
+def pose_delta(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
+    """Translation (m) and rotation (deg) of ``A⁻¹ B``."""
+    D = invert(A) @ B
+    return float(np.linalg.norm(D[:3, 3])), rotation_angle_deg(D[:3, :3])
+
+
+def estimate_scale(ref_depths: list[np.ndarray], pred_depths: list[np.ndarray],
+                   ref_poses: list[np.ndarray] | None = None, pred_cam_from_first: list[np.ndarray] | None = None,
+                   min_pixels: int = 500) -> tuple[float, dict]:
+    """Scale ``s`` that maps a window's up-to-scale prediction onto the world: ``depth_world ≈ s · depth_pred``.
+
+    ``ref_depths``: stored (world-scale) depth of the shared frames; ``pred_depths``: the window's
+    predicted depth of the same frames (0 = invalid).  Primary estimate: the median of the per-pixel ratios
+    (robust to outliers and to a few bad pixels).  Fallback when fewer than ``min_pixels`` pixels are valid
+    in both: the median ratio of relative translations between pairs of shared frames
+    (``ref_poses``: world_from_cam; ``pred_cam_from_first``).  Raises PredictorFailure when neither works.
+    """
+    ratios = []
+    for ref, pred in zip(ref_depths, pred_depths):
+        ok = (ref > 0) & (pred > 0) & np.isfinite(ref) & np.isfinite(pred)
+        if ok.any():
+            ratios.append((ref[ok] / pred[ok]).astype(np.float64))
+    r = np.concatenate(ratios) if ratios else np.zeros(0)
+    if len(r) >= min_pixels:
+        s = float(np.median(r))
+        mad = float(np.median(np.abs(r - s)))
+        return s, {"scale_method": "depth_ratio", "scale_pixels": int(len(r)), "scale_rel_mad": mad / max(s, 1e-12)}
+    if ref_poses is not None and pred_cam_from_first is not None and len(ref_poses) >= 2:
+        tr = []
+        for a in range(len(ref_poses)):
+            for b in range(a + 1, len(ref_poses)):
+                d_ref = np.linalg.norm(invert(ref_poses[a])[:3, :3] @ (ref_poses[b][:3, 3] - ref_poses[a][:3, 3]))
+                rel_pred = pred_cam_from_first[b] @ invert(pred_cam_from_first[a])
+                d_pred = np.linalg.norm(rel_pred[:3, 3])
+                if d_pred > 1e-9 and d_ref > 1e-6:
+                    tr.append(d_ref / d_pred)
+        if tr:
+            return float(np.median(tr)), {"scale_method": "translation_ratio", "scale_pixels": int(len(r)),
+                                          "scale_rel_mad": float("nan")}
+    raise PredictorFailure(f"cannot estimate the window scale: {len(r)} shared depth pixels "
+                           f"(< geometry.scale_min_pixels = {min_pixels}) and no usable shared baseline")
+
+
+def confidence_filter(depth_m: np.ndarray, conf: np.ndarray, percentile: float) -> np.ndarray:
+    """Depth with pixels below the ``percentile``-th confidence percentile (of valid pixels) set to 0."""
+    out = np.array(depth_m, dtype=np.float32)
+    valid = out > 0
+    if percentile <= 0 or not valid.any():
+        return out
+    thr = np.percentile(conf[valid], percentile)
+    out[conf < thr] = 0
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# point clouds and ICP
+
+def frame_cloud(depth_m: np.ndarray, K: np.ndarray, voxel_m: float, stride: int = 2, world_from_cam=None,
+                color: np.ndarray | None = None):
+    """Open3D legacy PointCloud of a depth map (camera frame, or world with ``world_from_cam``),
+    voxel-downsampled, with normals (and colours in [0, 1] when ``color`` H×W×3 uint8 is given)."""
+    import open3d as o3d
+    pts, pix = backproject(depth_m, K, stride=stride)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
+    if color is not None and len(pts):
+        pcd.colors = o3d.utility.Vector3dVector(color.reshape(-1, 3)[pix].astype(np.float64) / 255.0)
+    if len(pts):
+        pcd = pcd.voxel_down_sample(voxel_m)
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel_m, max_nn=30))
+        pcd.orient_normals_towards_camera_location(np.zeros(3))
+        if world_from_cam is not None:
+            pcd.transform(world_from_cam)
+    return pcd
+
+
+@dataclass
+class ICPResult:
+    world_from_cam: np.ndarray
+    accepted: bool
+    fitness: float
+    rmse: float
+    correction_m: float
+    correction_deg: float
+    reason: str = ""
+
+
+def refine_icp(source_cam, target_world, init_world_from_cam: np.ndarray, conf) -> ICPResult:
+    """Point-to-plane ICP of ``source_cam`` (camera frame) onto ``target_world`` starting at ``init``.
+
+    Rejected (``accepted = False``, ``world_from_cam = init``) when there are too few points, fitness
+    < ``icp_min_fitness``, inlier RMSE > ``icp_max_rmse_m`` or the correction exceeds
+    ``icp_max_correction_m`` / ``icp_max_correction_deg`` (divergence)."""
+    import open3d as o3d
+    reg = o3d.pipelines.registration
+    init = np.asarray(init_world_from_cam, dtype=np.float64)
+    if len(source_cam.points) < 50 or len(target_world.points) < 50:
+        return ICPResult(init, False, 0.0, float("nan"), 0.0, 0.0, "too few points")
+    kernel = {"tukey": lambda: reg.TukeyLoss(k=conf.icp_kernel_k_m),
+              "huber": lambda: reg.HuberLoss(k=conf.icp_kernel_k_m),
+              "none": lambda: reg.L2Loss()}[conf.icp_kernel]()
+    criteria = reg.ICPConvergenceCriteria(max_iteration=conf.icp_iterations)
+    if conf.icp_method == "colored" and source_cam.has_colors() and target_world.has_colors():
+        res = reg.registration_colored_icp(source_cam, target_world, conf.icp_max_correspondence_m, init,
+                                           reg.TransformationEstimationForColoredICP(lambda_geometric=0.968,
+                                                                                     kernel=kernel), criteria)
+    else:
+        res = reg.registration_icp(source_cam, target_world, conf.icp_max_correspondence_m, init,
+                                   reg.TransformationEstimationPointToPlane(kernel), criteria)
+    T = np.asarray(res.transformation)
+    dt, dr = pose_delta(init, T)
+    fitness, rmse = float(res.fitness), float(res.inlier_rmse)
+    reason = ""
+    if not np.all(np.isfinite(T)):
+        reason = "non-finite result"
+    elif fitness < conf.icp_min_fitness:
+        reason = f"fitness {fitness:.2f} < {conf.icp_min_fitness}"
+    elif rmse > conf.icp_max_rmse_m:
+        reason = f"rmse {rmse:.3f} m > {conf.icp_max_rmse_m}"
+    elif dt > conf.icp_max_correction_m or dr > conf.icp_max_correction_deg:
+        reason = f"correction {dt:.3f} m / {dr:.2f} deg too large (divergence)"
+    if reason:
+        return ICPResult(init, False, fitness, rmse, dt, dr, reason)
+    return ICPResult(T, True, fitness, rmse, dt, dr)
+
+
+# ----------------------------------------------------------------------------------------------
+# the engine
+
+@dataclass
+class WindowRecord:
+    """One row of ``windows.csv``."""
+
+    window: int
+    frames: str                     # sequence indices of the window, '-'-joined
+    new_frame: int
+    kf: int                         # keyframe id given to the new frame (-1 = dropped)
+    status: str                     # ok | relocalised | dropped | segment_start | init
+    segment: int
+    scale: float = 1.0
+    scale_method: str = ""
+    icp_status: str = ""            # accepted | rejected | off
+    icp_fitness: float = float("nan")
+    icp_rmse_m: float = float("nan")
+    icp_correction_m: float = float("nan")
+    failure: str = ""
+    predict_s: float = 0.0
+    icp_s: float = 0.0
+
+
+WINDOW_COLUMNS = [f for f in WindowRecord.__dataclass_fields__]
+
+
+@dataclass
+class KeyframeRecord:
+    """What the engine keeps per keyframe (small: no images)."""
+
+    kf: int
+    frame_index: int
+    frame_id: str
+    timestamp: float
+    world_from_cam: np.ndarray
+    segment: int
+    path: Path
+
+
+@dataclass
+class _Live:
+    """A recent keyframe kept in memory for the next windows."""
+
+    frame: Frame
+    rec: KeyframeRecord
+    depth_world: np.ndarray          # confidence-filtered depth in world scale
+    K: np.ndarray
+    cloud_world: object              # open3d PointCloud (downsampled, normals) for ICP targets
+
+
+@dataclass
+class EngineResult:
+    keyframes: list[KeyframeRecord]
+    windows: list[WindowRecord]
+    edges: list[dict] = field(default_factory=list)   # odometry edges for the pose graph
+    seconds: dict = field(default_factory=dict)
+    predictor: str = ""
+    metric: bool = True
+
+    @property
+    def segments(self) -> int:
+        return len({k.segment for k in self.keyframes})
+
+    @property
+    def failures(self) -> int:
+        return sum(1 for w in self.windows if w.failure)
+
+
+class TripletEngine:
+    """Runs a predictor over sliding windows and streams placed keyframes to ``store``.
+
+    ``predictor``: any :class:`Predictor`; ``conf``: GeometryConfig; ``K``: known 3×3 intrinsics or None;
+    ``store``: the keyframe folder (``keyframes/``); ``on_keyframe(frame, rec, depth_world, K)``: called for
+    each placed keyframe (loop-closure descriptors).
+    """
+
+    def __init__(self, predictor: Predictor, conf, store: Path, K: np.ndarray | None = None, on_keyframe=None):
+        if conf.window < 2:
+            raise InputError(f"geometry.window must be >= 2, got {conf.window}")
+        self.predictor = predictor
+        self.conf = conf
+        self.store = Path(store)
+        self.K = None if K is None else np.asarray(K, dtype=np.float64)
+        self.on_keyframe = on_keyframe
+        self.live: deque[_Live] = deque(maxlen=max(conf.window - 1, conf.relocalise_keyframes, 1))
+        self.keyframes: list[KeyframeRecord] = []
+        self.windows: list[WindowRecord] = []
+        self.edges: list[dict] = []
+        self.segment = 0
+        self.dropped_in_a_row = 0
+        self.seconds = {"predict": 0.0, "icp": 0.0, "store": 0.0}
+        self.metric = bool(getattr(predictor, "metric", True))
+
+    # --- placement ------------------------------------------------------------------------------
+    def _predict(self, frames: list[Frame]) -> tuple[WindowPrediction, float]:
+        t0 = time.perf_counter()
+        try:
+            pred = self.predictor.predict(frames, self.K)
+        finally:
+            dt = time.perf_counter() - t0
+            self.seconds["predict"] += dt
+        n = len(frames)
+        H, W = frames[0].color.shape[:2]
+        if (pred.cam_from_first.shape != (n, 4, 4) or pred.depth_m.shape != (n, H, W)
+                or pred.conf.shape != (n, H, W) or pred.K.shape != (n, 3, 3)):
+            raise PredictorFailure(f"predictor {self.predictor.name} returned wrong shapes "
+                                   f"(poses {pred.cam_from_first.shape}, depth {pred.depth_m.shape})")
+        if not np.all(np.isfinite(pred.cam_from_first)):
+            raise PredictorFailure("predictor returned non-finite poses")
+        if not (pred.depth_m > 0).any(axis=(1, 2)).all():
+            raise PredictorFailure("predictor returned a frame without any valid depth")
+        self.metric = bool(pred.metric)
+        return pred, dt
+
+    def _place(self, frames: list[Frame], known: list[_Live], rec: WindowRecord):
+        """Place the window's frames after ``len(known)`` already-placed ones.
+
+        Returns ``[(frame, world_from_cam, depth_world, conf, K)]`` for the new frames.  Raises
+        PredictorFailure on any failure (the caller re-localises)."""
+        pred, dt = self._predict(frames)
+        rec.predict_s += dt
+        m = len(known)
+        if m == 0:
+            s, sinfo = 1.0, {"scale_method": "first_window"}
+            world_from_first = np.eye(4) if not self.keyframes else self.keyframes[-1].world_from_cam
+        else:
+            if pred.metric:
+                s, sinfo = 1.0, {"scale_method": "metric"}
+            else:
+                s, sinfo = estimate_scale([lv.depth_world for lv in known], list(pred.depth_m[:m]),
+                                          [lv.rec.world_from_cam for lv in known], list(pred.cam_from_first[:m]),
+                                          self.conf.scale_min_pixels)
+                if not (np.isfinite(s) and s > 0):
+                    raise PredictorFailure(f"invalid window scale {s}")
+            cands = [lv.rec.world_from_cam @ scale_translation(pred.cam_from_first[k], s)
+                     for k, lv in enumerate(known)]
+            world_from_first = mean_pose(cands)
+            # consistency of the shared frames = a tracking-loss check independent of the predictor
+            for k, c in enumerate(cands[1:], 1):
+                dt_, dr_ = pose_delta(cands[0], c)
+                if dt_ > self.conf.icp_max_correction_m * 2 or dr_ > self.conf.icp_max_correction_deg * 2:
+                    raise PredictorFailure(f"window disagrees with the stored pose of frame "
+                                           f"{known[k].frame.frame_id} by {dt_:.3f} m / {dr_:.1f} deg (tracking loss)")
+        rec.scale, rec.scale_method = float(s), str(sinfo.get("scale_method", ""))
+        out = []
+        for j in range(m, len(frames)):
+            T = chain(world_from_first, pred.cam_from_first[j], s)
+            depth = confidence_filter(pred.depth_m[j] * np.float32(s), pred.conf[j], self.conf.conf_percentile)
+            out.append([frames[j], T, depth, pred.conf[j], pred.K[j]])
+        # ICP: refine the last new frame against the known frames' clouds (not for the first window)
+        use_icp = self.conf.icp and (not pred.metric or self.conf.icp_metric_predictors)
+        if m > 0 and use_icp:
+            t0 = time.perf_counter()
+            import open3d as o3d
+            target = o3d.geometry.PointCloud()
+            for lv in known:
+                if lv.cloud_world is None:   # placed before ICP was known to be needed
+                    lv.cloud_world = frame_cloud(lv.depth_world, lv.K, self.conf.icp_voxel_m,
+                                                 world_from_cam=lv.rec.world_from_cam, color=lv.frame.color)
+                target += lv.cloud_world
+            frame, T, depth, _, K = out[-1]
+            source = frame_cloud(depth, K, self.conf.icp_voxel_m, color=frame.color)
+            res = refine_icp(source, target, T, self.conf)
+            dt = time.perf_counter() - t0
+            self.seconds["icp"] += dt
+            rec.icp_s += dt
+            rec.icp_status = "accepted" if res.accepted else "rejected"
+            rec.icp_fitness, rec.icp_rmse_m, rec.icp_correction_m = res.fitness, res.rmse, res.correction_m
+            if not res.accepted:
+                log.debug("window %d: ICP rejected (%s)", rec.window, res.reason)
+                rec.failure = (rec.failure + "; " if rec.failure else "") + f"icp rejected: {res.reason}"
+            out[-1][1] = res.world_from_cam
+        elif m > 0:
+            rec.icp_status = "off"
+        return out
+
+    def _store(self, frame: Frame, T: np.ndarray, depth: np.ndarray, conf: np.ndarray, K: np.ndarray,
+               neighbours: list[_Live]) -> _Live:
+        t0 = time.perf_counter()
+        kf_id = len(self.keyframes)
+        kf = Keyframe(kf=kf_id, frame_index=frame.index, frame_id=frame.frame_id, timestamp=frame.timestamp,
+                      color=frame.color, depth_m=depth, conf=conf, K=K, cam_from_world=invert(T))
+        path = write_scratch_keyframe(self.store, kf)
+        rec = KeyframeRecord(kf_id, frame.index, frame.frame_id, frame.timestamp, T, self.segment, path)
+        self.keyframes.append(rec)
+        # ICP targets only where ICP runs (building clouds costs as much as the odometry)
+        cloud = (frame_cloud(depth, K, self.conf.icp_voxel_m, world_from_cam=T, color=frame.color)
+                 if self._icp_needed() else None)
+        lv = _Live(frame, rec, depth, K, cloud)
+        for nb in neighbours:   # odometry edges of the pose graph: the front end's relative pose
+            self.edges.append({"source": nb.rec.kf, "target": kf_id,
+                               "target_from_source": invert(T) @ nb.rec.world_from_cam})
+        self.live.append(lv)
+        if self.on_keyframe is not None:
+            self.on_keyframe(frame, rec, depth, K)
+        self.seconds["store"] += time.perf_counter() - t0
+        return lv
+
+    def _icp_needed(self) -> bool:
+        return self.conf.icp and (not self.metric or self.conf.icp_metric_predictors)
+
+    # --- main loop ------------------------------------------------------------------------------
+    def run(self, frames: Iterable[Frame], total: int | None = None) -> EngineResult:
+        from gasmap.progress import progress
+
+        w = self.conf.window
+        self.pending: list[Frame] = []   # frames of the first window of a segment, not yet placed
+        n_win = 0
+        for frame in progress(frames, desc="geometry", total=total):
+            if not self.live:
+                self.pending.append(frame)
+                if len(self.pending) >= w:
+                    self._start_segment(n_win)
+                    n_win += 1
+                continue
+            self._step(frame, n_win)
+            n_win += 1
+        if self.pending:
+            if len(self.pending) >= 2:
+                self._start_segment(n_win)
+            elif self.live:
+                self._step(self.pending.pop(), n_win)
+            if self.pending:
+                for f in self.pending:
+                    log.warning("frame %s could not be placed at the end of the sequence: dropped", f.frame_id)
+                    self.windows.append(WindowRecord(n_win, str(f.index), f.index, -1, "dropped", self.segment,
+                                                     failure="left over at the end of the sequence"))
+        if len(self.keyframes) < 2:
+            raise InputError(f"only {len(self.keyframes)} keyframe(s) could be placed "
+                             f"({sum(1 for r in self.windows if r.failure)} failed windows; first failure: "
+                             f"{next((r.failure for r in self.windows if r.failure), 'none')})",
+                             fix="check the input frames (depth, overlap) or use a smaller subsample stride")
+        return EngineResult(self.keyframes, self.windows, self.edges, dict(self.seconds),
+                            self.predictor.name, self.metric)
+
+    def _start_segment(self, n_win: int) -> None:
+        """First window of a segment (``self.pending``): all frames are new, the first is the anchor.
+
+        On failure the oldest pending frame is dropped and the rest wait for the next frame."""
+        frames = self.pending
+        ids = "-".join(str(f.index) for f in frames)
+        rec = WindowRecord(n_win, ids, frames[-1].index, -1, "init" if not self.keyframes else "segment_start",
+                           self.segment)
+        try:
+            placed = self._place(frames, [], rec)
+        except PredictorFailure as exc:
+            rec.failure = str(exc)
+            rec.status = "dropped"
+            rec.new_frame = frames[0].index
+            log.warning("window %d (%s) failed at the start of a segment: %s; dropping frame %s",
+                        n_win, ids, exc, frames[0].frame_id)
+            self.windows.append(rec)
+            self.pending = frames[1:]
+            return
+        self.pending = []
+        prev: list[_Live] = []
+        for frame, T, depth, conf, K in placed:
+            lv = self._store(frame, T, depth, conf, K, prev[-(self.conf.window - 1):])
+            prev.append(lv)
+        rec.kf = self.keyframes[-1].kf
+        self.windows.append(rec)
+        self.dropped_in_a_row = 0
+
+    def _step(self, frame: Frame, n_win: int) -> None:
+        known = list(self.live)[-(self.conf.window - 1):]
+        frames = [lv.frame for lv in known] + [frame]
+        ids = "-".join(str(f.index) for f in frames)
+        rec = WindowRecord(n_win, ids, frame.index, -1, "ok", self.segment)
+        try:
+            placed = self._place(frames, known, rec)
+        except PredictorFailure as exc:
+            rec.failure = str(exc)
+            placed = self._relocalise(frame, rec)
+            if placed is None:
+                rec.status = "dropped"
+                self.windows.append(rec)
+                self.dropped_in_a_row += 1
+                log.warning("window %d: frame %s dropped (%s)", n_win, frame.frame_id, rec.failure)
+                if self.dropped_in_a_row >= max(self.conf.relocalise_keyframes, 1):
+                    log.warning("tracking lost after %d dropped keyframes: starting segment %d",
+                                self.dropped_in_a_row, self.segment + 1)
+                    self.segment += 1
+                    self.live.clear()
+                    self.dropped_in_a_row = 0
+                return
+            rec.status = "relocalised"
+            known = [placed.pop(0)]
+        (frame_, T, depth, conf, K), = placed
+        self._store(frame_, T, depth, conf, K, known)
+        rec.kf = self.keyframes[-1].kf
+        self.windows.append(rec)
+        self.dropped_in_a_row = 0
+
+    def _relocalise(self, frame: Frame, rec: WindowRecord):
+        """Try 2-frame windows ``[recent keyframe, frame]``, most recent first."""
+        for lv in reversed(list(self.live)[-self.conf.relocalise_keyframes:]):
+            sub = WindowRecord(rec.window, f"{lv.frame.index}-{frame.index}", frame.index, -1, "", self.segment)
+            try:
+                placed = self._place([lv.frame, frame], [lv], sub)
+            except PredictorFailure as exc:
+                rec.failure += f"; relocalise vs {lv.frame.frame_id}: {exc}"
+                rec.predict_s += sub.predict_s
+                continue
+            rec.frames = sub.frames
+            rec.scale, rec.scale_method = sub.scale, sub.scale_method
+            rec.icp_status, rec.icp_fitness, rec.icp_rmse_m = sub.icp_status, sub.icp_fitness, sub.icp_rmse_m
+            rec.icp_correction_m = sub.icp_correction_m
+            rec.predict_s += sub.predict_s
+            rec.icp_s += sub.icp_s
+            log.info("frame %s re-localised against %s", frame.frame_id, lv.frame.frame_id)
+            return [lv] + placed
+        return None
+
+
+def write_scratch_keyframe(folder: str | Path, kf: Keyframe) -> Path:
+    """Like :func:`gasmap.io.write_keyframe` but uncompressed (fast): the engine's working store, read
+    back with :func:`gasmap.io.read_keyframe` and rewritten compressed, with refined poses, at the end."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"kf_{kf.kf:06d}.npz"
+    with open(path, "wb") as fh:
+        np.savez(fh, color=kf.color, depth_m=kf.depth_m.astype(np.float32), conf=kf.conf.astype(np.float32),
+                 K=kf.K, cam_from_world=kf.cam_from_world,
+                 meta=np.array([kf.kf, kf.frame_index, kf.timestamp], dtype=np.float64),
+                 frame_id=np.array(kf.frame_id))
+    return path
+
+
+def write_windows_csv(path: str | Path, windows: list[WindowRecord]) -> Path:
+    """Per-window diagnostics (``windows.csv``)."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline="") as fh:
+            wr = csv.DictWriter(fh, fieldnames=WINDOW_COLUMNS)
+            wr.writeheader()
+            for w in windows:
+                row = asdict(w)
+                for k, v in row.items():
+                    if isinstance(v, float):
+                        row[k] = "" if not np.isfinite(v) else f"{v:.6g}"
+                wr.writerow(row)
+    return Path(path)
+
+
+def read_windows_csv(path: str | Path) -> list[dict]:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("windows.csv not found", path, fix="re-run the geometry stage")
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if rows and set(rows[0]) != set(WINDOW_COLUMNS):
+        raise InputError(f"unexpected columns {sorted(rows[0])}", path, fix="re-run the geometry stage")
+    return rows

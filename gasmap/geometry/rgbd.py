@@ -1,0 +1,200 @@
+"""RGB-D predictor (``geometry.predictor: rgbd``): sensor depth plus Open3D RGB-D odometry.
+
+For a window of frames ``f0 .. f(n-1)`` it returns ``cam_from_first[j] = cam_j_from_cam_0`` from Open3D's
+multi-scale RGB-D odometry (:func:`open3d.t.pipelines.odometry.rgbd_odometry_multi_scale`, hybrid
+photometric + geometric Jacobian with Huber losses, coarse-to-fine iteration schedule
+``geometry.rgbd.iterations``).  Open3D's result maps the *source* camera into the *target* camera,
+so odometry with source ``f0`` and target ``fj`` is exactly ``cam_j_from_cam_0``.
+
+- Consecutive pairs ``(f(j-1), fj)`` are computed once and cached (a sliding window shares all but its
+  last pair with the previous one); their composition initialises the direct pair ``(f0, fj)``, which is
+  what the window reports (a wider baseline than chaining, so less accumulated drift).
+- Each pair is checked: Open3D's success flag, a finite rigid result, fitness (the fraction of pixels with
+  a valid correspondence) >= ``rgbd.min_fitness``, and motion within ``rgbd.max_translation_m`` /
+  ``rgbd.max_rotation_deg``; a failed check raises :class:`~gasmap.errors.PredictorFailure` with the reason.
+- Depth is the sensor depth (metres, beyond ``geometry.max_depth_m`` set to 0), so ``metric = True``.
+- Confidence: 0 where depth is invalid, otherwise ``exp(-g / rgbd.edge_rel)`` with ``g`` the largest
+  relative depth jump to a 4-neighbour (an invalid neighbour counts as a jump of 1): depth edges and
+  mixed pixels at object boundaries get low confidence and are dropped first by ``conf_percentile``.
+
+Odometry runs at ``rgbd.odometry_scale`` of the image size (default 0.5): on SUN3D it is as accurate as
+full resolution and about six times faster.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from typing import Sequence
+
+import numpy as np
+
+from gasmap.core.camera import Intrinsics
+from gasmap.core.transforms import is_rigid, rotation_angle_deg
+from gasmap.datasets.base import Frame
+from gasmap.errors import PredictorFailure
+from gasmap.geometry.predictor import Predictor, WindowPrediction
+
+log = logging.getLogger(__name__)
+
+
+def depth_confidence(depth_m: np.ndarray, edge_rel: float) -> np.ndarray:
+    """Per-pixel confidence in [0, 1] from depth validity and depth edges (see the module docstring)."""
+    d = depth_m.astype(np.float32)
+    valid = d > 0
+    pad = np.pad(d, 1, mode="edge")
+    centre = np.where(valid, d, 1.0)
+    jump = np.zeros_like(d)
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        nb = pad[dy:dy + d.shape[0], dx:dx + d.shape[1]]
+        rel = np.where(nb > 0, np.abs(nb - d) / centre, 1.0)
+        jump = np.maximum(jump, rel)
+    conf = np.exp(-jump / np.float32(edge_rel)).astype(np.float32)
+    conf[~valid] = 0.0
+    return conf
+
+
+def _resize_intrinsics(K: np.ndarray, width: int, height: int, new_w: int, new_h: int) -> np.ndarray:
+    return Intrinsics.from_K(K, width, height).scaled(new_w, new_h).K
+
+
+class RGBDPredictor(Predictor):
+    """Sensor depth + cached pairwise RGB-D odometry.  ``conf``: the GeometryConfig."""
+
+    name = "rgbd"
+    metric = True
+    needs_depth = True
+
+    def __init__(self, conf):
+        import open3d as o3d  # heavy: imported when the predictor is built
+
+        self._o3d = o3d
+        self.conf = conf
+        self.rconf = conf.rgbd
+        self._pairs: OrderedDict[tuple[int, int], tuple[np.ndarray, float]] = OrderedDict()
+        self._images: OrderedDict[int, object] = OrderedDict()
+        # bounded caches keep memory flat in sequence length
+        self._max_pairs = 4 * max(conf.window, 2) + 8
+        self._max_images = max(conf.window, 2) + 2
+        self.stats = {"pairs_computed": 0, "pairs_cached": 0}
+
+    # --- helpers ------------------------------------------------------------------------------
+    def _depth(self, frame: Frame) -> np.ndarray:
+        if frame.depth_m is None:
+            raise PredictorFailure(f"frame {frame.frame_id} has no depth (the rgbd predictor needs RGB-D input; "
+                                   "use modality mono for colour-only sequences)")
+        d = np.asarray(frame.depth_m, dtype=np.float32).copy()
+        d[~np.isfinite(d)] = 0
+        d[d > self.conf.max_depth_m] = 0
+        if d.shape != frame.color.shape[:2]:
+            raise PredictorFailure(f"frame {frame.frame_id}: depth {d.shape} is not registered to colour "
+                                   f"{frame.color.shape[:2]}")
+        valid = float((d > 0).mean())
+        if valid < self.rconf.min_valid_depth:
+            raise PredictorFailure(f"frame {frame.frame_id}: only {valid:.0%} valid depth pixels "
+                                   f"(rgbd.min_valid_depth = {self.rconf.min_valid_depth:.0%})")
+        return d
+
+    def _odometry_K(self, K: np.ndarray, frame: Frame) -> np.ndarray:
+        H, W = frame.color.shape[:2]
+        s = self.rconf.odometry_scale
+        if s == 1.0:
+            return K
+        return _resize_intrinsics(K, W, H, int(round(W * s)), int(round(H * s)))
+
+    def _image(self, frame: Frame, depth: np.ndarray):
+        """Open3D tensor RGBDImage at odometry resolution (cached per frame index)."""
+        if frame.index in self._images:
+            self._images.move_to_end(frame.index)
+            return self._images[frame.index]
+        import cv2
+        o3d = self._o3d
+        color, d = frame.color, depth
+        s = self.rconf.odometry_scale
+        if s != 1.0:
+            H, W = d.shape
+            size = (int(round(W * s)), int(round(H * s)))
+            color = cv2.resize(color, size, interpolation=cv2.INTER_AREA)
+            d = cv2.resize(d, size, interpolation=cv2.INTER_NEAREST)
+        img = o3d.t.geometry.RGBDImage(
+            o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(color.astype(np.float32) / 255.0))),
+            o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(d))))
+        self._images[frame.index] = img
+        while len(self._images) > self._max_images:
+            self._images.popitem(last=False)
+        return img
+
+    def pair(self, src: Frame, dst: Frame, K: np.ndarray, init: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        """``(cam_dst_from_cam_src 4×4, fitness)`` by RGB-D odometry (cached by frame index)."""
+        key = (src.index, dst.index)
+        if key in self._pairs:
+            self._pairs.move_to_end(key)
+            self.stats["pairs_cached"] += 1
+            return self._pairs[key]
+        o3d = self._o3d
+        odo = o3d.t.pipelines.odometry
+        img_s = self._image(src, self._depth(src))
+        img_d = self._image(dst, self._depth(dst))
+        Ko = self._odometry_K(K, src)
+        criteria = [odo.OdometryConvergenceCriteria(int(n)) for n in self.rconf.iterations]
+        params = odo.OdometryLossParams(self.rconf.depth_outlier_trunc_m, self.rconf.depth_huber_delta_m,
+                                        self.rconf.intensity_huber_delta)
+        init = np.eye(4) if init is None else np.asarray(init, dtype=np.float64)
+        try:
+            res = odo.rgbd_odometry_multi_scale(img_s, img_d, o3d.core.Tensor(Ko), o3d.core.Tensor(init),
+                                                1.0, float(self.conf.max_depth_m), criteria,
+                                                odo.Method.Hybrid, params)
+        except RuntimeError as exc:  # Open3D raises when the system is singular (no texture/geometry)
+            raise PredictorFailure(f"RGB-D odometry {src.frame_id} -> {dst.frame_id} failed: {exc}") from None
+        T = res.transformation.numpy().astype(np.float64)
+        fitness = float(res.fitness)
+        self.stats["pairs_computed"] += 1
+        where = f"RGB-D odometry {src.frame_id} -> {dst.frame_id}"
+        if not is_rigid(T, tol=1e-4):
+            raise PredictorFailure(f"{where}: result is not a finite rigid transform")
+        if fitness < self.rconf.min_fitness:
+            raise PredictorFailure(f"{where}: fitness {fitness:.2f} < rgbd.min_fitness {self.rconf.min_fitness}")
+        dt, dr = float(np.linalg.norm(T[:3, 3])), rotation_angle_deg(T[:3, :3])
+        if dt > self.rconf.max_translation_m or dr > self.rconf.max_rotation_deg:
+            raise PredictorFailure(f"{where}: implausible motion {dt:.2f} m / {dr:.1f} deg "
+                                   f"(limits {self.rconf.max_translation_m} m / {self.rconf.max_rotation_deg} deg)")
+        self._pairs[key] = (T, fitness)
+        while len(self._pairs) > self._max_pairs:
+            self._pairs.popitem(last=False)
+        return T, fitness
+
+    # --- the Predictor interface --------------------------------------------------------------
+    def predict(self, frames: Sequence[Frame], K: np.ndarray | None) -> WindowPrediction:
+        if len(frames) < 2:
+            raise PredictorFailure("a window needs at least 2 frames")
+        if K is None:
+            intr = frames[0].intrinsics
+            if intr is None:
+                raise PredictorFailure("the rgbd predictor needs intrinsics (give them in the scene sheet)")
+            K = intr.K
+        K = np.asarray(K, dtype=np.float64)
+        depths = [self._depth(f) for f in frames]
+        n = len(frames)
+        cam_from_first = np.tile(np.eye(4), (n, 1, 1))
+        fitness = {}
+        chained = np.eye(4)
+        for j in range(1, n):
+            T_step, fit_step = self.pair(frames[j - 1], frames[j], K)
+            fitness[f"{j - 1}-{j}"] = fit_step
+            chained = T_step @ chained           # cam_j_from_cam_0 through the consecutive pairs
+            if j == 1:
+                cam_from_first[j] = T_step
+                continue
+            try:
+                T_direct, fit_direct = self.pair(frames[0], frames[j], K, init=chained)
+                fitness[f"0-{j}"] = fit_direct
+                cam_from_first[j] = T_direct
+            except PredictorFailure as exc:
+                # the wider baseline failed but the chain of consecutive pairs holds: use the chain
+                log.debug("direct pair failed (%s); using the chained consecutive pairs", exc)
+                fitness[f"0-{j}"] = None
+                cam_from_first[j] = chained
+        confs = np.stack([depth_confidence(d, self.rconf.edge_rel) for d in depths])
+        return WindowPrediction(cam_from_first=cam_from_first, K=np.tile(K, (n, 1, 1)),
+                                depth_m=np.stack(depths), conf=confs, metric=True,
+                                info={"odometry_fitness": fitness})
