@@ -22,9 +22,9 @@ Degenerate windows (too few matches, textureless frames, pure rotation / zero ba
 diverged bundle adjustment) raise :class:`~gasmap.errors.PredictorFailure` with the reason.
 
 Intrinsics: the ``K`` the engine passes, else the frames' intrinsics, else (``mono.self_calibrate``)
-a focal length estimated on the first window by bundle adjustment with a shared focal parameter over
-a few initial guesses (principal point at the image centre); the estimate is kept for later windows
-and reported in ``info["K_source"]`` / ``info["K"]``.
+estimated once on the first window — ``colmap.self_calibrate`` on the window's images with its focal
+refined by our window BA, or BA with a shared focal alone when there are no image files or colmap
+fails — kept for later windows and reported in ``info["K_source"]`` / ``info["K"]``.
 """
 
 from __future__ import annotations
@@ -81,6 +81,7 @@ class MonoMVSPredictor(Predictor):
         self._features: OrderedDict = OrderedDict()
         self._matches: OrderedDict = OrderedDict()
         self._K_est: np.ndarray | None = None
+        self._K_est_source = ""
         #: cumulative seconds per part (features, matching, pose, stereo), for bench/bench_mono.py
         self.seconds = {"features": 0.0, "matching": 0.0, "pose": 0.0, "stereo": 0.0}
         if m.num_threads > 0:
@@ -146,13 +147,12 @@ class MonoMVSPredictor(Predictor):
         if K is None and frames[0].intrinsics is not None:
             K, K_source = frames[0].intrinsics.K, "dataset"
         if K is None and self._K_est is not None:
-            K, K_source = self._K_est, "self_calibrated"
+            K, K_source = self._K_est, self._K_est_source
         if K is None:
             if not m.self_calibrate:
                 raise ConfigError("mono_mvs: intrinsics unknown and geometry.mono.self_calibrate is false "
                                   "(fix: give intrinsics in the scene sheet)")
-            K = self._self_calibrate(frames, feats, pairs)
-            K_source = "self_calibrated"
+            K, K_source = self._self_calibrate(frames, feats, pairs)
         K = np.asarray(K, dtype=np.float64)
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise ConfigError(f"mono_mvs: invalid intrinsics {K.tolist()}")
@@ -287,9 +287,44 @@ class MonoMVSPredictor(Predictor):
         info["focal_px"] = float(f_est)
         return poses, X, {"view": o_view, "point": o_pt, "xy": o_xy}, info
 
-    def _self_calibrate(self, frames, feats, pairs) -> np.ndarray:
-        """Focal length by BA with a shared focal over a few initial guesses; principal point at the
-        centre.  Kept for later windows."""
+    def _self_calibrate(self, frames, feats, pairs) -> tuple[np.ndarray, str]:
+        """Intrinsics of an uncalibrated sequence, estimated once (on the first window) and kept.
+
+        ``colmap.self_calibrate`` (pycolmap SfM, one shared SIMPLE_RADIAL camera) on the window's image
+        files, its focal refined by our window BA; without image files, or when colmap fails, window BA
+        with one shared focal length from a few initial guesses (lowest reprojection error wins;
+        principal point at the image centre)."""
+        paths = [f.info.color_path for f in frames]
+        if all(p is not None for p in paths):
+            from gasmap.errors import DependencyError, InputError
+            from gasmap.geometry import colmap
+            try:
+                Kc = np.asarray(colmap.self_calibrate(paths, conf=self.conf.colmap, camera_model="SIMPLE_RADIAL"),
+                                dtype=np.float64)
+            except (InputError, DependencyError) as exc:
+                log.warning("mono_mvs: colmap self-calibration failed (%s); estimating the focal length by "
+                            "window bundle adjustment", exc)
+            else:
+                # COLMAP's SIMPLE_RADIAL focal absorbs part of the distortion and is poorly constrained
+                # by a few images (measured 532 px vs 570 px true on SUN3D); refine it with our
+                # pinhole window BA, which starts from it.
+                try:
+                    _, _, _, info = self._poses(frames, feats, pairs, Kc, refine_focal=True)
+                    f = info["focal_px"]
+                    source = "self_calibrated_colmap_ba"
+                except PredictorFailure as exc:
+                    log.warning("mono_mvs: focal refinement failed (%s); keeping colmap's estimate", exc)
+                    f, source = Kc[0, 0], "self_calibrated_colmap"
+                H, W = frames[0].color.shape[:2]
+                if 0.2 * W < f < 5 * W:
+                    self._K_est = np.array([[f, 0, Kc[0, 2]], [0, f, Kc[1, 2]], [0, 0, 1.0]])
+                    self._K_est_source = source
+                    log.info("mono_mvs: intrinsics from colmap f=%.1f, refined f=%.1f px", Kc[0, 0], f)
+                    return self._K_est, source
+        K = self._self_calibrate_ba(frames, feats, pairs)
+        return K, self._K_est_source
+
+    def _self_calibrate_ba(self, frames, feats, pairs) -> np.ndarray:
         H, W = frames[0].color.shape[:2]
         best = None
         for ratio in (0.7, 0.9, 1.1, 1.4):
@@ -306,6 +341,7 @@ class MonoMVSPredictor(Predictor):
                                    f"(fix: give intrinsics in the scene sheet)")
         f = best[1]
         self._K_est = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
+        self._K_est_source = "self_calibrated_ba"
         log.info("mono_mvs: self-calibrated focal length %.1f px (BA rms %.2f px)", f, best[0])
         return self._K_est
 

@@ -1,0 +1,211 @@
+"""Benchmark of the monocular predictor ``mono_mvs`` on sequences with ground truth.
+
+    .venv/bin/python bench/bench_mono.py SCENE [SCENE ...] [--stride 10] [--max-keyframes 30]
+        [--features disk_lightglue] [--no-engine] [--no-sfm] [--set mono.key=value ...] [-o results.json]
+
+For each scene (any layout gasmap reads; it needs GT poses, GT depth is used only for the depth
+metrics and is never given to the predictor):
+
+* per window of 3 consecutive keyframes: seconds (features / matching / pose / stereo split),
+  depth AbsRel and δ<1.25 after per-frame median scaling and after one scale per window (the median
+  GT/predicted depth ratio over the window's three frames), rotation error and translation direction
+  error of every frame relative to the window's first frame, and the window's scale consistency
+  (|t_02| / |t_01| predicted over GT, 1 = consistent);
+* the whole sequence through the triplet engine: Sim(3) ATE RMSE of the keyframe trajectory;
+* pycolmap SfM (``colmap.run_sfm``) on the same keyframes with the same K: Sim(3) ATE RMSE.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gasmap.config import from_dict, set_dotted, to_dict
+from gasmap.core.transforms import invert, rotation_angle_deg, umeyama
+from gasmap.datasets import open_sequence
+from gasmap.errors import GasmapError, PredictorFailure
+from gasmap.geometry.config import GeometryConfig
+from gasmap.geometry.predictor import get_predictor
+
+log = logging.getLogger("bench_mono")
+
+
+def sim3_ate(est_world_from_cam: np.ndarray, gt_world_from_cam: np.ndarray) -> dict:
+    """Sim(3)-aligned ATE RMSE (m) of camera centres (Umeyama, scale estimated)."""
+    a, b = est_world_from_cam[:, :3, 3], gt_world_from_cam[:, :3, 3]
+    if len(a) < 3:
+        return {"ate_sim3_rmse_m": None, "n": int(len(a))}
+    s, R, t = umeyama(a, b, with_scale=True)
+    err = np.linalg.norm((a @ R.T) * s + t - b, axis=1)
+    return {"ate_sim3_rmse_m": float(np.sqrt(np.mean(err ** 2))), "sim3_scale": s, "n": int(len(a)),
+            "gt_path_m": float(np.sum(np.linalg.norm(np.diff(b, axis=0), axis=1)))}
+
+
+def depth_metrics(pred: np.ndarray, gt: np.ndarray, scale: float | None) -> dict:
+    m = (pred > 0) & (gt > 0) & np.isfinite(gt)
+    if m.sum() < 100:
+        return {"absrel": None, "delta125": None, "valid": float(m.mean())}
+    d, g = pred[m].astype(np.float64), gt[m].astype(np.float64)
+    s = float(np.median(g / d)) if scale is None else scale
+    d = d * s
+    return {"absrel": float(np.mean(np.abs(d - g) / g)),
+            "delta125": float(np.mean(np.maximum(d / g, g / d) < 1.25)), "valid": float(m.mean())}
+
+
+def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
+    seq = open_sequence(path, args.layout)
+    if not seq.has_gt_poses:
+        raise SystemExit(f"{path}: the bench needs GT poses")
+    idx = list(range(0, len(seq), args.stride))[: args.max_keyframes]
+    K = seq.intrinsics.K if seq.intrinsics is not None else None
+    frames, gt_depth = [], []
+    for i in idx:
+        f = seq[i]
+        gt_depth.append(f.depth_m)
+        frames.append(dataclasses.replace(f, depth_m=None))     # colour only for the predictor
+    gt_T = np.stack([f.world_from_cam for f in frames])
+    H, W = frames[0].color.shape[:2]
+    pred = get_predictor("mono_mvs", conf)
+    windows = []
+    t_all = time.perf_counter()
+    cpu_all = time.process_time()
+    n = conf.window
+    for w0 in range(0, len(frames) - n + 1):
+        win = frames[w0:w0 + n]
+        before = dict(pred.seconds)
+        t0 = time.perf_counter()
+        try:
+            out = pred.predict(win, K)
+        except PredictorFailure as exc:
+            windows.append({"first": idx[w0], "failure": str(exc)})
+            continue
+        rec = {"first": idx[w0], "seconds": time.perf_counter() - t0,
+               "split": {k: pred.seconds[k] - before[k] for k in pred.seconds}}
+        rot, tdir = [], []
+        for j in range(1, n):
+            gt = invert(gt_T[w0 + j]) @ gt_T[w0]
+            est = out.cam_from_first[j]
+            rot.append(rotation_angle_deg(gt[:3, :3].T @ est[:3, :3]))
+            c = est[:3, 3] @ gt[:3, 3] / (np.linalg.norm(est[:3, 3]) * np.linalg.norm(gt[:3, 3]) + 1e-12)
+            tdir.append(float(np.degrees(np.arccos(np.clip(c, -1, 1)))))
+        rec["rot_err_deg"], rec["tdir_err_deg"] = rot, tdir
+        if n >= 3:
+            g01 = np.linalg.norm((invert(gt_T[w0 + 1]) @ gt_T[w0])[:3, 3])
+            g02 = np.linalg.norm((invert(gt_T[w0 + 2]) @ gt_T[w0])[:3, 3])
+            e01, e02 = (np.linalg.norm(out.cam_from_first[k][:3, 3]) for k in (1, 2))
+            rec["scale_consistency"] = float((e02 / e01) / (g02 / g01))
+        if gt_depth[w0] is not None:
+            gd = [gt_depth[w0 + j] for j in range(n)]
+            m = [(out.depth_m[j] > 0) & (gd[j] > 0) for j in range(n)]
+            ratios = np.concatenate([gd[j][m[j]] / out.depth_m[j][m[j]] for j in range(n)])
+            s_win = float(np.median(ratios)) if len(ratios) else None
+            rec["depth_median_scaled"] = [depth_metrics(out.depth_m[j], gd[j], None) for j in range(n)]
+            rec["depth_window_scaled"] = [depth_metrics(out.depth_m[j], gd[j], s_win) for j in range(n)]
+            rec["window_scale"] = s_win
+        rec["info"] = {k: out.info[k] for k in ("pairs", "ba_rms_px", "points", "features", "K_source")
+                       if k in out.info}
+        windows.append(rec)
+        log.info("window %d: %.2f s, rot %s deg, tdir %s deg", idx[w0], rec["seconds"],
+                 np.round(rot, 2).tolist(), np.round(tdir, 1).tolist())
+    total = time.perf_counter() - t_all
+    cpu_total = time.process_time() - cpu_all
+    ok = [w for w in windows if "failure" not in w]
+
+    def mean_of(key, sub):
+        vals = [d[sub] for w in ok for d in w.get(key, []) if d.get(sub) is not None]
+        return float(np.mean(vals)) if vals else None
+
+    summary = {
+        "scene": path, "keyframes": len(frames), "stride": args.stride, "image": [W, H],
+        "features": pred.matcher.name if ok else conf.mono.features,
+        "windows": len(windows), "failed_windows": len(windows) - len(ok),
+        "seconds_per_keyframe": total / max(1, len(frames)),
+        # CPU seconds (all threads): less sensitive than wall time to other jobs on a shared machine
+        "cpu_seconds_per_keyframe": cpu_total / max(1, len(frames)),
+        "seconds_split_per_keyframe": {k: v / max(1, len(frames)) for k, v in pred.seconds.items()},
+        "seconds_per_window": float(np.mean([w["seconds"] for w in ok])) if ok else None,
+        "rot_err_deg_mean": float(np.mean([r for w in ok for r in w["rot_err_deg"]])) if ok else None,
+        "tdir_err_deg_mean": float(np.mean([r for w in ok for r in w["tdir_err_deg"]])) if ok else None,
+        "tdir_err_deg_median": float(np.median([r for w in ok for r in w["tdir_err_deg"]])) if ok else None,
+        "scale_consistency_median": float(np.median([w["scale_consistency"] for w in ok if "scale_consistency" in w]))
+        if ok and n >= 3 else None,
+        "absrel_median_scaled": mean_of("depth_median_scaled", "absrel"),
+        "delta125_median_scaled": mean_of("depth_median_scaled", "delta125"),
+        "absrel_window_scaled": mean_of("depth_window_scaled", "absrel"),
+        "delta125_window_scaled": mean_of("depth_window_scaled", "delta125"),
+        "valid_depth_ratio": mean_of("depth_median_scaled", "valid"),
+    }
+    result = {"summary": summary, "windows": windows}
+
+    if not args.no_engine:
+        from gasmap.geometry.engine import TripletEngine
+        with tempfile.TemporaryDirectory(prefix="bench_mono_") as tmp:
+            eng_pred = get_predictor("mono_mvs", conf)
+            t0 = time.perf_counter()
+            try:
+                res = TripletEngine(eng_pred, conf, Path(tmp), K).run(iter(frames), total=len(frames))
+                placed = {k.frame_index: k.world_from_cam for k in res.keyframes}
+                keep = [i for i, f in enumerate(frames) if f.index in placed]
+                est = np.stack([placed[frames[i].index] for i in keep])
+                ate = sim3_ate(est, gt_T[keep])
+                summary["engine"] = {**ate, "placed": len(keep), "segments": res.segments,
+                                     "failures": res.failures, "seconds": time.perf_counter() - t0}
+            except GasmapError as exc:
+                summary["engine"] = {"error": str(exc)}
+    if not args.no_sfm:
+        from gasmap.geometry import colmap
+        paths = [f.info.color_path for f in frames]
+        if all(p is not None for p in paths):
+            with tempfile.TemporaryDirectory(prefix="bench_mono_sfm_") as tmp:
+                t0 = time.perf_counter()
+                try:
+                    sfm = colmap.run_sfm(paths, K, tmp, conf.colmap)
+                    reg = np.asarray(sfm.registered, bool)
+                    if reg.sum() >= 3:
+                        est = np.stack([invert(T) for T in sfm.cam_from_world[reg]])
+                        summary["sfm"] = {**sim3_ate(est, gt_T[reg]), "registered": int(reg.sum()),
+                                          "seconds": time.perf_counter() - t0}
+                    else:
+                        summary["sfm"] = {"registered": int(reg.sum()), "failure": sfm.stats.get("failure")}
+                except GasmapError as exc:
+                    summary["sfm"] = {"error": str(exc)}
+    return result
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("scenes", nargs="+")
+    parser.add_argument("--layout", default="auto")
+    parser.add_argument("--stride", type=int, default=10, help="keyframe every N frames")
+    parser.add_argument("--max-keyframes", type=int, default=30)
+    parser.add_argument("--features", default=None, help="geometry.mono.features override")
+    parser.add_argument("--set", action="append", default=[], help="geometry config override key=value")
+    parser.add_argument("--no-engine", action="store_true")
+    parser.add_argument("--no-sfm", action="store_true")
+    parser.add_argument("-o", "--out", default=None, help="write the full JSON here")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    raw: dict = {}
+    for s in args.set:
+        set_dotted(raw, s)
+    if args.features:
+        raw.setdefault("mono", {})["features"] = args.features
+    conf = from_dict(GeometryConfig, raw, "geometry")
+    results = {"config": to_dict(conf), "scenes": [bench_scene(p, args, conf) for p in args.scenes]}
+    for r in results["scenes"]:
+        print(json.dumps(r["summary"], indent=1, default=float))
+    if args.out:
+        Path(args.out).write_text(json.dumps(results, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
