@@ -58,11 +58,19 @@ def read_header(path: Path) -> ImageHeader:
             w, h = im.size
             mode, fmt = im.mode, im.format or ""
             orientation = 1
-            if fmt in ("JPEG", "TIFF", "WEBP", "PNG"):
-                try:
+            try:
+                if fmt == "PNG":
+                    # an eXIf chunk before the pixels is in info; im.getexif() would decode the whole
+                    # PNG to look for one after them
+                    raw = im.info.get("exif")
+                    if raw:
+                        exif = Image.Exif()
+                        exif.load(raw)
+                        orientation = int(exif.get(0x0112, 1) or 1)
+                else:
                     orientation = int(im.getexif().get(0x0112, 1) or 1)
-                except Exception:  # a broken EXIF block is not a broken image
-                    orientation = 1
+            except Exception:  # a broken EXIF block is not a broken image
+                orientation = 1
     except (OSError, UnidentifiedImageError, SyntaxError, ValueError) as exc:
         raise InputError(f"cannot read image header ({type(exc).__name__}: {exc})", path,
                          fix="the file is corrupt or not an image; re-export it or remove the frame") from None

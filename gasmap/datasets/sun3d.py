@@ -105,6 +105,12 @@ class SUN3DSequence(IndexedSequence):
     def output_size(self) -> tuple[int, int]:
         return self._size
 
+    def extra_checks(self) -> list[str]:
+        if self._has_depth and self.intrinsics_source.startswith("7-Scenes"):
+            return ["7-Scenes depth is not registered to colour (the depth camera is offset); expect a "
+                    "misalignment of a few pixels between colour and depth"]
+        return []
+
     def load(self, info: FrameInfo) -> Frame:
         color = read_color(info.color_path)
         depth = None

@@ -101,3 +101,14 @@ def test_vggt_room_real(shared_data):
     assert any("mixed image sizes: 7 frames at 1280x960, 1 at 512x384 (e.g. no_overlap_1.png)" in w
                for w in warnings)
     assert seq[0].color.shape == (384, 512, 3) and seq[1].color.shape == (960, 1280, 3)
+
+
+@pytest.mark.parametrize("ext", ["png", "webp"])
+def test_exif_orientation_png_webp(tmp_path, ext):
+    path = tmp_path / f"rot.{ext}"
+    exif = Image.Exif()
+    exif[0x0112] = 8
+    Image.fromarray(color_image(0, w=8, h=6)).save(path, exif=exif, **({"lossless": True} if ext == "webp" else {}))
+    frame = ImageFolderSequence(tmp_path)[0]
+    hdr = read_header(path)
+    assert (hdr.width, hdr.height) == (6, 8) == (frame.color.shape[1], frame.color.shape[0])
