@@ -69,7 +69,8 @@ def detect_layout(path: str | Path) -> str:
         if imgs and all(_TIMESTAMP.fullmatch(p.stem) for p in imgs):
             return "tum"
     results = path / "results"
-    if results.is_dir() and any(_REPLICA.fullmatch(p.stem) for p in _images(results, limit=50)):
+    if results.is_dir() and any(_REPLICA.fullmatch(p.stem) and p.suffix.lower() in IMAGE_EXTS
+                                for p in results.glob("frame*")):
         return "replica"
     color = path / "color"
     if color.is_dir() and _images(color, limit=1) and names & {"pose", "depth", "intrinsic"}:
