@@ -501,7 +501,10 @@ def self_calibrate(image_paths: Sequence[str | Path], workdir: str | Path | None
     PINHOLE: fx and fy) refined by bundle adjustment; the principal point stays at the image centre
     (refining it from a short sequence is ill-conditioned).  Returns the pinhole part of the camera;
     a SIMPLE_RADIAL distortion term is logged but not returned (the rest of gasmap is pinhole).
-    Raises :class:`InputError` when SfM cannot register enough images to calibrate.
+    Raises :class:`InputError` when SfM registers fewer than ``conf.self_calibration_min_images``
+    images or gives a non-square pixel aspect (fx/fy outside 0.9..1.1): a focal length the images do
+    not constrain is refused rather than returned.  Measured: 17 TUM fr3 frames give f = 530.6 px
+    (true 535.4/539.2); 10 SUN3D frames 542 px (true 570.3); 3 TUM frames 970 px (hence the minimum).
     """
     import tempfile
 
@@ -514,11 +517,19 @@ def self_calibrate(image_paths: Sequence[str | Path], workdir: str | Path | None
     with tempfile.TemporaryDirectory(prefix="gasmap_selfcalib_") as tmp:
         result = run_sfm(paths, None, workdir if workdir is not None else tmp, conf, camera_model=camera_model)
     stats = result.stats
+    where = paths[0] if paths else None
+    fix = "give the intrinsics in the scene sheet (fx,fy,cx,cy,width,height)"
     if stats.get("failure") or not np.all(np.isfinite(result.K)):
-        where = paths[0] if paths else None
         raise InputError(f"self-calibration failed on the first {len(paths)} images: "
-                         f"{stats.get('failure') or 'no camera estimated'}", where,
-                         fix="give the intrinsics in the scene sheet (fx,fy,cx,cy,width,height)")
+                         f"{stats.get('failure') or 'no camera estimated'}", where, fix=fix)
+    if stats["num_registered"] < conf.self_calibration_min_images:
+        raise InputError(f"self-calibration registered only {stats['num_registered']} of {len(paths)} images; "
+                         f"at least {conf.self_calibration_min_images} are needed to constrain the focal length "
+                         "(geometry.colmap.self_calibration_min_images)", where, fix=fix)
+    aspect = result.K[0, 0] / result.K[1, 1]
+    if not 0.9 < aspect < 1.1:
+        raise InputError(f"self-calibration gave fx/fy = {aspect:.3f}, which no real camera has: the focal "
+                         "length is not constrained by these images", where, fix=fix)
     if camera_model == "SIMPLE_RADIAL":
         k1 = stats["camera_params"][3]
         if abs(k1) > 0.1:

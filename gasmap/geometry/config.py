@@ -49,6 +49,9 @@ class ColmapConfig:
         "help": "refine the focal length even when intrinsics are known"})
     self_calibration_images: int = field(default=20, metadata={
         "help": "self-calibration uses the first N images"})
+    self_calibration_min_images: int = field(default=5, metadata={
+        "help": "self-calibration fails unless SfM registers at least this many images (3 views leave "
+                "the focal length badly constrained: errors of 80% were measured on TUM)"})
     num_threads: int = field(default=-1, metadata={"help": "CPU threads for pycolmap (-1 = all)"})
     seed: int = field(default=0, metadata={"help": "random seed of pycolmap's RANSAC and mappers"})
 
@@ -57,7 +60,8 @@ class ColmapConfig:
             raise ValueError(f"colmap.min_registered_ratio must be in [0, 1], got {self.min_registered_ratio}")
         if self.max_images is not None and self.max_images < 2:
             raise ValueError(f"colmap.max_images must be >= 2 or None, got {self.max_images}")
-        for name in ("max_image_size", "max_num_features", "overlap", "self_calibration_images"):
+        for name in ("max_image_size", "max_num_features", "overlap", "self_calibration_images",
+                     "self_calibration_min_images"):
             if getattr(self, name) < 1:
                 raise ValueError(f"colmap.{name} must be positive, got {getattr(self, name)}")
 

@@ -61,6 +61,12 @@ def test_self_calibrate_sun3d(sun3d_every5):
     np.testing.assert_allclose(K[:2, 2], [320.0, 240.0])  # principal point stays at the centre
 
 
+def test_self_calibrate_refuses_too_few_views(sun3d_every5):
+    seq, infos = sun3d_every5
+    with pytest.raises(InputError, match="registered only 3 of 3 images"):
+        colmap.self_calibrate([i.color_path for i in infos[:3]], conf=CONF)
+
+
 def test_run_sfm_blank_images_report_failure(tmp_path):
     paths = []
     for i in range(4):
