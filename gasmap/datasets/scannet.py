@@ -17,9 +17,9 @@ leaves a thin black border where the depth camera sees beyond the colour image. 
 ``intrinsic_depth.txt`` the scaled colour intrinsics are used (no warp).  Colour-only exports come out
 at the colour resolution with ``intrinsic_color``.
 
-Poses with inf/nan (lost tracking) give ``world_from_cam = None`` for that frame and a warning.
-``has_gt_poses`` is True when at least one pose is valid and ``gt_world_from_cam()`` then holds NaN for
-the frames without one (evaluate on the finite rows).  No clock: ``timestamp = frame number / fps``
+Poses with inf/nan (lost tracking) give ``world_from_cam = None`` for that frame and a warning, not an
+error.  ``has_gt_poses`` keeps the protocol's meaning (every frame has a pose), so such a sequence reports
+no GT as a whole; :meth:`ScanNetSequence.valid_pose_mask` tells which frames have one.  No clock: ``timestamp = frame number / fps``
 (option ``fps``, default 30).
 """
 
@@ -119,27 +119,18 @@ class ScanNetSequence(IndexedSequence):
             if poses and T is None:
                 invalid.append(n)
             self.infos.append(make_info(i, str(n), n / fps, colors[n], depths.get(n), T))
-        self._has_pose_files = bool(poses)
-        self._n_valid_poses = len(numbers) - len(invalid) if poses else 0
         if invalid:
             shown = ", ".join(str(n) for n in invalid[:5]) + (", ..." if len(invalid) > 5 else "")
             self.warn(f"{len(invalid)} of {len(numbers)} poses are invalid (inf/nan, lost tracking): frames "
-                      f"{shown} have no GT pose")
+                      f"{shown} have no GT pose, so the sequence counts as having no GT")
+
+    def valid_pose_mask(self) -> np.ndarray:
+        """N bools: which frames have a finite GT pose."""
+        return np.array([i.world_from_cam is not None for i in self.infos], dtype=bool)
 
     @property
     def has_depth(self) -> bool:
         return self._has_depth
-
-    @property
-    def has_gt_poses(self) -> bool:
-        return self._n_valid_poses > 0
-
-    def gt_world_from_cam(self) -> np.ndarray | None:
-        """N×4×4 ground truth; NaN for frames whose pose is invalid."""
-        if not self.has_gt_poses:
-            return None
-        nan = np.full((4, 4), np.nan)
-        return np.stack([i.world_from_cam if i.world_from_cam is not None else nan for i in self.infos])
 
     def output_size(self) -> tuple[int, int]:
         return self._depth_size or self._color_size

@@ -61,9 +61,8 @@ def test_scannet_registration_warp(tmp_path):
 def test_scannet_invalid_pose_is_a_warning(tmp_path):
     seq = ScanNetSequence(make_scannet(tmp_path / "s", n=3, bad_pose=1))
     assert seq.infos[1].world_from_cam is None and seq.infos[2].world_from_cam is not None
-    assert seq.has_gt_poses
-    gt = seq.gt_world_from_cam()
-    assert gt.shape == (3, 4, 4) and np.isnan(gt[1]).all() and np.isfinite(gt[[0, 2]]).all()
+    assert not seq.has_gt_poses and seq.gt_world_from_cam() is None
+    assert seq.valid_pose_mask().tolist() == [True, False, True]
     assert any("1 of 3 poses are invalid" in w for w in seq.validate())
 
 
