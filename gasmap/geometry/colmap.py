@@ -310,6 +310,25 @@ def _stage_images(image_paths: Sequence[Path], image_dir: Path) -> list[str]:
     return names
 
 
+def _check_same_size(paths: Sequence[Path]) -> None:
+    """One fixed camera needs one image size: compare the image headers (no decoding)."""
+    from PIL import Image, UnidentifiedImageError
+
+    first = None
+    for p in paths:
+        try:
+            with Image.open(p) as im:
+                size = im.size
+        except (UnidentifiedImageError, OSError) as exc:
+            raise InputError(f"not a readable image ({exc})", p) from None
+        if first is None:
+            first = (p, size)
+        elif size != first[1]:
+            raise InputError(f"image is {size[0]}×{size[1]} but {first[0].name} is {first[1][0]}×{first[1][1]}; "
+                             "known intrinsics need one image size", p,
+                             fix="pass K=None to estimate the camera, or resize the images")
+
+
 def _pick_images(n: int, max_images: int | None) -> np.ndarray:
     if max_images is None or n <= max_images:
         return np.arange(n)
@@ -374,9 +393,10 @@ def run_sfm(image_paths: Sequence[str | Path], K: np.ndarray | None, workdir: st
             raise InputError("image not found", p, fix="check the image list given to the SfM check")
     if K is not None:
         K = np.asarray(K, dtype=np.float64)
-        _as_per_image_K(K, 1)  # validates
         if K.shape != (3, 3):
             raise InputError(f"run_sfm: K must be 3×3, got shape {K.shape}")
+        _as_per_image_K(K, 1)  # finite, positive focal lengths, no skew
+        _check_same_size(paths)
         camera_model = "PINHOLE"
     elif camera_model not in ("SIMPLE_RADIAL", "PINHOLE", "SIMPLE_PINHOLE", "RADIAL", "OPENCV"):
         raise InputError(f"run_sfm: unsupported camera model {camera_model!r}",

@@ -89,6 +89,11 @@ def test_run_sfm_too_few_images_and_missing_file(tmp_path):
     assert res.registered.tolist() == [False]
     with pytest.raises(InputError, match="image not found"):
         colmap.run_sfm([p, tmp_path / "missing.png"], None, tmp_path / "w", CONF)
+    q = tmp_path / "other.png"
+    cv2.imwrite(str(q), np.zeros((12, 10, 3), np.uint8))
+    K = np.array([[10.0, 0, 5], [0, 10, 5], [0, 0, 1]])
+    with pytest.raises(InputError, match="known intrinsics need one image size"):
+        colmap.run_sfm([p, q], K, tmp_path / "w", CONF)
 
 
 # ----------------------------------------------------------------------------------------------
