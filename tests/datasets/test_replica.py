@@ -93,3 +93,19 @@ def test_replica_bad_inputs(tmp_path):
     write_u16(root / "results" / "depth000001.png", np.zeros((3, 4)))
     with pytest.raises(InputError, match=r"depth000001.png: depth is 4x3 but the colour image is 8x6"):
         ReplicaSequence(root).validate()
+
+
+@pytest.mark.slow
+def test_replica_reads_gasmap_synth(tmp_path):
+    from gasmap.errors import ConfigError
+    from gasmap.synth.generate import main as synth
+    try:
+        synth([str(tmp_path / "syn"), "--seed", "1", "--frames", "4", "--objects", "6", "--width", "80",
+               "--height", "60"])
+    except ConfigError as exc:   # the generator is another area's; this test is about reading its output
+        pytest.skip(f"gasmap synth could not build the scene: {exc}")
+    seq = open_sequence(tmp_path / "syn")
+    assert seq.layout == "replica" and len(seq) == 4
+    assert seq.has_depth and seq.has_gt_poses and seq.has_masks and seq.validate(decode=True) == []
+    f = seq[0]
+    assert f.depth_m.shape == (60, 80) and f.instance_mask.shape == (60, 80) and f.instance_mask.max() > 0
