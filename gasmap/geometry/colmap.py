@@ -310,6 +310,19 @@ def _stage_images(image_paths: Sequence[Path], image_dir: Path) -> list[str]:
     return names
 
 
+def _num_threads(requested: int) -> int:
+    """``-1`` -> the CPUs this process may run on (respects Slurm/taskset affinity, unlike COLMAP's own
+    ``-1``, which takes every core of the node and oversubscribes a shared machine)."""
+    import os
+
+    if requested > 0:
+        return requested
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def _check_same_size(paths: Sequence[Path]) -> None:
     """One fixed camera needs one image size: compare the image headers (no decoding)."""
     from PIL import Image, UnidentifiedImageError
@@ -342,7 +355,7 @@ def _mapping(pycolmap, mapper: str, database: Path, image_dir: Path, out_dir: Pa
     out_dir.mkdir(parents=True, exist_ok=True)
     if mapper == "incremental":
         opts = pycolmap.IncrementalPipelineOptions()
-        opts.num_threads = conf.num_threads
+        opts.num_threads = _num_threads(conf.num_threads)
         opts.random_seed = conf.seed
         opts.min_model_size = 3
         opts.extract_colors = True
@@ -354,7 +367,7 @@ def _mapping(pycolmap, mapper: str, database: Path, image_dir: Path, out_dir: Pa
             opts.mapper.abs_pose_refine_extra_params = False
         return dict(pycolmap.incremental_mapping(database, image_dir, out_dir, options=opts))
     opts = pycolmap.GlobalPipelineOptions()
-    opts.num_threads = conf.num_threads
+    opts.num_threads = _num_threads(conf.num_threads)
     opts.random_seed = conf.seed
     opts.min_model_size = 3
     opts.mapper.global_positioning.use_gpu = False
@@ -424,7 +437,7 @@ def run_sfm(image_paths: Sequence[str | Path], K: np.ndarray | None, workdir: st
         reader.camera_params = ",".join(f"{float(v):.17g}" for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.use_gpu = False
-    extraction.num_threads = conf.num_threads
+    extraction.num_threads = _num_threads(conf.num_threads)
     extraction.max_image_size = conf.max_image_size
     extraction.sift.max_num_features = conf.max_num_features
     pycolmap.extract_features(database, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
@@ -437,7 +450,7 @@ def run_sfm(image_paths: Sequence[str | Path], K: np.ndarray | None, workdir: st
 
     matching = pycolmap.FeatureMatchingOptions()
     matching.use_gpu = False
-    matching.num_threads = conf.num_threads
+    matching.num_threads = _num_threads(conf.num_threads)
     pairing = pycolmap.SequentialPairingOptions()
     pairing.overlap = conf.overlap
     pairing.loop_detection = False
@@ -742,7 +755,8 @@ def run(spec, frames_csv: str | Path, geometry_dir: str | Path, out: str | Path,
     ``geometry_dir``: the geometry stage's folder (``keyframes/kf_*.npz``, ``cam_from_world.npz``);
     ``conf``: :class:`~gasmap.geometry.config.GeometryConfig` (its ``colmap`` section drives pycolmap).
     Metrics: ``colmap_registered_ratio``, ``colmap_agreement_ate_m`` (RMSE of the SfM camera centres
-    after a Sim(3) alignment to our trajectory, in our map units), ``colmap_ate_sim3_rmse_m`` (pycolmap
+    after a Sim(3) alignment to our trajectory, in our map units; ``colmap_agreement_ate_rel`` divides it
+    by the RMS spread of our camera centres, for up-to-scale maps), ``colmap_ate_sim3_rmse_m`` (pycolmap
     against GT), ``geometry_ate_sim3_rmse_m_on_registered`` (ours against GT on the same keyframes),
     ``colmap_runtime_s`` and pycolmap's model statistics.  An SfM failure is reported
     (``colmap_failure``), not raised.
@@ -831,6 +845,7 @@ def run(spec, frames_csv: str | Path, geometry_dir: str | Path, out: str | Path,
             "colmap_unregistered_frame_index": [int(i) for i in frame_index[~reg]],
             "colmap_agreement_ate_m": float("nan"),
             "colmap_agreement_scale": float("nan"),
+            "colmap_agreement_ate_rel": float("nan"),
             "colmap_ate_sim3_rmse_m": float("nan"),
             "colmap_ate_num_poses": 0,
             "geometry_ate_sim3_rmse_m_on_registered": float("nan"),
@@ -841,6 +856,10 @@ def run(spec, frames_csv: str | Path, geometry_dir: str | Path, out: str | Path,
         if agreement is not None:
             metrics["colmap_agreement_ate_m"] = agreement["ate_sim3_rmse_m"]
             metrics["colmap_agreement_scale"] = agreement["sim3_scale"]
+            # scale-free version (for up-to-scale maps): RMSE over the RMS spread of our camera centres
+            centres = ours_world_from_cam[reg][:, :3, 3]
+            spread = float(np.sqrt(np.mean(np.sum((centres - centres.mean(0)) ** 2, axis=1))))
+            metrics["colmap_agreement_ate_rel"] = agreement["ate_sim3_rmse_m"] / spread if spread > 0 else float("nan")
         if gt is not None:
             both = reg & np.isfinite(gt[:, 0, 0])
             vs_gt = _sim3_ate(sfm_world_from_cam[both], gt[both])

@@ -202,6 +202,11 @@ def test_colmap_stage_sun3d(sun3d_fragment, sun3d_every5, tmp_path):
     # our trajectory is the GT in a rigidly moved frame: Sim(3) agreement equals pycolmap's ATE vs GT
     assert m["colmap_agreement_ate_m"] == pytest.approx(m["colmap_ate_sim3_rmse_m"], rel=1e-6, abs=1e-9)
     assert m["geometry_ate_sim3_rmse_m_on_registered"] < 1e-6
+    reg_ids = {int(r.split(",")[1]) for r in
+               (tmp_path / "colmap" / "sfm" / "image_names.csv").read_text().splitlines()[1:] if r.endswith(",1")}
+    c = np.stack([i.world_from_cam[:3, 3] for i in infos if i.index in reg_ids])
+    spread = np.sqrt(np.mean(np.sum((c - c.mean(0)) ** 2, axis=1)))  # a rigid world change keeps it
+    assert m["colmap_agreement_ate_rel"] == pytest.approx(m["colmap_agreement_ate_m"] / spread, rel=1e-6)
     assert m["colmap_runtime_s"] > 0
     model = colmap.read_text_model(tmp_path / "colmap" / "sfm")
     assert len(model.image_names) == m["colmap_num_registered"]
