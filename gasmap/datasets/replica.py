@@ -196,10 +196,9 @@ class ReplicaSequence(IndexedSequence):
                      instance_mask=inst, semantic_mask=sem)
 
     def extra_checks(self) -> list[str]:
-        from gasmap.datasets._common import read_header as hdr
         for inst, cls in self._masks.values():
             for p in (inst, cls):
-                h = hdr(p)
+                h = read_header(p)
                 if (h.width, h.height) != self._size:
                     raise InputError(f"mask is {h.width}x{h.height}, colour {self._size[0]}x{self._size[1]}", p)
                 if h.mode not in ("L", "I;16", "I;16L", "I;16B", "I"):
