@@ -12,8 +12,9 @@
   A metric that cannot be computed is ``null`` and ``na_reasons[metric]`` says why.
 
 Trajectory metrics use the tracked keyframes only (``tracked_ratio`` says how many those are).  The sparse
-map is scored against the reference of :mod:`gasmap.report.reference` after the GT alignment of the
-trajectory metrics (SE(3) for RGB-D, Sim(3) for monocular, whose scale is arbitrary).
+map is scored against the reference of :mod:`gasmap.report.reference` after
+:func:`gasmap.report.reference.pose_alignment` (camera centres and axes; SE(3) for RGB-D, Sim(3) for
+monocular, whose scale is arbitrary), written as ``recon_gt_from_world``.
 """
 
 from __future__ import annotations
@@ -150,10 +151,12 @@ def _trajectory_eval(seq, indices, tracked, world_from_cam, timestamps, mode, me
         except ValueError as exc:
             reason = f"trajectory evaluation failed: {exc}"
         else:
+            from gasmap.report.reference import pose_alignment
             metrics.update(tm)
-            key = "gt_from_world_se3" if mode == "rgbd" else "gt_from_world_sim3"
-            metrics["recon_alignment"] = key
-            return np.array(tm[key])
+            T = pose_alignment(world_from_cam, gt, with_scale=(mode == "mono"))
+            metrics["recon_alignment"] = "pose_alignment_sim3" if mode == "mono" else "pose_alignment_se3"
+            metrics["recon_gt_from_world"] = T.tolist()
+            return T
     for k in TRAJECTORY_KEYS:
         na[k] = reason
     return None

@@ -99,3 +99,34 @@ def load_reference(path: str | Path) -> Reference:
             return Reference(pts if len(pts) else None, str(z["kind"]), str(z["description"]), str(z["reason"]))
     except (KeyError, ValueError, OSError) as exc:
         raise InputError(f"not a reference cache ({exc})", path, fix="delete it and re-run the baseline stage") from None
+
+
+def pose_alignment(est_world_from_cam: np.ndarray, gt_world_from_cam: np.ndarray, with_scale: bool) -> np.ndarray:
+    """``gt_from_world`` (4×4, SE(3) or Sim(3)) for bringing a *map* into the GT frame.
+
+    Umeyama on the camera centres **and** on one point along each camera axis per keyframe (at the
+    trajectory's extent, at least 0.5 m; for Sim(3) each trajectory in its own units).  Position-only
+    alignment (what ATE uses) leaves the rotation about a short, nearly straight path almost free: on the
+    SUN3D fragment-2 slice it is off by 12°, which moves points 3 m away by 60 cm and would make every
+    reconstruction metric measure the alignment instead of the map.  Using the camera axes fixes that
+    rotation from the poses themselves, the same way for every method.
+    """
+    from gasmap.core.transforms import sim3_matrix, umeyama
+
+    est = np.asarray(est_world_from_cam, dtype=np.float64).reshape(-1, 4, 4)
+    gt = np.asarray(gt_world_from_cam, dtype=np.float64).reshape(-1, 4, 4)
+    if len(est) != len(gt) or len(est) < 2:
+        raise ValueError(f"pose_alignment needs >= 2 associated poses, got {len(est)} and {len(gt)}")
+
+    def extent(p):
+        c = p[:, :3, 3]
+        return float(np.linalg.norm(c - c.mean(0), axis=1).max())
+
+    def augmented(p, length):
+        c = p[:, :3, 3]
+        return np.concatenate([c] + [c + length * p[:, :3, k] for k in range(3)])
+
+    L_gt = max(extent(gt), 0.5)
+    L_est = L_gt if not with_scale else (L_gt * extent(est) / extent(gt) if extent(gt) > 1e-9 else L_gt)
+    s, R, t = umeyama(augmented(est, L_est), augmented(gt, L_gt), with_scale=with_scale)
+    return sim3_matrix(s, R, t)

@@ -1,0 +1,4 @@
+from gasmap.cli import entry
+from gasmap.report.stage import main
+
+entry(main, prog="gasmap report")
