@@ -42,6 +42,8 @@ class FloorplanConfig:
     min_wall_length_m: float = field(default=0.3, metadata={"help": "shorter wall segments are dropped"})
     wall_bridge_gap_m: float = field(
         default=0.2, metadata={"help": "gaps in a wall up to this length are bridged (occlusion, noise)"})
+    wall_coherence_gap_m: float = field(
+        default=0.5, metadata={"help": "a wall plane is refitted to its largest piece without gaps over this"})
     wall_bin_min_points: int = field(default=3, metadata={"help": "points a wall bin needs to count as wall"})
     align_to_walls: bool = field(
         default=True, metadata={"help": "rotate the floor frame about z so the dominant walls run along x and y"})
@@ -50,9 +52,16 @@ class FloorplanConfig:
     obstacle_max_z_m: float = field(default=2.0, metadata={"help": "points up to this height mark occupied cells"})
     floor_band_m: float = field(default=0.05, metadata={"help": "points within this height of z = 0 mark floor cells"})
     door_close_width_m: float = field(
-        default=1.2, metadata={"help": "wall gaps up to this width are closed when separating rooms"})
+        default=1.5, metadata={"help": "wall gaps up to this width (doors) are closed when separating rooms"})
     min_room_area_m2: float = field(default=1.0, metadata={"help": "smaller free-space regions are not rooms"})
     min_room_width_m: float = field(default=0.5, metadata={"help": "regions narrower than this everywhere are not rooms"})
+    carve_free_space: bool = field(
+        default=True, metadata={"help": "count the space the cameras saw through (at their height) as room interior"})
+    camera_hfov_deg: float = field(
+        default=60.0, metadata={"help": "horizontal field of view for carving when geometry/keyframes has no K"})
+    carve_band_m: float = field(default=0.3, metadata={"help": "obstacles within this height of a camera stop its view"})
+    carve_max_range_m: float = field(default=8.0, metadata={"help": "longest line of sight carved"})
+    carve_max_cameras: int = field(default=300, metadata={"help": "cameras used for carving (spread along the path)"})
     room_simplify_m: float = field(default=0.05, metadata={"help": "Douglas-Peucker tolerance of room outlines"})
 
     # --- object footprints
@@ -68,7 +77,9 @@ class FloorplanConfig:
 
     def __post_init__(self):
         positive = ("resolution_m", "ransac_voxel_m", "plane_dist_m", "door_height_m", "min_wall_length_m",
-                    "door_close_width_m", "eval_wall_dist_m", "eval_sample_m")
+                    "door_close_width_m", "eval_wall_dist_m", "eval_sample_m", "camera_hfov_deg",
+                    "carve_band_m", "carve_max_range_m",
+                    "wall_coherence_gap_m")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")

@@ -103,8 +103,25 @@ def fit_plane_lsq(points: np.ndarray) -> tuple[np.ndarray, float]:
     return n, float(-n @ c)
 
 
+def largest_run(points: np.ndarray, normal: np.ndarray, gap_m: float) -> np.ndarray:
+    """Bool mask of the points of a vertical plane that form its largest piece: points sorted along the
+    plane's horizontal direction, split wherever consecutive points are more than ``gap_m`` apart."""
+    h = np.array([-normal[1], normal[0]])
+    if np.linalg.norm(h) < 1e-9:
+        return np.ones(len(points), dtype=bool)
+    s = points[:, :2] @ (h / np.linalg.norm(h))
+    order = np.argsort(s)
+    cuts = np.flatnonzero(np.diff(s[order]) > gap_m) + 1
+    bounds = np.r_[0, cuts, len(s)]
+    k = int(np.argmax(np.diff(bounds)))
+    mask = np.zeros(len(points), dtype=bool)
+    mask[order[bounds[k]:bounds[k + 1]]] = True
+    return mask
+
+
 def segment_planes(points: np.ndarray, dist_m: float, iterations: int, min_points: int, max_planes: int,
-                   accept=None, seed: int = 0, max_sample: int = 20000) -> list[tuple[Plane, np.ndarray]]:
+                   accept=None, seed: int = 0, max_sample: int = 20000,
+                   coherent_gap_m: float | None = None) -> list[tuple[Plane, np.ndarray]]:
     """Iterative Open3D RANSAC: fit a plane, remove its inliers, repeat.
 
     The RANSAC hypothesis is found on at most ``max_sample`` random points (speed); inliers are then
@@ -112,6 +129,11 @@ def segment_planes(points: np.ndarray, dist_m: float, iterations: int, min_point
     ``accept(normal) -> bool`` decides whether a plane is returned; rejected planes are removed too, so
     the next round sees the rest.  Stops after ``max_planes`` rounds or when fewer than ``min_points``
     points (or inliers) remain.  Returns ``[(plane, inlier points M×3), ...]`` in the order found.
+
+    ``coherent_gap_m`` (vertical planes): the first refit uses only the largest piece of the inliers
+    (:func:`largest_run`), so two parallel faces a few centimetres apart that RANSAC joined into one
+    slightly turned plane (a wall on one side of a door, the other face of the wall on the other) are
+    told apart; the final inliers are all points near the refitted plane.
     """
     import open3d as o3d
     o3d.utility.random.seed(seed)
@@ -130,11 +152,22 @@ def segment_planes(points: np.ndarray, dist_m: float, iterations: int, min_point
         inl = np.abs(rest @ n + d) <= dist_m
         if inl.sum() < max(min_points, 3):
             break
-        n2, d2 = fit_plane_lsq(rest[inl])
-        if n2 @ n < 0:
-            n2, d2 = -n2, -d2
-        inl2 = np.abs(rest @ n2 + d2) <= dist_m
-        if inl2.sum() >= inl.sum():
+        # RANSAC may return any plane inside the ±dist slab of a short wall (a tilt of a degree or
+        # two); least squares on the inliers, twice, settles on the surface itself
+        for it in range(2):
+            fit_mask = inl
+            if coherent_gap_m is not None and it == 0:
+                idx = np.flatnonzero(inl)
+                fit_mask = np.zeros_like(inl)
+                fit_mask[idx[largest_run(rest[idx], n, coherent_gap_m)]] = True
+            if fit_mask.sum() < 3:
+                break
+            n2, d2 = fit_plane_lsq(rest[fit_mask])
+            if n2 @ n < 0:
+                n2, d2 = -n2, -d2
+            inl2 = np.abs(rest @ n2 + d2) <= dist_m
+            if inl2.sum() < max(min_points, 3):
+                break
             n, d, inl = n2, d2, inl2
         plane = Plane(n, d, int(inl.sum()))
         if accept is None or accept(plane.normal):

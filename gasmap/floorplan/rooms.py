@@ -3,7 +3,8 @@
 1. The wall segments are drawn into the grid (OpenCV lines, 8-connected, so a 4-connected flood
    cannot cross them) and door gaps are closed: every wall end point is joined to the nearest point
    of each other wall within ``door_close_width_m``.
-2. The interior is the observed space (floor or obstacle cells), morphologically closed, with holes
+2. The interior is the observed space (floor or obstacle cells, and the space the cameras saw
+   through when given), morphologically closed, with holes
    filled (``scipy.ndimage``) and the wall cells taken out.
 3. Its 4-connected components are the room candidates; those smaller than ``min_room_area_m2`` or
    narrower than ``min_room_width_m`` everywhere are dropped (slivers behind walls, wall interiors).
@@ -71,11 +72,12 @@ def _disk(radius_cells: int) -> np.ndarray:
     return xx * xx + yy * yy <= r * r + 1e-9
 
 
-def room_masks(occ: Occupancy, walls: list[WallSegment], conf) -> list[np.ndarray]:
-    """Boolean masks (rows×cols) of the rooms, largest first."""
+def room_masks(occ: Occupancy, walls: list[WallSegment], conf, visible: np.ndarray | None = None) -> list[np.ndarray]:
+    """Boolean masks (rows×cols) of the rooms, largest first.  ``visible``: cells the cameras saw
+    through (:mod:`gasmap.floorplan.visibility`), counted as interior with the observed cells."""
     grid = occ.grid
     wall_mask = rasterize_walls(walls, grid, conf.door_close_width_m)
-    observed = occ.observed
+    observed = occ.observed if visible is None else occ.observed | visible
     closed = ndimage.binary_closing(observed | wall_mask, structure=_disk(2), iterations=1, border_value=0)
     interior = ndimage.binary_fill_holes(closed) & ~wall_mask
     labels, n = ndimage.label(interior, structure=ndimage.generate_binary_structure(2, 1))
@@ -118,10 +120,10 @@ def mask_to_polygon(mask: np.ndarray, grid: Grid, simplify_m: float) -> Polygon 
     return poly if not poly.is_empty else None
 
 
-def extract_rooms(occ: Occupancy, walls: list[WallSegment], conf) -> list[Polygon]:
+def extract_rooms(occ: Occupancy, walls: list[WallSegment], conf, visible: np.ndarray | None = None) -> list[Polygon]:
     """Room polygons (floor frame, metres), largest first."""
     polys = []
-    for mask in room_masks(occ, walls, conf):
+    for mask in room_masks(occ, walls, conf, visible):
         poly = mask_to_polygon(mask, occ.grid, conf.room_simplify_m)
         if poly is not None and poly.area >= conf.min_room_area_m2:
             polys.append(poly)

@@ -31,6 +31,7 @@ from gasmap.floorplan.footprints import object_footprint
 from gasmap.floorplan.occupancy import Grid, occupancy_grid
 from gasmap.floorplan.plan import Floorplan, write_floorplan
 from gasmap.floorplan.rooms import extract_rooms
+from gasmap.floorplan.visibility import visible_space
 from gasmap.floorplan.walls import dominant_yaw, extract_walls
 from gasmap.io import read_json, read_tum, staged_dir, write_json
 from gasmap.progress import progress
@@ -96,6 +97,16 @@ def read_objects(semantics_dir: Path) -> list[dict]:
     return objs
 
 
+def camera_hfov(geometry_dir: Path) -> float | None:
+    """Horizontal field of view (degrees) from the first keyframe's K and image width; None without keyframes."""
+    from gasmap.io import read_keyframe
+    kfs = sorted((geometry_dir / "keyframes").glob("kf_*.npz"))
+    if not kfs:
+        return None
+    kf = read_keyframe(kfs[0])
+    return float(np.degrees(2 * np.arctan2(kf.depth_m.shape[1] / 2, kf.K[0, 0])))
+
+
 def gt_paths(scene: SceneSpec | None) -> tuple[Path | None, Path | None]:
     """``(gt/floorplan.json, gt/objects.json)`` of a scene, each None when absent."""
     if scene is None:
@@ -108,11 +119,13 @@ def gt_paths(scene: SceneSpec | None) -> tuple[Path | None, Path | None]:
 # ----------------------------------------------------------------------------------------------
 
 def build_floorplan(points_world: np.ndarray, cam_from_world: np.ndarray, conf: FloorplanConfig,
-                    objects: list[tuple[dict, np.ndarray]] | None = None, scale: float = 1.0):
+                    objects: list[tuple[dict, np.ndarray]] | None = None, scale: float = 1.0,
+                    hfov_deg: float | None = None):
     """The whole floorplan from arrays: returns ``(Floorplan, Occupancy, info dict)``.
 
     ``points_world``: N×3 map points; ``cam_from_world``: K×4×4; ``objects``: ``(record, points N×3 world)``
-    pairs; ``scale``: map units -> metres (from a Sim(3) alignment), folded into ``floor_from_world``.
+    pairs; ``scale``: map units -> metres (from a Sim(3) alignment), folded into ``floor_from_world``;
+    ``hfov_deg``: the cameras' horizontal field of view (default ``conf.camera_hfov_deg``).
     Raises InputError when the map is empty or the cameras give no up direction.
     """
     warnings: list[str] = []
@@ -152,7 +165,15 @@ def build_floorplan(points_world: np.ndarray, cam_from_world: np.ndarray, conf: 
         raise InputError(f"{exc}: the map is too large for this resolution",
                          fix="raise floorplan.resolution_m or clean the map") from None
     occ = occupancy_grid(pf, grid, conf, fit.ceiling_height_m)
-    rooms = extract_rooms(occ, walls, conf)
+    # cameras in the floor frame: cam_from_floor = cam_from_scaled_world · (T)⁻¹, the scale acting on t only
+    cams_scaled = np.asarray(cam_from_world, dtype=np.float64).reshape(-1, 4, 4).copy()
+    cams_scaled[:, :3, 3] *= scale
+    cam_from_floor = cams_scaled @ invert(T)
+    visible = None
+    if conf.carve_free_space:
+        visible = visible_space(transform_points(T, gravity.thin(pts, conf.ransac_voxel_m)), cam_from_floor, grid,
+                                hfov_deg or conf.camera_hfov_deg, conf)
+    rooms = extract_rooms(occ, walls, conf, visible)
     if not rooms:
         warnings.append("no rooms found (no enclosed free space)")
     floor_from_world = T @ S
@@ -174,7 +195,9 @@ def build_floorplan(points_world: np.ndarray, cam_from_world: np.ndarray, conf: 
             "map_scale": scale, "num_rooms": len(rooms), "room_areas_m2": [round(r.area, 3) for r in rooms],
             "num_walls": len(walls), "wall_length_m": float(sum(w.length for w in walls)),
             "num_objects": len(footprints), "objects_skipped": skipped,
-            "free_area_m2": float((occ.state == 1).sum() * conf.resolution_m ** 2), "warnings": warnings}
+            "free_area_m2": float((occ.state == 1).sum() * conf.resolution_m ** 2),
+            "visible_area_m2": None if visible is None else float(visible.sum() * conf.resolution_m ** 2),
+            "hfov_deg": hfov_deg or conf.camera_hfov_deg, "warnings": warnings}
     return plan, occ, info
 
 
@@ -203,7 +226,7 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, semantics_dir: str | 
         semantics_dir = Path(semantics_dir)
         for rec in read_objects(semantics_dir):
             objects.append((rec, read_points(semantics_dir / rec["points_file"])))
-    plan, occ, info = build_floorplan(points, cams, conf, objects, scale)
+    plan, occ, info = build_floorplan(points, cams, conf, objects, scale, camera_hfov(geometry_dir))
     log.info("floorplan: %d rooms, %d walls (%.1f m), %d objects", info["num_rooms"], info["num_walls"],
              info["wall_length_m"], info["num_objects"])
     metrics = {**info, "alignment": align_kind, "config": to_dict(conf)}

@@ -147,7 +147,8 @@ def extract_walls(points_floor: np.ndarray, conf, ceiling_height_m: float | None
         return []
     sin_tilt = np.sin(np.radians(conf.max_wall_tilt_deg))
     planes = segment_planes(band, conf.plane_dist_m, conf.ransac_iterations, conf.min_wall_points, conf.max_walls,
-                            accept=lambda n: abs(float(n[2])) <= sin_tilt, seed=1)
+                            accept=lambda n: abs(float(n[2])) <= sin_tilt, seed=1,
+                            coherent_gap_m=conf.wall_coherence_gap_m)
     segments = []
     for plane, inliers in planes:
         z = inliers[:, 2]
