@@ -480,16 +480,19 @@ def run_sfm(image_paths: Sequence[str | Path], K: np.ndarray | None, workdir: st
     min_registered = max(3, int(np.ceil(conf.min_registered_ratio * n)))
     recs = mapped(mapper_name)
     rec = best(recs)
+    tried = [mapper_name]
     if (mapper_name == "incremental" and conf.global_fallback
             and (rec is None or rec.num_reg_images() < min_registered)):
         log.info("incremental mapping registered %d of %d images; trying the global mapper",
                  0 if rec is None else rec.num_reg_images(), n)
         recs_g = mapped("global")
+        tried.append("global")
         rec_g = best(recs_g)
         if rec_g is not None and (rec is None or rec_g.num_reg_images() > rec.num_reg_images()):
             rec, recs, mapper_name = rec_g, recs_g, "global"
     t_map = time.perf_counter()
-    stats.update(map_s=t_map - t_match, runtime_s=t_map - t0, mapper=mapper_name, num_models=len(recs))
+    stats.update(map_s=t_map - t_match, runtime_s=t_map - t0, mapper=mapper_name, num_models=len(recs),
+                 mappers_tried=tried)
     if rec is None:
         return _failure_result(n, K, stats, "pycolmap reconstructed no model (too few features or matches)")
 
@@ -830,6 +833,7 @@ def run(spec, frames_csv: str | Path, geometry_dir: str | Path, out: str | Path,
             "colmap_registered_ratio": float(reg.mean()) if len(reg) else 0.0,
             "colmap_failure": stats.get("failure"),
             "colmap_mapper": stats.get("mapper"),
+            "colmap_mappers_tried": stats.get("mappers_tried", []),
             "colmap_num_models": stats.get("num_models", 0),
             "colmap_intrinsics_known": K is not None,
             "colmap_K": [float(result.K[0, 0]), float(result.K[1, 1]), float(result.K[0, 2]), float(result.K[1, 2])],

@@ -79,6 +79,7 @@ def test_run_sfm_blank_images_report_failure(tmp_path):
     assert np.all(np.isnan(cam_from_world))
     assert stats["failure"] and stats["num_registered"] == 0
     assert stats["num_images_with_features"] == 0
+    assert stats["mappers_tried"] == ["incremental", "global"]  # the global fallback was tried too
 
 
 def test_run_sfm_too_few_images_and_missing_file(tmp_path):
