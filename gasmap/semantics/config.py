@@ -42,6 +42,10 @@ class SemanticsConfig:
     merge_overlap: float = field(
         default=0.5, metadata={"help": "merge above this overlap ratio when merge_criterion = overlap"})
     final_merge: bool = field(default=True, metadata={"help": "final pass merging over-split instances"})
+    merge_contact_voxels: int = field(
+        default=8, metadata={"help": "final pass also merges same-class instances touching along at least "
+                                     "this many voxels (pieces of one object seen from different sides); "
+                                     "0 = off"})
     min_observations: int = field(default=1, metadata={"help": "drop instances seen in fewer keyframes"})
     min_points: int = field(default=50, metadata={"help": "skip an observation with fewer 3D points"})
     depth_edge_rel: float = field(

@@ -65,6 +65,22 @@ def intersection_count(a: np.ndarray, b: np.ndarray) -> int:
     return int(np.count_nonzero(b[idx] == a))
 
 
+_NEIGHBOURS = np.array([[i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], dtype=np.int64)
+
+
+def dilate_keys(keys: np.ndarray) -> np.ndarray:
+    """Sorted unique keys of the voxels within one voxel (26-neighbourhood) of ``keys``."""
+    if len(keys) == 0:
+        return keys
+    ijk = unpack_keys(keys)
+    return np.unique(pack_keys((ijk[:, None, :] + _NEIGHBOURS[None]).reshape(-1, 3)))
+
+
+def contact_count(a: np.ndarray, b: np.ndarray) -> int:
+    """Voxels of B that touch (share a face, edge or corner with, or coincide with) a voxel of A."""
+    return intersection_count(dilate_keys(a), b)
+
+
 def voxel_iou(a: np.ndarray, b: np.ndarray) -> float:
     """|A∩B| / |A∪B| of two sorted unique key arrays (0 when both are empty)."""
     inter = intersection_count(a, b)
@@ -141,12 +157,14 @@ class InstanceMap:
     ``criterion``: ``"iou"`` or ``"overlap"``; ``threshold``: merge when the score is above it.
     """
 
-    def __init__(self, voxel_size_m: float = 0.05, criterion: str = "iou", threshold: float = 0.3):
+    def __init__(self, voxel_size_m: float = 0.05, criterion: str = "iou", threshold: float = 0.3,
+                 contact_voxels: int = 0):
         if criterion not in ("iou", "overlap"):
             raise ValueError(f"criterion must be 'iou' or 'overlap', got {criterion!r}")
         self.voxel_size_m = float(voxel_size_m)
         self.criterion = criterion
         self.threshold = float(threshold)
+        self.contact_voxels = int(contact_voxels)
         self.instances: list[Instance] = []
         self._next_id = 0
 
@@ -197,9 +215,16 @@ class InstanceMap:
         inst.keyframes.extend(kfs)
         inst.update_bounds()
 
+    def _should_merge(self, a: Instance, b: Instance) -> bool:
+        if self.score(a.keys, b.keys) > self.threshold:
+            return True
+        # pieces of one object seen from different sides share no voxels but touch along a seam
+        return self.contact_voxels > 0 and contact_count(a.keys, b.keys) >= self.contact_voxels
+
     def merge_oversplit(self) -> int:
-        """Final pass: merge pairs of same-class instances whose overlap exceeds the threshold, repeatedly
-        (largest first), until none is left.  Returns the number of merges."""
+        """Final pass: merge pairs of same-class instances whose overlap exceeds the threshold or that
+        touch along at least ``contact_voxels`` voxels, repeatedly (largest first), until none is left.
+        Returns the number of merges."""
         merges = 0
         changed = True
         while changed:
@@ -208,10 +233,10 @@ class InstanceMap:
             for a in order:
                 if a not in self.instances:
                     continue
-                for b in self._candidates(a.lo, a.hi, a.class_name):
+                for b in self._candidates(a.lo - 1, a.hi + 1, a.class_name):
                     if b is a:
                         continue
-                    if self.score(a.keys, b.keys) > self.threshold:
+                    if self._should_merge(a, b):
                         self._absorb(a, b.keys, b.points, b.class_scores, b.class_ids, b.scores, b.keyframes)
                         self.instances.remove(b)
                         merges += 1

@@ -60,10 +60,16 @@ def depth_edges(depth_m: np.ndarray, rel: float) -> np.ndarray:
     return edges
 
 
-def dominant_depth(depth_box: np.ndarray, bin_m: float = 0.05) -> float | None:
-    """Dominant depth (m) of the valid pixels of a box crop: peak of a centre-weighted, smoothed
-    histogram (objects are centred in their boxes; background fills the corners).  None when the box
-    has no valid depth."""
+def depth_band(depth_box: np.ndarray, bin_m: float = 0.05, floor_frac: float = 0.05,
+               max_half_m: float = 1.0) -> tuple[float, float, float] | None:
+    """Dominant depth mode of a box crop and the depth interval of the surface around it.
+
+    The mode is the peak of a centre-weighted, smoothed 5 cm histogram of the valid depths (objects are
+    centred in their boxes; background fills the corners).  The interval grows from the peak while the
+    histogram stays above ``floor_frac`` of the peak (at most ``max_half_m`` each way), so an object
+    seen obliquely keeps its whole depth range and a gap in depth separates it from what is behind.
+    Returns ``(mode, lo, hi)`` in metres, or None when the box has fewer than 10 valid pixels.
+    """
     h, w = depth_box.shape
     valid = np.isfinite(depth_box) & (depth_box > 0)
     if valid.sum() < 10:
@@ -71,14 +77,29 @@ def dominant_depth(depth_box: np.ndarray, bin_m: float = 0.05) -> float | None:
     yy, xx = np.mgrid[0:h, 0:w]
     wgt = np.exp(-(((xx + 0.5) / w - 0.5) ** 2 + ((yy + 0.5) / h - 0.5) ** 2) / (2 * 0.25 ** 2))
     d = depth_box[valid]
-    lo, hi = float(d.min()), float(d.max())
-    nb = max(1, int(np.ceil((hi - lo) / bin_m)) + 1)
-    hist, edges = np.histogram(d, bins=nb, range=(lo, lo + nb * bin_m), weights=wgt[valid])
+    lo0 = float(d.min())
+    nb = max(1, int(np.ceil((float(d.max()) - lo0) / bin_m)) + 1)
+    hist, edges = np.histogram(d, bins=nb, range=(lo0, lo0 + nb * bin_m), weights=wgt[valid])
     if nb >= 3:
         hist = np.convolve(hist, [0.25, 0.5, 0.25], mode="same")
     k = int(np.argmax(hist))
-    in_bin = (d >= edges[max(0, k - 1)]) & (d <= edges[min(nb, k + 2)])
-    return float(np.median(d[in_bin])) if in_bin.any() else float(edges[k] + bin_m / 2)
+    in_peak = (d >= edges[max(0, k - 1)]) & (d <= edges[min(nb, k + 2)])
+    mode = float(np.median(d[in_peak])) if in_peak.any() else float(edges[k] + bin_m / 2)
+    thr = floor_frac * hist[k]
+    steps = int(np.ceil(max_half_m / bin_m))
+    i = k
+    while i > 0 and k - i < steps and hist[i - 1] > thr:
+        i -= 1
+    j = k
+    while j < nb - 1 and j - k < steps and hist[j + 1] > thr:
+        j += 1
+    return mode, float(edges[i]), float(edges[j + 1])
+
+
+def dominant_depth(depth_box: np.ndarray, bin_m: float = 0.05) -> float | None:
+    """Dominant depth (m) of a box crop (see :func:`depth_band`); None without valid depth."""
+    band = depth_band(depth_box, bin_m)
+    return None if band is None else band[0]
 
 
 class Segmenter(abc.ABC):
@@ -114,9 +135,9 @@ class DepthGrabCutSegmenter(Segmenter):
     """GrabCut from the box, seeded and cut by depth (weight-free)."""
 
     name = "depth_grabcut"
-    #: half-width of the foreground depth band: max(band_min_m, band_rel × mode depth)
-    band_min_m = 0.25
-    band_rel = 0.12
+    #: the foreground depth band is at least mode ± max(band_min_m, band_rel × mode depth)
+    band_min_m = 0.15
+    band_rel = 0.06
     #: beyond mode + behind_m (+ behind_rel × mode) a pixel is definite background
     behind_m = 0.4
     behind_rel = 0.1
@@ -128,73 +149,105 @@ class DepthGrabCutSegmenter(Segmenter):
         self.cv2 = cv2
 
     def segment(self, color, depth_m, detections, background=None):
-        cv2 = self.cv2
         H, W = color.shape[:2]
         edges = depth_edges(depth_m, self.conf.depth_edge_rel) if depth_m is not None else None
         bgr = np.ascontiguousarray(color[:, :, ::-1])
-        masks = []
-        for det in detections:
-            x0, y0, x1, y1 = box_pixels(det.box_xyxy, W, H)
-            out = np.zeros((H, W), dtype=bool)
-            if x1 - x0 < 4 or y1 - y0 < 4:
-                masks.append(out)
-                continue
-            # work on the box plus a margin (everything outside the box is background anyway)
-            X0, Y0 = max(0, x0 - self.margin_px), max(0, y0 - self.margin_px)
-            X1, Y1 = min(W, x1 + self.margin_px), min(H, y1 + self.margin_px)
-            gc = np.full((Y1 - Y0, X1 - X0), cv2.GC_BGD, dtype=np.uint8)
-            bx0, by0, bx1, by1 = x0 - X0, y0 - Y0, x1 - X0, y1 - Y0
-            gc[by0:by1, bx0:bx1] = cv2.GC_PR_BGD
-            seed = None
-            if depth_m is not None:
+        # Nearest object first: pixels it takes are background for the boxes behind it, so a chair
+        # in front of a sofa is not segmented as (part of) the sofa.
+        # The order uses each box's depth mode over the pixels no other box covers (when there are
+        # enough), because a big box behind a small one is dominated by the small one's pixels.
+        order = list(range(len(detections)))
+        if depth_m is not None and len(detections) > 1:
+            cover = np.zeros((H, W), dtype=np.int32)
+            rects = [box_pixels(d.box_xyxy, W, H) for d in detections]
+            for x0, y0, x1, y1 in rects:
+                cover[y0:y1, x0:x1] += 1
+
+            def near(k):
+                x0, y0, x1, y1 = rects[k]
                 dbox = depth_m[y0:y1, x0:x1]
-                bg_box = background[y0:y1, x0:x1] if background is not None else None
-                mode = dominant_depth(np.where(bg_box, 0.0, dbox) if bg_box is not None else dbox)
-                if mode is not None:
-                    band = max(self.band_min_m, self.band_rel * mode)
-                    valid = np.isfinite(dbox) & (dbox > 0)
-                    seed = valid & (np.abs(dbox - mode) <= band)
-                    behind = valid & (dbox > mode + self.behind_m + self.behind_rel * mode)
-                    if bg_box is not None:
-                        behind |= bg_box
-                        seed &= ~bg_box
-                    sub = gc[by0:by1, bx0:bx1]
-                    sub[seed] = cv2.GC_PR_FGD
-                    sub[behind] = cv2.GC_BGD
-            if seed is None:
-                # no depth in the box: colour-only GrabCut from the rectangle (the lift step will
-                # still skip it if no 3D point survives)
-                sub = gc[by0:by1, bx0:bx1]
-                ih, iw = sub.shape
-                sub[ih // 4: ih - ih // 4, iw // 4: iw - iw // 4] = cv2.GC_PR_FGD
-            roi = np.ascontiguousarray(bgr[Y0:Y1, X0:X1])
-            fg_init = (gc == cv2.GC_PR_FGD) | (gc == cv2.GC_FGD)
-            bg_init = (gc == cv2.GC_BGD) | (gc == cv2.GC_PR_BGD)
-            if fg_init.sum() >= 10 and bg_init.sum() >= 10:
-                bgd_model = np.zeros((1, 65), np.float64)
-                fgd_model = np.zeros((1, 65), np.float64)
-                try:
-                    cv2.grabCut(roi, gc, None, bgd_model, fgd_model, self.conf.grabcut_iters,
-                                cv2.GC_INIT_WITH_MASK)
-                except cv2.error as exc:  # degenerate colour models (e.g. a flat image)
-                    log.debug("grabCut failed (%s); using the depth seed", exc)
-            fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
-            fg[:by0, :] = False
-            fg[by1:, :] = False
-            fg[:, :bx0] = False
-            fg[:, bx1:] = False
-            if seed is not None:
-                box_fg = fg[by0:by1, bx0:bx1]
-                if box_fg.sum() < 0.1 * seed.sum():
-                    box_fg = seed.copy()  # GrabCut collapsed: trust the depth band
-                if bg_box is not None:
-                    box_fg &= ~bg_box
-                box_fg = self._cut_at_depth_edges(box_fg, seed, edges[y0:y1, x0:x1])
-                out[y0:y1, x0:x1] = box_fg
-            else:
-                out[Y0:Y1, X0:X1] = fg
-            masks.append(out)
+                if background is not None:
+                    dbox = np.where(background[y0:y1, x0:x1], 0.0, dbox)
+                own = cover[y0:y1, x0:x1] == 1
+                if own.sum() >= 0.1 * own.size:
+                    dbox = np.where(own, dbox, 0.0)
+                mode = dominant_depth(dbox) if dbox.size else None
+                return np.inf if mode is None else mode
+            order.sort(key=near)
+        masks: list[np.ndarray | None] = [None] * len(detections)
+        taken = np.zeros((H, W), dtype=bool) if background is None else background.copy()
+        for k in order:
+            masks[k], claimed = self._segment_one(bgr, depth_m, edges, detections[k], taken)
+            taken |= masks[k] | claimed
         return masks
+
+    def _segment_one(self, bgr, depth_m, edges, det, background) -> tuple[np.ndarray, np.ndarray]:
+        """Mask of one box, and the pixels its depth band claims (background for boxes behind it)."""
+        cv2 = self.cv2
+        H, W = bgr.shape[:2]
+        x0, y0, x1, y1 = box_pixels(det.box_xyxy, W, H)
+        out = np.zeros((H, W), dtype=bool)
+        claimed = np.zeros((H, W), dtype=bool)
+        if x1 - x0 < 4 or y1 - y0 < 4:
+            return out, claimed
+        # work on the box plus a margin (everything outside the box is background anyway)
+        X0, Y0 = max(0, x0 - self.margin_px), max(0, y0 - self.margin_px)
+        X1, Y1 = min(W, x1 + self.margin_px), min(H, y1 + self.margin_px)
+        gc = np.full((Y1 - Y0, X1 - X0), cv2.GC_BGD, dtype=np.uint8)
+        bx0, by0, bx1, by1 = x0 - X0, y0 - Y0, x1 - X0, y1 - Y0
+        gc[by0:by1, bx0:bx1] = cv2.GC_PR_BGD
+        seed = None
+        if depth_m is not None:
+            dbox = depth_m[y0:y1, x0:x1]
+            bg_box = background[y0:y1, x0:x1] if background is not None else None
+            band = depth_band(np.where(bg_box, 0.0, dbox) if bg_box is not None else dbox)
+            if band is not None:
+                mode, lo, hi = band
+                margin = max(self.band_min_m, self.band_rel * mode)
+                valid = np.isfinite(dbox) & (dbox > 0)
+                seed = valid & (dbox >= min(lo, mode - margin)) & (dbox <= max(hi, mode + margin))
+                behind = valid & (dbox > max(hi, mode + margin) + self.behind_m + self.behind_rel * mode)
+                if bg_box is not None:
+                    behind |= bg_box
+                    seed &= ~bg_box
+                sub = gc[by0:by1, bx0:bx1]
+                sub[seed] = cv2.GC_PR_FGD
+                sub[behind] = cv2.GC_BGD
+        if seed is None:
+            # no depth in the box: colour-only GrabCut from the rectangle (the lift step will
+            # still skip it if no 3D point survives)
+            sub = gc[by0:by1, bx0:bx1]
+            ih, iw = sub.shape
+            sub[ih // 4: ih - ih // 4, iw // 4: iw - iw // 4] = cv2.GC_PR_FGD
+        roi = np.ascontiguousarray(bgr[Y0:Y1, X0:X1])
+        fg_init = (gc == cv2.GC_PR_FGD) | (gc == cv2.GC_FGD)
+        bg_init = (gc == cv2.GC_BGD) | (gc == cv2.GC_PR_BGD)
+        if fg_init.sum() >= 10 and bg_init.sum() >= 10:
+            bgd_model = np.zeros((1, 65), np.float64)
+            fgd_model = np.zeros((1, 65), np.float64)
+            try:
+                cv2.grabCut(roi, gc, None, bgd_model, fgd_model, self.conf.grabcut_iters,
+                            cv2.GC_INIT_WITH_MASK)
+            except cv2.error as exc:  # degenerate colour models (e.g. a flat image)
+                log.debug("grabCut failed (%s); using the depth seed", exc)
+        fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
+        fg[:by0, :] = False
+        fg[by1:, :] = False
+        fg[:, :bx0] = False
+        fg[:, bx1:] = False
+        if seed is not None:
+            box_fg = fg[by0:by1, bx0:bx1]
+            if box_fg.sum() < 0.1 * seed.sum():
+                box_fg = seed.copy()  # GrabCut collapsed: trust the depth band
+            if bg_box is not None:
+                box_fg &= ~bg_box
+            box_fg = self._cut_at_depth_edges(box_fg, seed, edges[y0:y1, x0:x1])
+            out[y0:y1, x0:x1] = box_fg
+            claimed[y0:y1, x0:x1] = seed
+        else:
+            out[Y0:Y1, X0:X1] = fg
+        return out, claimed
+
 
     def _cut_at_depth_edges(self, fg: np.ndarray, seed: np.ndarray, edges: np.ndarray) -> np.ndarray:
         """Remove depth-edge pixels from ``fg`` and keep the connected components that hold most of the

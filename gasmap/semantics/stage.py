@@ -143,7 +143,8 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
     log.info("semantics: up = %s (%s)", np.round(up, 3).tolist(), up_source)
 
     imap = InstanceMap(conf.voxel_size_m, conf.merge_criterion,
-                       conf.merge_iou if conf.merge_criterion == "iou" else conf.merge_overlap)
+                       conf.merge_iou if conf.merge_criterion == "iou" else conf.merge_overlap,
+                       conf.merge_contact_voxels)
     skipped: Counter = Counter()
     t_det = t_seg = t_lift = t_fuse = 0.0
     n_det = n_obs = n_frames_nodet = 0
