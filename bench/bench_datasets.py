@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_datasets.py index [--frames 10000]   # open/validate cost of a big sequence
     .venv/bin/python bench/bench_datasets.py real                     # ms/frame on the shared real data
+    .venv/bin/python bench/bench_datasets.py video [--frames 300]     # sequential vs random video access
 
 ``index`` builds a SUN3D-layout folder of ``--frames`` frames (hard links to one 640×480 colour/depth/pose
 triple, so it is quick to build) and reports the time to open (index: names + poses), to validate (every
@@ -81,15 +82,50 @@ def bench_real() -> None:
               f"validate_ms={(t2 - t1) * 1e3:.0f} load_ms_per_frame={(t3 - t2) / len(seq) * 1e3:.1f}")
 
 
+def bench_video(n: int) -> None:
+    import cv2
+    import numpy as np
+
+    from gasmap.datasets.video import VideoSequence
+    tmp = Path(tempfile.mkdtemp(prefix="gasmap_bench_video_"))
+    try:
+        path = tmp / "clip.avi"
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (640, 480))
+        rng = np.random.default_rng(0)
+        base = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
+        for k in range(n):
+            writer.write(np.roll(base, k, axis=1))
+        writer.release()
+        for stride in (1, 5):
+            seq = VideoSequence(path, stride=stride)
+            t0 = time.perf_counter()
+            for _ in seq:
+                pass
+            dt = time.perf_counter() - t0
+            print(f"sequential stride={stride}: {len(seq)} frames, {dt / len(seq) * 1e3:.1f} ms/frame")
+        seq = VideoSequence(path)
+        order = rng.permutation(len(seq))[:50]
+        t0 = time.perf_counter()
+        for i in order:
+            seq[int(i)]
+        print(f"random access: {(time.perf_counter() - t0) / len(order) * 1e3:.1f} ms/frame")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="what", required=True)
     ix = sub.add_parser("index")
     ix.add_argument("--frames", type=int, default=10000)
     sub.add_parser("real")
+    vd = sub.add_parser("video")
+    vd.add_argument("--frames", type=int, default=300)
     args = ap.parse_args()
     if args.what == "index":
         bench_index(args.frames)
+    elif args.what == "video":
+        bench_video(args.frames)
     else:
         bench_real()
 

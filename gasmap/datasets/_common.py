@@ -277,6 +277,11 @@ class IndexedSequence(Sequence):
         """(width, height) of the colour images as :meth:`load` returns them (None when unknown)."""
         return None
 
+    def image_size(self) -> tuple[int, int]:
+        """(width, height) frames come out with (from the index; decodes frame 0 only when unknown)."""
+        size = self.output_size()
+        return size if size is not None else super().image_size()
+
     def frame_intrinsics(self, width: int, height: int) -> Intrinsics | None:
         """Intrinsics for one decoded frame of ``width``×``height`` (None when they do not apply)."""
         K = self.intrinsics

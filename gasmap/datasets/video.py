@@ -8,7 +8,8 @@ video (formats as for image folders).
 
 Access is lazy: one decoder stays open; asking for the next frames (sequential iteration, any stride)
 decodes forward with ``grab`` and never seeks; a jump backwards or far ahead seeks with
-``CAP_PROP_POS_FRAMES``.  The frame count comes from the container header at open time (cheap, but some
+``CAP_PROP_POS_FRAMES`` (frame-exact, but far slower than sequential reads: iterate
+when you can).  The frame count comes from the container header at open time (cheap, but some
 containers over-report it); :meth:`validate` decodes the whole stream and fails if fewer frames decode.
 """
 
