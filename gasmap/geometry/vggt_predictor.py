@@ -31,6 +31,7 @@ from typing import Sequence
 
 import numpy as np
 
+from gasmap.core.camera import Intrinsics
 from gasmap.core.transforms import invert, orthonormalize
 from gasmap.datasets.base import Frame
 from gasmap.errors import ConfigError, DependencyError, InputError, PredictorFailure
@@ -123,23 +124,17 @@ def preprocess(colors: Sequence[np.ndarray], target_width: int = 518) -> tuple[n
 
 
 def intrinsics_to_model(K: np.ndarray, g: InputGeometry) -> np.ndarray:
-    """3×3 intrinsics of the original image -> intrinsics of the model input."""
-    K = np.asarray(K, dtype=np.float64)
-    out = np.eye(3)
-    out[0, 0], out[1, 1] = K[0, 0] * g.sx, K[1, 1] * g.sy
-    out[0, 2] = (K[0, 2] + 0.5) * g.sx - 0.5
-    out[1, 2] = (K[1, 2] + 0.5) * g.sy - 0.5 - g.crop_top
+    """3×3 intrinsics of the original image -> intrinsics of the model input (resize, then crop)."""
+    out = Intrinsics.from_K(K, g.width, g.height).scaled(g.resized_width, g.resized_height).K
+    out[1, 2] -= g.crop_top
     return out
 
 
 def intrinsics_to_original(K_model: np.ndarray, g: InputGeometry) -> np.ndarray:
     """3×3 intrinsics of the model input (as VGGT predicts them) -> intrinsics of the original image."""
-    K_model = np.asarray(K_model, dtype=np.float64)
-    out = np.eye(3)
-    out[0, 0], out[1, 1] = K_model[0, 0] / g.sx, K_model[1, 1] / g.sy
-    out[0, 2] = (K_model[0, 2] + 0.5) / g.sx - 0.5
-    out[1, 2] = (K_model[1, 2] + g.crop_top + 0.5) / g.sy - 0.5
-    return out
+    K_resized = np.array(K_model, dtype=np.float64)
+    K_resized[1, 2] += g.crop_top
+    return Intrinsics.from_K(K_resized, g.resized_width, g.resized_height).scaled(g.width, g.height).K
 
 
 def map_to_original(values: np.ndarray, g: InputGeometry, interpolation: str = "nearest") -> np.ndarray:
