@@ -154,7 +154,7 @@ def load_colmap(results: Path, seq, frames: list[dict]) -> MethodData:
     sfm = results / "colmap" / "sfm"
     names_csv = sfm / "image_names.csv"
     if not names_csv.is_file():
-        md.points_reason = "colmap/sfm has no model (SfM failed or registered nothing)"
+        md.points_reason = md.na["trajectory"] = "colmap/sfm has no model (SfM failed or registered nothing)"
         return md
     try:
         from gasmap.geometry.colmap import read_text_model
@@ -162,7 +162,7 @@ def load_colmap(results: Path, seq, frames: list[dict]) -> MethodData:
         with open(names_csv, newline="") as fh:
             rows = {r["sfm_name"]: int(r["frame_index"]) for r in csv.DictReader(fh)}
     except (GasmapError, KeyError, ValueError) as exc:
-        md.points_reason = f"cannot read the COLMAP model ({exc})"
+        md.points_reason = md.na["trajectory"] = f"cannot read the COLMAP model ({exc})"
         return md
     ok = [i for i, n in enumerate(model.image_names) if n in rows and np.all(np.isfinite(model.cam_from_world[i]))]
     md.frame_index = np.array([rows[model.image_names[i]] for i in ok], dtype=np.int64)
