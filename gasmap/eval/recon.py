@@ -18,7 +18,7 @@ Reference sets (what "complete" means):
   under furniture and the backs of objects (never observed) would count as "missed" and completion would
   measure the camera path, not the method.
 - Real RGB-D data (:func:`fused_depth_reference`): GT depth of the same keyframes back-projected with the
-  GT poses, voxel-downsampled (default 1 cm).  It inherits the sensor noise, so accuracy against it has a
+  GT poses, voxel-downsampled (1 cm by default; the stage uses 2 cm).  It inherits the sensor noise, so accuracy against it has a
   floor of about the depth noise (≈1 cm at 2–3 m for Kinect-class sensors).
 
 Nearest neighbours come from :class:`scipy.spatial.cKDTree`.

@@ -16,8 +16,10 @@ the ground truth first:
 When the camera centres are degenerate (a straight or very short path, where evo's Umeyama refuses),
 the alignment also uses the camera axes (``alignment_method`` says which was used).
 
-The alignments are returned as 4×4 matrices so other stages can evaluate their outputs in the GT frame:
-``gt_from_world_se3`` and ``gt_from_world_sim3`` (``[sR t; 0 1]``).
+The alignments are returned as 4×4 matrices: ``gt_from_world_se3`` and ``gt_from_world_sim3``
+(``[sR t; 0 1]``) are the ones the ATE uses (camera centres, as evo does); ``gt_from_world_se3_pose`` /
+``gt_from_world_sim3_pose`` also use the camera orientations (:func:`pose_alignment`) and are the ones to
+bring maps and objects into the GT frame (a centres-only rotation is ill-determined on short paths).
 """
 
 from __future__ import annotations
@@ -106,6 +108,8 @@ def trajectory_metrics(est_world_from_cam, gt_world_from_cam, timestamps=None) -
         "alignment_method": method,
         "gt_from_world_se3": T_se3.tolist(),
         "gt_from_world_sim3": T_sim3.tolist(),
+        "gt_from_world_se3_pose": pose_alignment(est, gt, False).tolist(),
+        "gt_from_world_sim3_pose": pose_alignment(est, gt, True).tolist(),
     }
 
 
@@ -127,20 +131,36 @@ def _align(traj_est, traj_gt, est: np.ndarray, gt: np.ndarray, with_scale: bool)
     except GeometryException:
         pass
 
-    def extent(poses):
-        c = poses[:, :3, 3]
-        return max(float(np.linalg.norm(c - c.mean(0), axis=1).max()), 1e-3)
+    log.info("trajectory is degenerate for position-only alignment; aligned camera centres + axes")
+    return pose_alignment(est, gt, with_scale), "umeyama_positions_and_axes"
+
+
+def pose_alignment(est_world_from_cam: np.ndarray, gt_world_from_cam: np.ndarray, with_scale: bool,
+                   axis_length_m: float = 1.0) -> np.ndarray:
+    """``gt_from_world`` from camera centres **and** orientations (Umeyama on the centres plus one point
+    ``axis_length_m`` along each camera axis; for Sim(3) the estimate's axis length is divided by the
+    position-only scale so the augmentation does not bias it).
+
+    Position-only alignment leaves the rotation about a short or straight path poorly determined: a 1°
+    error there moves a wall 3 m away by 5 cm, which would be charged to the reconstruction.  Use this one
+    to bring maps into the GT frame."""
+    est = np.asarray(est_world_from_cam, dtype=np.float64)
+    gt = np.asarray(gt_world_from_cam, dtype=np.float64)
+    L_gt = float(axis_length_m)
+    L_est = L_gt
+    if with_scale:
+        c_e, c_g = est[:, :3, 3], gt[:, :3, 3]
+        spread_e = float(np.sqrt(((c_e - c_e.mean(0)) ** 2).sum(1).mean()))
+        spread_g = float(np.sqrt(((c_g - c_g.mean(0)) ** 2).sum(1).mean()))
+        if spread_e > 1e-9 and spread_g > 1e-9:
+            L_est = L_gt * spread_e / spread_g
 
     def augmented(poses, length):
         c = poses[:, :3, 3]
         return np.concatenate([c] + [c + length * poses[:, :3, k] for k in range(3)])
 
-    # SE(3): one metric length (the GT's) for both; Sim(3): each trajectory's own extent.
-    src = augmented(est, extent(est) if with_scale else extent(gt))
-    dst = augmented(gt, extent(gt))
-    s, R, t = umeyama(src, dst, with_scale=with_scale)
-    log.info("trajectory is degenerate for position-only alignment; aligned camera centres + axes")
-    return sim3_matrix(s, R, t), "umeyama_positions_and_axes"
+    s, R, t = umeyama(augmented(est, L_est), augmented(gt, L_gt), with_scale=with_scale)
+    return sim3_matrix(s, R, t)
 
 
 def associate_by_frame(est_frame_index, gt_world_from_cam_by_index) -> np.ndarray:

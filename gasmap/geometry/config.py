@@ -140,6 +140,9 @@ class LoopConfig:
     min_similarity: float = field(default=0.6, metadata={
         "help": "appearance: cosine similarity of the global descriptors needed (with proximity: either)"})
     max_candidates: int = field(default=3, metadata={"help": "candidates verified per keyframe"})
+    skip_after_loop: int = field(default=5, metadata={
+        "help": "after an accepted loop, skip this many keyframes before verifying again (bounds the cost)"})
+    max_loops: int = field(default=200, metadata={"help": "verified loop edges at most"})
     orb_features: int = field(default=1000, metadata={"help": "ORB keypoints per keyframe for verification"})
     min_inliers: int = field(default=25, metadata={"help": "3D-3D RANSAC inliers needed to accept a loop"})
     ransac_threshold_m: float = field(default=0.04, metadata={"help": "RANSAC inlier distance (3D)"})

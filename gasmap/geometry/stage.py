@@ -1,0 +1,289 @@
+"""The geometry stage: frames.csv -> poses, keyframe store, dense map, COLMAP model, metrics.
+
+``python -m gasmap.geometry --scene SCENE_JSON --frames frames.csv -o OUT --conf GEOMETRY_JSON``
+
+Pipeline: :class:`~gasmap.geometry.engine.TripletEngine` (front end: windows, chaining, scale, ICP,
+failures) -> :func:`~gasmap.geometry.loop.close_loops` (loop edges + Open3D pose graph) ->
+:func:`~gasmap.geometry.fusion.fuse` (keyframe store with refined poses, TSDF mesh, deduplicated map, GLB)
+-> evaluation against ground truth where the sequence has it.
+
+Outputs in OUT (written through :func:`gasmap.io.staged_dir`: all or nothing): ``trajectory.tum``
+(world_from_cam per keyframe), ``cam_from_world.npz`` (``cam_from_world`` K×4×4, ``timestamps``,
+``frame_index``), ``keyframes/kf_NNNNNN.npz``, ``mesh.ply``, ``map.ply``, ``map.glb``, ``colmap/`` (text
+model), ``windows.csv`` (per-window diagnostics), ``alignment.json`` (with GT: ``gt_from_world`` SE(3)
+and Sim(3)), ``metrics.json`` and ``config.json`` (the resolved geometry config).
+
+Evaluation (metrics.json): ATE/RPE after and before loop closure (:mod:`gasmap.eval.trajectory`); the map
+(``map.ply``) brought into the GT frame with ``gt_from_world`` (SE(3) for metric predictors, Sim(3)
+otherwise) and compared with a reference (:mod:`gasmap.eval.recon`): the visible part of
+``<scene>/gt/mesh.ply`` when the scene has one (synthetic), else GT depth fused with GT poses over the same
+keyframes; ``recon_reference`` names which.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Sequence as Seq
+
+import numpy as np
+
+from gasmap.core.transforms import invert, transform_points
+from gasmap.errors import InputError
+from gasmap.io import staged_dir, write_json, write_tum
+from gasmap.scenes import SceneSpec
+
+log = logging.getLogger(__name__)
+
+
+def set_threads(n: int) -> None:
+    """OpenMP threads of Open3D: only effective before Open3D is first imported."""
+    if "open3d" in sys.modules:
+        return
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, int(n))))
+
+
+def resolve_predictor(conf, modality: str, has_depth: bool) -> str:
+    """``auto`` -> ``rgbd`` for RGB-D scenes; for monocular ones ``vggt`` when its package imports and
+    weights are configured, else ``mono_mvs``."""
+    name = conf.predictor
+    if name == "auto":
+        if modality == "rgbd":
+            name = "rgbd"
+        else:
+            name = "mono_mvs"
+            if conf.vggt.weights:
+                try:
+                    import vggt  # noqa: F401
+                    name = "vggt"
+                except ImportError:
+                    log.info("vggt weights configured but the vggt package is not importable: using mono_mvs")
+    if name == "rgbd" and not has_depth:
+        raise InputError("geometry.predictor rgbd needs depth, but the sequence has none",
+                         fix="set the scene's modality to mono (or geometry.predictor to mono_mvs)")
+    return name
+
+
+def _select(seq, rows, frames_csv: Path):
+    infos = []
+    for lineno, row in enumerate(rows, 2):
+        i = row["index"]
+        if not 0 <= i < len(seq):
+            raise InputError(f"frame index {i} outside the sequence's {len(seq)} frames", frames_csv, lineno,
+                             "re-run the subsample stage for this scene")
+        info = seq.infos[i]
+        if row["frame_id"] and str(row["frame_id"]) != str(info.frame_id):
+            raise InputError(f"frame {i} is {info.frame_id!r} in the sequence but {row['frame_id']!r} here",
+                             frames_csv, lineno, "frames.csv belongs to another sequence: re-run subsample")
+        infos.append(info)
+    idx = [i.index for i in infos]
+    if len(set(idx)) != len(idx) or idx != sorted(idx):
+        raise InputError("frame indices must be strictly increasing", frames_csv,
+                         fix="re-run the subsample stage")
+    return infos
+
+
+def _gt_views(seq, infos, max_depth_m):
+    for info in infos:
+        fr = seq.load(info)
+        if fr.depth_m is None or info.world_from_cam is None:
+            continue
+        K = (fr.intrinsics or seq.intrinsics).K
+        d = np.where(fr.depth_m <= max_depth_m, fr.depth_m, 0).astype(np.float32)
+        yield K, info.world_from_cam, d
+
+
+def evaluate(seq, scene: SceneSpec, kf_infos, est_before, est_after, metric: bool, map_xyz, conf) -> tuple[dict, dict]:
+    """Trajectory and reconstruction metrics against ground truth; returns ``(metrics, alignment)``."""
+    from gasmap.eval.recon import fused_depth_reference, recon_metrics, visible_mesh_reference
+    from gasmap.eval.trajectory import trajectory_metrics
+
+    out: dict = {}
+    if len(kf_infos) < 3 or any(i.world_from_cam is None for i in kf_infos):
+        return {"gt": False}, {}
+    gt = np.stack([i.world_from_cam for i in kf_infos])
+    ts = np.array([i.timestamp for i in kf_infos])
+    after = trajectory_metrics(est_after, gt, ts)
+    before = trajectory_metrics(est_before, gt, ts)
+    for k in ("ate_rmse_m", "ate_sim3_rmse_m", "sim3_scale", "rpe_trans_m", "rpe_rot_deg", "rpe_trans_sim3_m"):
+        out[k] = after[k]
+    out["ate_rmse_before_loop_m"] = before["ate_rmse_m"]
+    out["ate_sim3_rmse_before_loop_m"] = before["ate_sim3_rmse_m"]
+    out["alignment_method"] = after["alignment_method"]
+    alignment = {"gt_from_world_se3": after["gt_from_world_se3_pose"],
+                 "gt_from_world_sim3": after["gt_from_world_sim3_pose"],
+                 "ate_gt_from_world_se3": after["gt_from_world_se3"],
+                 "ate_gt_from_world_sim3": after["gt_from_world_sim3"],
+                 "sim3_scale": after["sim3_scale"], "num_poses": after["num_poses"],
+                 "metric": bool(metric),
+                 "note": "p_gt = gt_from_world @ p_world.  gt_from_world_*: camera centres + orientations "
+                         "(use these for maps/objects: se3 for metric predictors, sim3 otherwise); "
+                         "ate_*: centres only, as the ATE uses"}
+    T = np.array(after["gt_from_world_se3_pose"] if metric else after["gt_from_world_sim3_pose"])
+    out["recon_alignment"] = "se3" if metric else "sim3"
+    mesh = Path(scene.path) / "gt" / "mesh.ply"
+    try:
+        if mesh.is_file():
+            ref = visible_mesh_reference(mesh, _gt_views(seq, kf_infos, conf.max_depth_m), spacing_m=0.01,
+                                         max_depth_m=conf.max_depth_m)
+            out["recon_reference"] = "gt_mesh_visible_from_keyframes"
+        elif seq.has_depth:
+            ref = fused_depth_reference(_gt_views(seq, kf_infos, conf.max_depth_m), voxel_m=0.02)
+            out["recon_reference"] = "gt_depth_fused_with_gt_poses"
+        else:
+            ref = None
+            out["recon_reference"] = "none"
+        if ref is not None and len(map_xyz):
+            rm = recon_metrics(transform_points(T, map_xyz), ref, threshold_m=0.05)
+            out.update(rm)
+    except InputError as exc:
+        log.warning("reconstruction evaluation skipped: %s", exc)
+        out["recon_reference"] = f"failed: {exc}"
+    out["gt"] = True
+    return out, alignment
+
+
+def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path:
+    """Run the geometry stage on the frames of ``frames_csv``; returns ``out``."""
+    from gasmap.geometry.engine import TripletEngine, write_windows_csv
+    from gasmap.geometry.fusion import fuse
+    from gasmap.geometry.loop import close_loops, global_descriptor
+    from gasmap.geometry.predictor import get_predictor
+    from gasmap.config import to_dict
+    from gasmap.subsample import read_frames_csv
+
+    set_threads(conf.num_threads)
+    out = Path(out)
+    frames_csv = Path(frames_csv)
+    t_start = time.perf_counter()
+    seq = scene.open()
+    rows = read_frames_csv(frames_csv)
+    infos = _select(seq, rows, frames_csv)
+    if len(infos) < 2:
+        raise InputError(f"{len(infos)} frame(s) listed; the geometry stage needs at least 2", frames_csv,
+                         fix="lower subsample.stride")
+    name = resolve_predictor(conf, scene.modality, seq.has_depth)
+    predictor = get_predictor(name, conf)
+    intr = seq.intrinsics
+    K = intr.K if intr is not None else None
+    log.info("geometry: %s, %d keyframes, predictor %s", scene.scene, len(infos), name)
+    seconds: dict[str, float] = {}
+
+    with staged_dir(out) as tmp:
+        work = tmp / "_work"
+        descriptors: list[np.ndarray] = []
+        engine = TripletEngine(predictor, conf, work / "keyframes", K,
+                               on_keyframe=lambda fr, rec, d, K_: descriptors.append(global_descriptor(fr.color)))
+        t0 = time.perf_counter()
+        res = engine.run((seq.load(i) for i in infos), total=len(infos))
+        seconds["frontend"] = time.perf_counter() - t0
+        seconds.update({f"frontend_{k}": v for k, v in res.seconds.items()})
+        before = np.stack([k.world_from_cam for k in res.keyframes])
+
+        t0 = time.perf_counter()
+        loop_info: dict = {"loop_closure": bool(conf.loop_closure)}
+        after = before
+        if conf.loop_closure:
+            after, li = close_loops(res.keyframes, res.edges, np.stack(descriptors), conf)
+            loop_info.update(li)
+        seconds["loop_closure"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        fused = fuse([k.path for k in res.keyframes], after, tmp, conf)
+        seconds["fusion"] = time.perf_counter() - t0
+        shutil.rmtree(work, ignore_errors=True)
+
+        cam_from_world = np.stack([invert(T) for T in after])
+        stamps = np.array([k.timestamp for k in res.keyframes])
+        frame_index = np.array([k.frame_index for k in res.keyframes], dtype=np.int64)
+        write_tum(tmp / "trajectory.tum", stamps, after)
+        write_tum(tmp / "trajectory_before_loop.tum", stamps, before)
+        np.savez(tmp / "cam_from_world.npz", cam_from_world=cam_from_world, timestamps=stamps,
+                 frame_index=frame_index)
+        write_windows_csv(tmp / "windows.csv", res.windows)
+
+        t0 = time.perf_counter()
+        colmap_status = _write_colmap(tmp / "colmap", seq, infos, res.keyframes, cam_from_world, fused, K)
+        seconds["colmap_export"] = time.perf_counter() - t0
+        seconds["total_geometry"] = time.perf_counter() - t_start
+
+        kf_infos = [seq.infos[k.frame_index] for k in res.keyframes]
+        t0 = time.perf_counter()
+        evaluation, alignment = evaluate(seq, scene, kf_infos, before, after, res.metric, fused.map_xyz, conf)
+        seconds["evaluation"] = time.perf_counter() - t0
+        if alignment:
+            write_json(tmp / "alignment.json", alignment)
+
+        n_kf = len(res.keyframes)
+        metrics = {
+            "scene": scene.scene, "predictor": name, "metric": res.metric,
+            "frames_listed": len(infos), "keyframes": n_kf,
+            "keyframes_per_s": n_kf / max(seconds["total_geometry"], 1e-9),
+            "frontend_keyframes_per_s": n_kf / max(seconds["frontend"], 1e-9),
+            "failures": res.failures,
+            "dropped": sum(1 for w in res.windows if w.status == "dropped"),
+            "relocalised": sum(1 for w in res.windows if w.status == "relocalised"),
+            "icp_rejected": sum(1 for w in res.windows if w.icp_status == "rejected"),
+            "segments": res.segments,
+            "map_points": fused.map_points, "mesh_vertices": fused.mesh_vertices,
+            "mesh_triangles": fused.mesh_triangles, "colmap_export": colmap_status,
+            **{k: v for k, v in loop_info.items() if k != "loops"},
+            **evaluation,
+            "seconds": seconds,
+        }
+        if hasattr(predictor, "stats"):
+            metrics["predictor_stats"] = dict(predictor.stats)
+        write_json(tmp / "metrics.json", metrics)
+        if loop_info.get("loops"):
+            write_json(tmp / "loops.json", loop_info["loops"])
+        write_json(tmp / "config.json", to_dict(conf))
+    log.info("geometry: %d keyframes, %.2f keyframes/s%s", n_kf, metrics["keyframes_per_s"],
+             f", ATE {metrics['ate_rmse_m'] * 100:.2f} cm" if "ate_rmse_m" in metrics else "")
+    return out
+
+
+def _write_colmap(folder: Path, seq, infos, keyframes, cam_from_world, fused, K) -> str:
+    """Our result as a COLMAP text model (gasmap.geometry.colmap.write_text_model)."""
+    try:
+        from gasmap.geometry.colmap import write_text_model
+    except ImportError as exc:
+        log.warning("COLMAP export skipped: %s", exc)
+        return f"skipped: {exc}"
+    names = []
+    for k in keyframes:
+        info = seq.infos[k.frame_index]
+        names.append(info.color_path.name if info.color_path is not None else f"{k.frame_id}.png")
+    if len(set(names)) != len(names):
+        names = [f"{k.kf:06d}_{n}" for k, n in zip(keyframes, names)]
+    Ks = []
+    for p in fused.keyframe_paths:
+        with np.load(p) as z:
+            Ks.append(z["K"])
+            H, W = z["depth_m"].shape
+    xyz, rgb = fused.map_xyz, fused.map_rgb
+    if len(xyz) > 200_000:
+        sel = np.random.default_rng(0).choice(len(xyz), 200_000, replace=False)
+        xyz, rgb = xyz[sel], rgb[sel]
+    write_text_model(folder, np.stack(Ks), cam_from_world, names, W, H, xyz, rgb)
+    return "ok"
+
+
+def main(argv: Seq[str] | None = None) -> int:
+    from gasmap.cli import add_conf_argument, conf_from_args
+
+    parser = argparse.ArgumentParser(prog="gasmap geometry", description=__doc__.splitlines()[0])
+    parser.add_argument("--scene", required=True, help="scene spec as JSON (scene, path, layout, modality, intrinsics)")
+    parser.add_argument("--frames", required=True, type=Path, help="frames.csv from the subsample stage")
+    parser.add_argument("-o", "--output", required=True, type=Path, help="output folder")
+    add_conf_argument(parser, "geometry")
+    args = parser.parse_args(argv)
+    spec = SceneSpec.from_json(args.scene)
+    conf = conf_from_args(args, "geometry")
+    set_threads(conf.num_threads)
+    run(spec, args.frames, args.output, conf)
+    return 0
