@@ -8,7 +8,9 @@ writes
   "semantics": {...}, "floorplan": {...}, "reference": {...}, "runtime": {...}, "na_reasons": {...}}``;
   ``gasmap`` and ``orb_baseline`` hold exactly the keys of :data:`COMPARED_KEYS` (the names of
   ``geometry/metrics.json``), ``null`` where a value is missing and ``na_reasons[method][key]`` says why;
-* ``OUT/summary.csv`` — one row per method with the compared metrics.
+* ``OUT/summary.csv`` — one row per method with the compared metrics;
+* ``OUT/trajectory.png``, ``OUT/completion.png``, ``OUT/runtime.png`` — the figures, also as files (for
+  ``report(...)`` entries with the captions in ``workflow/report/``).
 
 Trajectory metrics, rates and failure counts are taken from the stages' own ``metrics.json`` (gasmap:
 ``geometry/``, baseline: ``baseline/``).  The reconstruction metrics are recomputed here for every method
@@ -438,6 +440,9 @@ def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfi
         (tmp / "report.html").write_text(page, encoding="utf-8")
         write_json(tmp / "metrics.json", out_metrics)
         _write_summary_csv(tmp / "summary.csv", spec.scene, table)
+        for name, png in figs.items():          # the figures also as files, for `snakemake --report`
+            if png is not None:
+                (tmp / f"{name}.png").write_bytes(png)
     log.info("report for %s written to %s (%.1f s)", spec.scene, out, time.perf_counter() - t0)
     return Path(out)
 
