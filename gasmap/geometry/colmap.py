@@ -653,8 +653,10 @@ def bundle_adjust(K: np.ndarray, cam_from_world: np.ndarray, observations: np.nd
                              params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
     rec.add_camera_with_trivial_rig(camera)
     tracks: dict[int, list] = {}
+    order = np.argsort(img_idx, kind="stable")
+    bounds = np.searchsorted(img_idx[order], np.arange(len(poses) + 1))
     for i in range(len(poses)):
-        rows = np.flatnonzero(img_idx == i)
+        rows = order[bounds[i]:bounds[i + 1]]
         image = pycolmap.Image(name=f"{i:06d}", keypoints=obs[rows, 2:4], camera_id=1, image_id=i + 1)
         rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(poses[i, :3, :]))
         for k, r in enumerate(rows):
