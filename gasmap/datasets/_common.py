@@ -149,7 +149,8 @@ def read_pose(path: Path, allow_invalid: bool = False) -> np.ndarray | None:
             raise InputError(f"cannot read ({exc})", path) from None
         if _NONFINITE.search(text):
             return None
-    return read_matrix(path, (4, 4), rigid=True)
+    # parsed here, checked by check_rigid: read_matrix(rigid=True) would "repair" a reflection into a rotation
+    return check_rigid(read_matrix(path, (4, 4)), path)
 
 
 def check_K(K: np.ndarray, path: Path | str) -> None:
@@ -390,7 +391,8 @@ def check_rigid(M: np.ndarray, path: Path | str, line: int | None = None) -> np.
     if not np.all(np.isfinite(M)):
         raise InputError("non-finite pose (nan/inf)", path, line, "fix or remove this frame's pose")
     R = M[:3, :3]
-    if np.allclose(R @ R.T, np.eye(3), atol=1e-2):
+    # re-orthonormalise poses stored with few digits, never a reflection (det -1) into a rotation
+    if np.allclose(R @ R.T, np.eye(3), atol=1e-2) and np.linalg.det(R) > 0:
         M[:3, :3] = orthonormalize(R)
     if not is_rigid(M, tol=1e-2):
         raise InputError("pose is not a rigid transform (rotation not orthonormal with det +1, or last row "

@@ -77,7 +77,7 @@ def _malformed_pose(tmp):
 def _non_rigid_pose(tmp):
     root = make_sun3d(tmp / "s")
     write_matrix(root / "frame-000007.pose.txt", np.diag([2.0, 1, 1, 1]))
-    return [root], "frame-000007.pose.txt: not a rigid transform"
+    return [root], "frame-000007.pose.txt: pose is not a rigid transform"
 
 
 def _zero_rotation_pose(tmp):
@@ -163,3 +163,10 @@ def test_good_input_json(tmp_path):
     assert (s["width"], s["height"]) == (8, 6)
     assert s["intrinsics"] == {"fx": 4.0, "fy": 5.0, "cx": 3.5, "cy": 2.5, "width": 8, "height": 6}
     assert s["depth_per_metre"] == 6553.5 and s["warnings"] == []
+
+
+def test_reflected_pose_is_refused(tmp_path):
+    root = make_sun3d(tmp_path / "s")
+    write_matrix(root / "frame-000008.pose.txt", np.diag([1.0, 1.0, -1.0, 1.0]))
+    proc = inspect_cli(root)
+    assert proc.returncode == 1 and "frame-000008.pose.txt: pose is not a rigid transform" in proc.stderr
