@@ -346,9 +346,9 @@ class IndexedSequence(Sequence):
         if K is None:
             warnings.append("no intrinsics known (pass --intrinsics fx,fy,cx,cy,width,height or add an "
                             "intrinsics file); predictors will have to estimate them")
-        elif sizes and self._intrinsics_override is None and (K.width, K.height) not in sizes \
-                and self.output_size() is None:
-            warnings.append(f"intrinsics are for {K.width}x{K.height} but no image has that size")
+        elif sizes and (K.width, K.height) not in sizes and self.output_size() is None:
+            warnings.append(f"intrinsics are for {K.width}x{K.height} but no image has that size: no frame "
+                            "gets intrinsics")
         warnings.extend(self.extra_checks())
         return warnings
 

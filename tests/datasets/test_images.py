@@ -112,3 +112,13 @@ def test_exif_orientation_png_webp(tmp_path, ext):
     frame = ImageFolderSequence(tmp_path)[0]
     hdr = read_header(path)
     assert (hdr.width, hdr.height) == (6, 8) == (frame.color.shape[1], frame.color.shape[0])
+
+
+def test_override_for_another_size_is_reported(tmp_path):
+    from gasmap.core.camera import Intrinsics
+    root = make_folder(tmp_path / "o")
+    seq = ImageFolderSequence(root, intrinsics=Intrinsics(10, 10, 5, 5, 20, 12))
+    assert any("intrinsics are for 20x12 but no image has that size" in w for w in seq.validate())
+    assert seq[0].intrinsics is None
+    seq = ImageFolderSequence(root, intrinsics=Intrinsics(4, 4, 3.5, 2.5, 8, 6))
+    assert seq[0].intrinsics == Intrinsics(4, 4, 3.5, 2.5, 8, 6) and seq.validate() == []
