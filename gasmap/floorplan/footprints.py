@@ -72,7 +72,7 @@ def footprint_polygon(points_floor: np.ndarray, res: float, sigma_m: float, thre
     hull = MultiPoint(kept).convex_hull
     if hull.geom_type != "Polygon" or hull.area <= 0:
         return None
-    return hull
+    return hull.simplify(1e-3)  # drop the near-collinear hull vertices of lattice-like points
 
 
 def object_footprint(obj: dict, points_floor: np.ndarray, conf) -> ObjectFootprint | None:

@@ -136,8 +136,14 @@ def polygon_coords(poly) -> list[list[float]]:
         return []
     if isinstance(poly, MultiPoint):
         poly = poly.convex_hull
-    coords = np.asarray(poly.exterior.coords)[:-1]
-    return [[round(float(x), 4), round(float(y), 4)] for x, y in coords]
+    out: list[list[float]] = []
+    for x, y in np.asarray(poly.exterior.coords)[:-1]:
+        p = [round(float(x), 4), round(float(y), 4)]
+        if not out or p != out[-1]:  # rounding can make neighbours equal
+            out.append(p)
+    while len(out) > 1 and out[-1] == out[0]:
+        out.pop()
+    return out
 
 
 def rounded_area(poly) -> float:
