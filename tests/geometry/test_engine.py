@@ -1,0 +1,211 @@
+"""Triplet engine conventions on hand-composed poses, scale estimation, ICP rejection, failure handling."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from gasmap.core.camera import Intrinsics
+from gasmap.core.transforms import invert, make_T
+from gasmap.datasets.base import Frame, FrameInfo
+from gasmap.errors import InputError, PredictorFailure
+from gasmap.geometry.config import GeometryConfig
+from gasmap.geometry.engine import (TripletEngine, chain, confidence_filter, estimate_scale, frame_cloud,
+                                    mean_pose, read_windows_csv, refine_icp, write_windows_csv)
+from gasmap.geometry.predictor import Predictor, WindowPrediction
+from gasmap.io import read_keyframe
+
+
+def _T(rx, ry, rz, t):
+    return make_T(Rotation.from_euler("xyz", [rx, ry, rz], degrees=True).as_matrix(), t)
+
+
+def test_chain_is_T_prev_times_E_inverse():
+    world_from_first = _T(5, -10, 30, [1.0, 2.0, 0.5])
+    world_from_new = _T(-3, 20, 10, [1.3, 1.8, 0.7])
+    E = invert(world_from_new) @ world_from_first          # cam_new_from_first, what a predictor returns
+    assert np.allclose(chain(world_from_first, E), world_from_new, atol=1e-12)
+    # a point seen in the new camera lands at the same world point either way
+    p_new = np.array([0.1, -0.2, 2.0, 1.0])
+    assert np.allclose(chain(world_from_first, E) @ p_new, world_from_first @ invert(E) @ p_new)
+    # an up-to-scale predictor returns E with translation / s; chain(..., s) undoes it
+    E_pred = E.copy()
+    E_pred[:3, 3] /= 2.5
+    assert np.allclose(chain(world_from_first, E_pred, 2.5), world_from_new, atol=1e-12)
+
+
+def test_mean_pose_of_two_rotations_about_one_axis():
+    A = _T(0, 0, 10, [0, 0, 0])
+    B = _T(0, 0, 30, [2, 0, 0])
+    M = mean_pose([A, B])
+    assert np.allclose(M[:3, :3], Rotation.from_euler("z", 20, degrees=True).as_matrix(), atol=1e-9)
+    assert np.allclose(M[:3, 3], [1, 0, 0])
+
+
+def test_estimate_scale_known_factor_with_outliers():
+    rng = np.random.default_rng(1)
+    pred = rng.uniform(0.5, 3.0, size=(2, 30, 40)).astype(np.float32)
+    ref = 2.5 * pred
+    ref[0, :3] = rng.uniform(0.1, 10, size=(3, 40))       # 5% garbage
+    ref[1, :, :5] = 0                                      # invalid pixels are ignored
+    s, info = estimate_scale(list(ref), list(pred), min_pixels=100)
+    assert s == pytest.approx(2.5, rel=1e-6)
+    assert info["scale_method"] == "depth_ratio"
+
+
+def test_estimate_scale_falls_back_to_shared_translation():
+    # two shared frames 0.6 m apart in the world; the prediction puts them 0.2 apart -> s = 3
+    ref_poses = [np.eye(4), make_T(np.eye(3), [0.6, 0, 0])]
+    pred = [np.eye(4), invert(make_T(np.eye(3), [0.2, 0, 0]))]   # cam_from_first
+    no_depth = [np.zeros((4, 4), np.float32)] * 2
+    s, info = estimate_scale(no_depth, no_depth, ref_poses, pred, min_pixels=10)
+    assert s == pytest.approx(3.0)
+    assert info["scale_method"] == "translation_ratio"
+    with pytest.raises(PredictorFailure, match="cannot estimate the window scale"):
+        estimate_scale(no_depth, no_depth, min_pixels=10)
+
+
+def test_confidence_filter_drops_lowest_percentile():
+    depth = np.ones((2, 5), np.float32)
+    depth[1, 4] = 0                                            # invalid, not counted
+    conf = np.array([[1, 2, 3, 4, 5], [6, 7, 8, 9, 0]], np.float32)
+    out = confidence_filter(depth, conf, 50.0)                 # median of 1..9 is 5
+    assert (out[0, :4] == 0).all() and (out[0, 4] == 1) and (out[1, :4] == 1).all()
+    assert np.array_equal(confidence_filter(depth, conf, 0.0), depth)
+
+
+def _box_depth(world_from_cam, K, W=64, H=48):
+    """Depth of a camera inside a 4×3×3 m box room (ray casting against the six walls)."""
+    us, vs = np.meshgrid(np.arange(W), np.arange(H))
+    rays = np.stack([(us - K[0, 2]) / K[0, 0], (vs - K[1, 2]) / K[1, 1], np.ones_like(us, float)], -1)
+    R, c = world_from_cam[:3, :3], world_from_cam[:3, 3]
+    d_world = rays @ R.T
+    lo, hi = np.array([-2.0, -1.5, -1.5]), np.array([2.0, 1.5, 1.5])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (lo - c) / d_world
+        t2 = (hi - c) / d_world
+    t = np.where(t1 > 0, t1, np.inf)
+    t = np.minimum(t, np.where(t2 > 0, t2, np.inf)).min(-1)
+    return t.astype(np.float32)                                 # z-depth since rays have z = 1
+
+
+class FakeMonoPredictor(Predictor):
+    """Up-to-scale predictor that knows the truth: exact poses and depth, each window at a random scale.
+    Raises PredictorFailure for windows containing ``fail_frames`` (except in 2-frame relocalisation
+    windows when ``reloc_ok``)."""
+
+    name = "fake"
+    metric = False
+
+    def __init__(self, truth, K, fail_frames=(), reloc_ok=True, seed=0):
+        self.truth, self.Kmat = truth, K
+        self.fail, self.reloc_ok = set(fail_frames), reloc_ok
+        self.rng = np.random.default_rng(seed)
+        self.calls = []
+
+    def predict(self, frames, K):
+        idx = [f.index for f in frames]
+        self.calls.append(idx)
+        if self.fail & set(idx) and not (self.reloc_ok and len(frames) == 2 and idx[-1] in self.fail):
+            raise PredictorFailure(f"injected failure in window {idx}")
+        s = float(self.rng.uniform(0.3, 3.0))                  # the window's unknown scale
+        first = self.truth[idx[0]]
+        E = np.stack([invert(self.truth[i]) @ first for i in idx])
+        E[:, :3, 3] /= s
+        depth = np.stack([f.depth_m / s for f in frames])
+        return WindowPrediction(cam_from_first=E, K=np.tile(self.Kmat, (len(frames), 1, 1)), depth_m=depth,
+                                conf=np.ones_like(depth), metric=False)
+
+
+def _frames(n=8, W=64, H=48):
+    K = np.array([[50.0, 0, W / 2 - 0.5], [0, 50.0, H / 2 - 0.5], [0, 0, 1]])
+    truth = [_T(0, 8 * i, 2 * i, [0.15 * i, 0.02 * i, 0.0]) for i in range(n)]
+    rng = np.random.default_rng(0)
+    frames = []
+    for i, T in enumerate(truth):
+        info = FrameInfo(i, f"f{i}", i / 30, None, None, T)
+        color = rng.integers(0, 255, size=(H, W, 3), dtype=np.uint8)
+        frames.append(Frame(info, color, _box_depth(T, K, W, H), Intrinsics.from_K(K, W, H)))
+    return frames, truth, K
+
+
+def test_engine_recovers_trajectory_from_up_to_scale_windows(tmp_path):
+    frames, truth, K = _frames()
+    pred = FakeMonoPredictor(truth, K)
+    conf = GeometryConfig(conf_percentile=0.0, icp=False)      # exact chaining; ICP is checked below
+    res = TripletEngine(pred, conf, tmp_path / "kf", K).run(frames)
+    assert [c for c in pred.calls[:2]] == [[0, 1, 2], [1, 2, 3]]          # windows of 3 sliding by one
+    est = np.stack([k.world_from_cam for k in res.keyframes])
+    # world = first camera, scale = the first window's: recover both from frame 0 and 1
+    gt_rel = np.stack([invert(truth[0]) @ T for T in truth])
+    s0 = np.linalg.norm(est[1][:3, 3]) / np.linalg.norm(gt_rel[1][:3, 3])
+    for e, g in zip(est, gt_rel):
+        assert np.allclose(e[:3, :3], g[:3, :3], atol=1e-5)
+        assert np.allclose(e[:3, 3], s0 * g[:3, 3], atol=1e-4)
+    assert all(w.scale_method in ("first_window", "depth_ratio") for w in res.windows)
+    assert res.failures == 0 and res.segments == 1
+    kf = read_keyframe(res.keyframes[5].path)
+    assert np.allclose(kf.cam_from_world, invert(est[5]))
+    assert kf.frame_index == 5
+    # the depth stored is in world scale: s0 times the true depth
+    assert np.allclose(kf.depth_m, s0 * frames[5].depth_m, rtol=1e-4)
+    # with ICP on (non-metric predictor) the refinement runs on every window after the first, is accepted
+    # and keeps the poses within a few millimetres (true scale) at 128×96
+    frames, truth, K = _frames(8, 128, 96)
+    res_icp = TripletEngine(FakeMonoPredictor(truth, K), GeometryConfig(conf_percentile=0.0, icp_voxel_m=0.03),
+                            tmp_path / "kf2", K).run(frames)
+    assert [w.icp_status for w in res_icp.windows[1:]] == ["accepted"] * 5
+    est2 = np.stack([k.world_from_cam for k in res_icp.keyframes])
+    s2 = np.linalg.norm(est2[1][:3, 3]) / np.linalg.norm(gt_rel[1][:3, 3])
+    assert np.abs(est2[:, :3, 3] / s2 - gt_rel[:, :3, 3]).max() < 0.01
+
+
+def test_engine_relocalises_then_drops_then_starts_a_segment(tmp_path):
+    frames, truth, K = _frames(12)
+    conf = GeometryConfig(conf_percentile=0.0, relocalise_keyframes=2)
+    # frame 4: the 3-frame window fails, the 2-frame relocalisation works
+    res = TripletEngine(FakeMonoPredictor(truth, K, fail_frames={4}), conf, tmp_path / "a", K).run(frames)
+    st = {w.new_frame: w.status for w in res.windows}
+    assert st[4] == "relocalised" and len(res.keyframes) == 12
+    # frames 5 and 6 fail always: dropped twice -> tracking lost -> new segment from frame 7 on
+    pred = FakeMonoPredictor(truth, K, fail_frames={5, 6}, reloc_ok=False)
+    res = TripletEngine(pred, conf, tmp_path / "b", K).run(frames)
+    st = {w.new_frame: w.status for w in res.windows}
+    assert st[5] == "dropped" and st[6] == "dropped"
+    kept = [k.frame_index for k in res.keyframes]
+    assert 5 not in kept and 6 not in kept and len(kept) == 10
+    assert res.segments == 2
+    assert [k.segment for k in res.keyframes if k.frame_index >= 7] == [1] * 5
+    assert any(w.status == "segment_start" for w in res.windows)
+    path = write_windows_csv(tmp_path / "windows.csv", res.windows)
+    rows = read_windows_csv(path)
+    assert [r["status"] for r in rows].count("dropped") == 2
+    assert all(r["failure"] for r in rows if r["status"] == "dropped")
+
+
+def test_engine_with_too_few_placeable_frames_is_an_input_error(tmp_path):
+    frames, truth, K = _frames(3)
+    pred = FakeMonoPredictor(truth, K, fail_frames={0, 1, 2}, reloc_ok=False)
+    with pytest.raises(InputError, match="keyframe"):
+        TripletEngine(pred, GeometryConfig(), tmp_path, K).run(frames)
+
+
+def test_icp_accepts_a_small_offset_and_rejects_garbage():
+    W, H = 64, 48
+    K = np.array([[50.0, 0, W / 2 - 0.5], [0, 50.0, H / 2 - 0.5], [0, 0, 1]])
+    T = _T(10, 20, 0, [0.3, 0.1, 0.0])
+    depth = _box_depth(T, K, W, H)
+    conf = GeometryConfig(icp_voxel_m=0.05, icp_max_correspondence_m=0.1)
+    target = frame_cloud(depth, K, 0.05, stride=1, world_from_cam=T)
+    source = frame_cloud(depth, K, 0.05, stride=1)
+    init = T @ _T(0.5, -0.5, 0.3, [0.02, -0.01, 0.015])
+    res = refine_icp(source, target, init, conf)
+    assert res.accepted, res.reason
+    assert np.linalg.norm(res.world_from_cam[:3, 3] - T[:3, 3]) < 0.01
+    # garbage: random points far from any surface
+    import open3d as o3d
+    junk = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.default_rng(0).uniform(-5, 5, (500, 3))))
+    bad = refine_icp(junk, target, T, conf)
+    assert not bad.accepted and "fitness" in bad.reason
+    assert np.array_equal(bad.world_from_cam, T)
