@@ -385,18 +385,25 @@ def make_info(index: int, frame_id: str, timestamp: float, color: Path | None, d
 
 def check_rigid(M: np.ndarray, path: Path | str, line: int | None = None) -> np.ndarray:
     """Return ``M`` (4×4, rotation re-orthonormalised when stored with few digits) or raise InputError
-    naming the file and line when it is non-finite or not a rigid transform."""
-    from gasmap.core.transforms import is_rigid, orthonormalize
+    naming the file and line when it is non-finite or not a rigid transform (tolerance 1e-2, as
+    :func:`gasmap.core.transforms.is_rigid` with the tolerance of :func:`gasmap.io.read_matrix`).
+
+    Written with plain array maxima rather than ``np.allclose``: it runs once per frame at index time.
+    """
+    from gasmap.core.transforms import orthonormalize
     M = np.array(M, dtype=np.float64).reshape(4, 4)
-    if not np.all(np.isfinite(M)):
+    if not np.isfinite(M).all():
         raise InputError("non-finite pose (nan/inf)", path, line, "fix or remove this frame's pose")
     R = M[:3, :3]
-    # re-orthonormalise poses stored with few digits, never a reflection (det -1) into a rotation
-    if np.allclose(R @ R.T, np.eye(3), atol=1e-2) and np.linalg.det(R) > 0:
-        M[:3, :3] = orthonormalize(R)
-    if not is_rigid(M, tol=1e-2):
+    ortho_err = float(np.abs(R @ R.T - np.eye(3)).max())
+    last_err = float(np.abs(M[3] - (0.0, 0.0, 0.0, 1.0)).max())
+    # never "repair" a reflection (det -1) into a rotation
+    if ortho_err >= 1e-2 or last_err >= 1e-2 or np.linalg.det(R) <= 0:
         raise InputError("pose is not a rigid transform (rotation not orthonormal with det +1, or last row "
                          "not 0 0 0 1)", path, line, "expected a 4x4 camera-to-world matrix")
+    if ortho_err > 1e-12:
+        M[:3, :3] = orthonormalize(R)
+    M[3] = (0.0, 0.0, 0.0, 1.0)
     return M
 
 
