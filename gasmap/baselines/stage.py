@@ -12,9 +12,9 @@
   A metric that cannot be computed is ``null`` and ``na_reasons[metric]`` says why.
 
 Trajectory metrics use the tracked keyframes only (``tracked_ratio`` says how many those are).  The sparse
-map is scored against the reference of :mod:`gasmap.report.reference` after
-:func:`gasmap.report.reference.pose_alignment` (camera centres and axes; SE(3) for RGB-D, Sim(3) for
-monocular, whose scale is arbitrary), written as ``recon_gt_from_world``.
+map is scored against the reference of :mod:`gasmap.report.reference` after the pose-aware alignment of
+:func:`gasmap.eval.trajectory.pose_alignment` (camera centres and orientations: ``gt_from_world_se3_pose``
+for RGB-D, ``gt_from_world_sim3_pose`` for monocular, whose scale is arbitrary), as the geometry stage does.
 """
 
 from __future__ import annotations
@@ -151,12 +151,11 @@ def _trajectory_eval(seq, indices, tracked, world_from_cam, timestamps, mode, me
         except ValueError as exc:
             reason = f"trajectory evaluation failed: {exc}"
         else:
-            from gasmap.report.reference import pose_alignment
             metrics.update(tm)
-            T = pose_alignment(world_from_cam, gt, with_scale=(mode == "mono"))
-            metrics["recon_alignment"] = "pose_alignment_sim3" if mode == "mono" else "pose_alignment_se3"
-            metrics["recon_gt_from_world"] = T.tolist()
-            return T
+            # maps go into the GT frame with the pose-aware alignment (centres + orientations), as gasmap's
+            key = "gt_from_world_sim3_pose" if mode == "mono" else "gt_from_world_se3_pose"
+            metrics["recon_alignment"] = "sim3" if mode == "mono" else "se3"
+            return np.array(tm[key])
     for k in TRAJECTORY_KEYS:
         na[k] = reason
     return None

@@ -15,7 +15,7 @@ writes
 Trajectory metrics, rates and failure counts are taken from the stages' own ``metrics.json`` (gasmap:
 ``geometry/``, baseline: ``baseline/``).  The reconstruction metrics are recomputed here for every method
 the same way, so that the comparison is like for like: one reference (:mod:`gasmap.report.reference`),
-one alignment procedure (:func:`gasmap.report.reference.pose_alignment`, camera centres and axes; Sim(3)
+one alignment procedure (:func:`gasmap.eval.trajectory.pose_alignment`, camera centres and axes; Sim(3)
 for monocular scenes and for COLMAP), one threshold.  The stages' own values are kept under
 ``stage_reported_recon``; where the report cannot recompute (no dataset, no GT), the stage's value is
 shown and a note says so.  The report also computes map density (points per m² of the floor the
@@ -184,7 +184,7 @@ def _stage_dir(name: str) -> str:
 
 def _method_alignment(md: MethodData, gt_all: dict | None, with_scale: bool) -> tuple[np.ndarray | None, str]:
     """:func:`~gasmap.report.reference.pose_alignment` of a method's poses to GT, or ``(None, reason)``."""
-    from gasmap.report.reference import pose_alignment
+    from gasmap.eval.trajectory import pose_alignment
     if gt_all is None:
         return None, "no ground-truth poses"
     if md.world_from_cam is None or md.frame_index is None:
@@ -252,7 +252,7 @@ def _times(metrics: dict | None, prefix_ok=("time_",)) -> dict[str, float]:
 def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfig) -> Path:
     """Build the report of one scene from its results folder (see the module docstring)."""
     from gasmap.report import figures
-    from gasmap.report.reference import Reference, build_reference
+    from gasmap.report.reference import DEFAULT_MAX_DEPTH_M, Reference, build_reference
 
     t0 = time.perf_counter()
     results = Path(results)
@@ -301,7 +301,10 @@ def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfi
     ref = Reference(None, "none", "", gt_reason)
     if seq is not None and indices and not gt_reason:
         try:
-            ref = build_reference(seq, indices)
+            geo_conf, _ = _try_json(results / "geometry" / "config.json")
+            max_depth = (geo_conf or {}).get("max_depth_m")
+            ref = build_reference(seq, indices, float(max_depth) if isinstance(max_depth, (int, float))
+                                  else DEFAULT_MAX_DEPTH_M)
         except (GasmapError, ValueError) as exc:
             ref = Reference(None, "none", "", f"cannot build the reference ({exc})")
     if ref.available and gt_poses is not None and up_source.startswith("mean"):
@@ -332,6 +335,9 @@ def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfi
                 na[name][k] = md.reason
             continue
         stage_na = md.metrics.get("na_reasons") or {}
+        if name == "gasmap" and "tracking_failures" not in md.metrics and isinstance(md.metrics.get("failures"), int):
+            # the geometry stage counts windows its predictor failed on as "failures"
+            md.metrics = dict(md.metrics, tracking_failures=md.metrics["failures"])
         for k in keys:
             if k in ("points", "map_density_pts_per_m2"):
                 continue
@@ -359,7 +365,7 @@ def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfi
             reason = why
         else:
             md.gt_from_world = T
-            md.alignment = "pose_alignment_sim3" if with_scale else "pose_alignment_se3"
+            md.alignment = "sim3 (centres + orientations)" if with_scale else "se3 (centres + orientations)"
             tracks[name] = transform_points(T, md.world_from_cam[:, :3, 3])
             track_notes[name] = "Sim(3)" if with_scale else "SE(3)"
             reason = ref.reason if not ref.available else (md.points_reason if md.points is None else "")

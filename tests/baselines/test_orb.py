@@ -107,7 +107,7 @@ def test_rgbd_stage_on_sun3d_fragment(sun3d_fragment, tmp_path):
     for key in ("ate_sim3_rmse_m", "rpe_trans_m", "recon_accuracy_m", "recon_completion_m",
                 "recon_completion_ratio_5cm", "keyframes_per_s", "points"):
         assert m[key] is not None, key
-    assert m["recon_reference"] == "fused_gt_depth"
+    assert m["recon_reference"] == "gt_depth_fused_with_gt_poses"
     assert 0.0 < m["recon_completion_ratio_5cm"] < 1.0
     stamps, poses = read_tum(out / "trajectory.tum")
     assert len(stamps) == 17

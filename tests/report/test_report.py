@@ -68,7 +68,7 @@ def test_report_from_fixture_results(fixture_results):
     assert m["gasmap"]["ate_rmse_m"] == pytest.approx(geo["ate_rmse_m"])
     assert f"{geo['ate_rmse_m'] * 1000:.1f} mm" in text
     # reconstruction: dense gasmap covers the fused reference, the 12-pixel-stride baseline does not
-    assert m["reference"]["kind"] == "fused_gt_depth"
+    assert m["reference"]["kind"] == "gt_depth_fused_with_gt_poses"
     assert m["gasmap"]["recon_completion_ratio_5cm"] > 0.95
     assert 0.05 < m["orb_baseline"]["recon_completion_ratio_5cm"] < 0.6
     assert m["gasmap"]["points"] == geo["points"]
@@ -141,7 +141,7 @@ def test_summary_across_two_scenes(tmp_path):
         run(SceneSpec.from_dict(spec), folder, folder / "report", ReportConfig())
         paths.append(folder / "report" / "metrics.json")
     b = json.loads(paths[1].read_text())
-    assert b["reference"]["kind"] == "visible_gt_mesh"
+    assert b["reference"]["kind"] == "gt_mesh_visible_from_keyframes"
     out = summary(paths, tmp_path / "summary")
     rows = list(csv.DictReader((out / "summary.csv").open()))
     assert [(r["scene"], r["method"]) for r in rows[:3]] == [("scene_a", "gasmap"), ("scene_a", "orb_baseline"),
