@@ -91,3 +91,29 @@ def test_sun3d_real_fragments(shared_data):
     valid = f.depth_m[f.depth_m > 0]
     assert 0.5 < float(np.median(valid)) < 7.0           # PROVENANCE: 0.9–7.0 m, median 2.3 m
     np.testing.assert_allclose(f.world_from_cam[:3, 3], [-3.537549, 1.000409, 0.66166], atol=1e-6)
+
+
+def test_sun3d_real_geometry_is_consistent(sun3d_fragment):
+    """Depth of frame 0 moved by the adapter's poses into frame 10 agrees with frame 10's depth:
+    checks depth scale, intrinsics and the camera-to-world convention together."""
+    from gasmap.core.camera import backproject, project
+    from gasmap.core.transforms import invert, transform_points
+    seq = open_sequence(sun3d_fragment)
+    a, b = seq[0], seq[10]
+    K = seq.intrinsics.K
+    pts, _ = backproject(a.depth_m, K, stride=4)
+    in_b = transform_points(invert(b.world_from_cam) @ a.world_from_cam, pts)
+    uv, z = project(in_b, K)
+    u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+    ok = (z > 0) & (u >= 0) & (u < 640) & (v >= 0) & (v < 480)
+    db = b.depth_m[v[ok], u[ok]]
+    dz = np.abs(db - z[ok])[db > 0]
+    assert len(dz) > 5000
+    assert float(np.median(dz)) < 0.03           # PROVENANCE: 0.9 cm median for fragment 2
+    # the wrong convention (poses read as world-to-camera) is far off
+    wrong = transform_points(b.world_from_cam @ invert(a.world_from_cam), pts)
+    uv2, z2 = project(wrong, K)
+    u2, v2 = np.round(uv2[:, 0]).astype(int), np.round(uv2[:, 1]).astype(int)
+    ok2 = (z2 > 0) & (u2 >= 0) & (u2 < 640) & (v2 >= 0) & (v2 < 480)
+    d2 = b.depth_m[v2[ok2], u2[ok2]]
+    assert float(np.median(np.abs(d2 - z2[ok2])[d2 > 0])) > 2 * float(np.median(dz))
