@@ -245,6 +245,8 @@ class IndexedSequence(Sequence):
 
     #: depth units per metre of the raw files (None: no depth)
     depth_scale: float | None = None
+    #: whether colour images of different sizes are allowed (image folders) or an error (sequences)
+    allow_mixed_sizes: bool = False
 
     def __init__(self, root: Path, intrinsics: Intrinsics | None = None):
         super().__init__(Path(root), intrinsics)
@@ -294,9 +296,6 @@ class IndexedSequence(Sequence):
         return "override (--intrinsics / scene sheet)" if self._intrinsics_override else self.intrinsics_source
 
     # --- validation -----------------------------------------------------------------------------
-    def color_paths(self) -> list[Path]:
-        return [i.color_path for i in self.infos if i.color_path is not None]
-
     def validate(self, decode: bool = False) -> list[str]:
         """Check every frame: colour (and depth) headers readable and of one size, depth uint16 and
         (unless the adapter registers them) of the colour size.  ``decode``: also decode every image.
@@ -335,6 +334,11 @@ class IndexedSequence(Sequence):
                                      f"{depth_size[0]}x{depth_size[1]}", info.depth_path)
                 if decode:
                     read_depth_raw(info.depth_path)
+        if len(sizes) > 1 and not self.allow_mixed_sizes:
+            first = next(iter(sizes))
+            odd = next(s for s in sizes if s != first)
+            raise InputError(f"colour image is {odd[0]}x{odd[1]}, the first frame {first[0]}x{first[1]}",
+                             first_of[odd], fix="every frame of a sequence must have the same size")
         if len(sizes) > 1:
             (main_size, n_main), = sizes.most_common(1)
             others = ", ".join(f"{n} at {w}x{h} (e.g. {first_of[(w, h)].name})"
@@ -363,18 +367,6 @@ class IndexedSequence(Sequence):
     def size_counts(self) -> Counter:
         """Colour sizes seen by the last :meth:`validate` (empty before)."""
         return self._sizes
-
-
-def natural_key(name: str):
-    from natsort import natsort_keygen
-    return natsort_keygen()(name)
-
-
-def frame_number(stem: str, pattern: re.Pattern, path: Path) -> int:
-    m = pattern.fullmatch(stem)
-    if not m:
-        raise InputError(f"unexpected file name {path.name!r}", path)
-    return int(m.group(1))
 
 
 def make_info(index: int, frame_id: str, timestamp: float, color: Path | None, depth: Path | None = None,

@@ -35,6 +35,7 @@ class ImageFolderSequence(IndexedSequence):
     """Image folder.  Options: ``fps`` (default 30)."""
 
     layout = "images"
+    allow_mixed_sizes = True
 
     def __init__(self, root: Path, intrinsics: Intrinsics | None = None, fps: float = 30.0):
         super().__init__(root, intrinsics)

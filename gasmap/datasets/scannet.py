@@ -171,8 +171,4 @@ class ScanNetSequence(IndexedSequence):
         if self._has_depth and self._K_color is None:
             out.append("no intrinsic/intrinsic_color.txt: colour is only resized to the depth size, not "
                        "registered to the depth camera")
-        sizes = self.size_counts()
-        if len(sizes) > 1:
-            raise InputError(f"colour images differ in size ({', '.join(f'{w}x{h}' for w, h in sizes)})",
-                             self.root / "color", fix="ScanNet exports have one colour size")
         return out

@@ -179,9 +179,6 @@ class VideoSequence(IndexedSequence):
     def output_size(self) -> tuple[int, int]:
         return self._size
 
-    def color_paths(self) -> list[Path]:
-        return []
-
     def load(self, info: FrameInfo) -> Frame:
         color = self._read_source(self._source[info.index])
         return Frame(info=info, color=color, intrinsics=self.frame_intrinsics(color.shape[1], color.shape[0]))

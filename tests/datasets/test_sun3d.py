@@ -117,3 +117,10 @@ def test_sun3d_real_geometry_is_consistent(sun3d_fragment):
     ok2 = (z2 > 0) & (u2 >= 0) & (u2 < 640) & (v2 >= 0) & (v2 < 480)
     d2 = b.depth_m[v2[ok2], u2[ok2]]
     assert float(np.median(np.abs(d2 - z2[ok2])[d2 > 0])) > 2 * float(np.median(dz))
+
+
+def test_sun3d_mixed_sizes_is_an_error(tmp_path):
+    root = make_sun3d(tmp_path / "m", depth=False)
+    write_color(root / "frame-000008.color.png", color_image(0, w=4, h=4))
+    with pytest.raises(InputError, match=r"frame-000008.color.png: colour image is 4x4, the first frame 8x6"):
+        SUN3DSequence(root).validate()
