@@ -18,8 +18,11 @@ the rotation between the two bracketing mocap samples, when both lie within ``ma
 otherwise, and with ``gt="nearest"``, the nearest sample within ``max_difference``; else None.
 
 Intrinsics: the TUM website's calibrated values for freiburg1/2/3, chosen from the folder name
-(``freiburg1``/``fr1``, ...; the folder and its two parents are searched).  fr1 and fr2 images carry
-lens distortion that these pinhole values do not model (``validate`` warns); fr3 images are undistorted.
+(``freiburg1``/``fr1``, ...; the folder and its two parents are searched).  fr1 and fr2 images carry lens
+distortion (TUM's d0..d4, OpenCV order k1 k2 p1 p2 k3): with option ``undistort=True`` (default) colour
+and depth are remapped to the distortion-free pinhole camera with the same K (bilinear for colour,
+nearest for depth, so depth stays registered and no depth values are blended); with ``undistort=False``
+the raw images come out and ``validate`` warns.  fr3 images are already undistorted.
 """
 
 from __future__ import annotations
@@ -42,6 +45,11 @@ TUM_INTRINSICS = {
     1: (517.3, 516.5, 318.6, 255.3),
     2: (520.9, 521.0, 325.1, 249.7),
     3: (535.4, 539.2, 320.1, 247.6),
+}
+#: d0..d4 (OpenCV k1 k2 p1 p2 k3) of the colour cameras; fr3 has none
+TUM_DISTORTION = {
+    1: (0.2624, -0.9531, -0.0054, 0.0026, 1.1633),
+    2: (0.2312, -0.7849, -0.0033, -0.0001, 0.9172),
 }
 _FR = re.compile(r"(?:^|[^a-z0-9])(?:freiburg|fr)([123])(?:[^0-9]|$)")
 _STAMP = re.compile(r"\d+(\.\d+)?")
@@ -153,7 +161,7 @@ class TUMSequence(IndexedSequence):
     depth_scale = DEPTH_PER_METRE
 
     def __init__(self, root: Path, intrinsics: Intrinsics | None = None, max_difference: float = 0.02,
-                 gt: str = "interpolate"):
+                 gt: str = "interpolate", undistort: bool = True):
         super().__init__(root, intrinsics)
         if not max_difference > 0:
             raise InputError(f"max_difference must be positive, got {max_difference}", self.root)
@@ -232,6 +240,15 @@ class TUMSequence(IndexedSequence):
             self.intrinsics_source = f"TUM freiburg{self.freiburg} calibration (from the folder name)"
         else:
             self.intrinsics_source = "none (folder name has no freiburg1/2/3 or fr1/2/3)"
+        self._maps = None
+        if (undistort and self.freiburg in TUM_DISTORTION and self._intrinsics_override is None
+                and self._size == (640, 480)):
+            import cv2
+            K = self._dataset_K.K
+            dist = np.array(TUM_DISTORTION[self.freiburg])
+            # colour: bilinear; depth: nearest (separate maps so depth values are never blended)
+            self._maps = cv2.initUndistortRectifyMap(K, dist, None, K, self._size, cv2.CV_32FC1)
+            self.intrinsics_source += ", images undistorted"
 
     @property
     def has_depth(self) -> bool:
@@ -248,14 +265,21 @@ class TUMSequence(IndexedSequence):
             if depth.shape != color.shape[:2]:
                 raise InputError(f"depth is {depth.shape[1]}x{depth.shape[0]}, colour "
                                  f"{color.shape[1]}x{color.shape[0]}", info.depth_path)
+        if self._maps is not None and (color.shape[1], color.shape[0]) == self._size:
+            import cv2
+            mx, my = self._maps
+            color = cv2.remap(color, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            if depth is not None:
+                depth = cv2.remap(depth, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
         return Frame(info=info, color=color, depth_m=depth,
                      intrinsics=self.frame_intrinsics(color.shape[1], color.shape[0]))
 
     def extra_checks(self) -> list[str]:
         out = []
-        if self.freiburg in (1, 2) and self._intrinsics_override is None:
-            out.append(f"freiburg{self.freiburg} images are distorted (TUM gives d0..d4); the pinhole "
-                       "intrinsics used here ignore the distortion")
+        if self.freiburg in TUM_DISTORTION and self._maps is None:
+            out.append(f"freiburg{self.freiburg} images are distorted (TUM gives d0..d4) and are not undistorted "
+                       "here (undistort=False, an intrinsics override, or not 640x480): the pinhole intrinsics "
+                       "ignore the distortion")
         if self._size is not None and self._dataset_K is not None and self._size != (640, 480):
             out.append(f"TUM intrinsics are for 640x480 but images are {self._size[0]}x{self._size[1]}; "
                        "they were rescaled")

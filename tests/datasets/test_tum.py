@@ -123,3 +123,31 @@ def test_tum_real_fr3(shared_data):
     assert (K.fx, K.fy, K.cx, K.cy, K.width, K.height) == (535.4, 539.2, 320.1, 247.6, 640, 480)
     assert seq.validate() == []
     assert seq[16].color.shape == (480, 640, 3)
+
+
+def test_fr1_undistortion_moves_a_point_to_its_pinhole_pixel(tmp_path):
+    import cv2
+    from gasmap.datasets.tum import TUM_DISTORTION, TUM_INTRINSICS
+    fx, fy, cx, cy = TUM_INTRINSICS[1]
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+    u0, v0 = 500.0, 400.0                      # ideal (pinhole) pixel, far from the centre
+    ray = np.array([[(u0 - cx) / fx, (v0 - cy) / fy, 1.0]])
+    (ud, vd), = cv2.projectPoints(ray, np.zeros(3), np.zeros(3), K, np.array(TUM_DISTORTION[1]))[0][:, 0]
+    assert np.hypot(ud - u0, vd - v0) > 5      # the distortion is not negligible there
+    root = tmp_path / "rgbd_dataset_freiburg1_desk"
+    img = np.zeros((480, 640, 3), np.uint8)
+    raw = np.zeros((480, 640), np.uint16)
+    iu, iv = int(round(ud)), int(round(vd))
+    img[iv - 2:iv + 3, iu - 2:iu + 3] = 255
+    raw[iv - 2:iv + 3, iu - 2:iu + 3] = 10000
+    write_color(root / "rgb" / "1.000000.png", img)
+    write_u16(root / "depth" / "1.000000.png", raw)
+    f = TUMSequence(root)[0]
+    ys, xs = np.nonzero(f.color[:, :, 0] > 127)
+    assert abs(xs.mean() - u0) < 1.5 and abs(ys.mean() - v0) < 1.5
+    assert set(np.unique(f.depth_m).tolist()) <= {0.0, 2.0}        # nearest: no blended depth values
+    dy, dx = np.nonzero(f.depth_m > 0)
+    assert abs(dx.mean() - u0) < 1.5 and abs(dy.mean() - v0) < 1.5
+    raw_frame = TUMSequence(root, undistort=False)[0]
+    np.testing.assert_array_equal(raw_frame.color, img)
+    assert any("not undistorted" in w for w in TUMSequence(root, undistort=False).validate())
