@@ -182,8 +182,8 @@ class RGBDPredictor(Predictor):
             T_step, fit_step = self.pair(frames[j - 1], frames[j], K)
             fitness[f"{j - 1}-{j}"] = fit_step
             chained = T_step @ chained           # cam_j_from_cam_0 through the consecutive pairs
-            if j == 1:
-                cam_from_first[j] = T_step
+            if j == 1 or not self.rconf.direct_pairs:
+                cam_from_first[j] = chained
                 continue
             try:
                 T_direct, fit_direct = self.pair(frames[0], frames[j], K, init=chained)

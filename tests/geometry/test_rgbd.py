@@ -1,0 +1,67 @@
+"""RGB-D predictor on real SUN3D frames against their GT relative pose; failure checks; pair cache."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from gasmap.core.transforms import invert, rotation_angle_deg
+from gasmap.errors import PredictorFailure
+from gasmap.geometry.config import GeometryConfig
+from gasmap.geometry.predictor import get_predictor
+from gasmap.geometry.rgbd import depth_confidence
+
+
+@pytest.fixture(scope="module")
+def seq(sun3d_fragment):
+    from gasmap.datasets import open_sequence
+    return open_sequence(sun3d_fragment)
+
+
+def test_depth_confidence_hand_computed():
+    d = np.array([[2.0, 2.0, 2.0, 0.0],
+                  [2.0, 2.0, 3.0, 3.0]], np.float32)
+    c = depth_confidence(d, edge_rel=0.05)
+    assert c[0, 3] == 0.0                                     # invalid
+    assert c[0, 0] == pytest.approx(1.0)                      # flat neighbourhood
+    assert c[1, 1] == pytest.approx(np.exp(-0.5 / 0.05))      # 2 -> 3 m jump: 0.5 relative
+    assert c[0, 2] == pytest.approx(np.exp(-1 / 0.05))        # invalid neighbour counts as a jump of 1
+
+
+def test_rgbd_window_matches_gt_relative_poses(seq):
+    pred = get_predictor("rgbd", GeometryConfig())
+    frames = [seq[0], seq[3], seq[6]]
+    out = pred.predict(frames, seq.intrinsics.K)
+    assert out.metric and out.cam_from_first.shape == (3, 4, 4)
+    assert np.allclose(out.cam_from_first[0], np.eye(4))
+    for j in (1, 2):
+        gt = invert(frames[j].world_from_cam) @ frames[0].world_from_cam       # cam_j_from_cam_0
+        err = invert(gt) @ out.cam_from_first[j]
+        assert np.linalg.norm(err[:3, 3]) < 0.02, f"frame {j}: {np.linalg.norm(err[:3, 3]):.3f} m"
+        assert rotation_angle_deg(err[:3, :3]) < 1.0
+    assert out.depth_m.shape == (3, 480, 640) and np.array_equal(out.depth_m[1] > 0, out.conf[1] > 0)
+    # the next window [3, 6, 9] reuses the consecutive pair (3, 6)
+    before = dict(pred.stats)
+    pred.predict([seq[3], seq[6], seq[9]], seq.intrinsics.K)
+    assert pred.stats["pairs_cached"] == before["pairs_cached"] + 1
+    assert pred.stats["pairs_computed"] == before["pairs_computed"] + 2
+
+
+def test_rgbd_failures_are_predictor_failures(seq):
+    pred = get_predictor("rgbd", GeometryConfig())
+    a, b = seq[0], seq[5]
+    no_depth = dataclasses.replace(b, depth_m=None)
+    with pytest.raises(PredictorFailure, match="no depth"):
+        pred.predict([a, no_depth], seq.intrinsics.K)
+    sparse = dataclasses.replace(b, depth_m=np.where(np.arange(b.depth_m.size).reshape(b.depth_m.shape) % 50 == 0,
+                                                     b.depth_m, 0))
+    with pytest.raises(PredictorFailure, match="valid depth"):
+        pred.predict([a, sparse], seq.intrinsics.K)
+    # a frame of another scene region: odometry must not return a confident wrong pose
+    strict = get_predictor("rgbd", GeometryConfig(rgbd=dataclasses.replace(GeometryConfig().rgbd, min_fitness=0.6)))
+    flipped = dataclasses.replace(b, info=dataclasses.replace(b.info, index=999), color=b.color[::-1, ::-1].copy(),
+                                  depth_m=b.depth_m[::-1, ::-1].copy())
+    with pytest.raises(PredictorFailure):
+        strict.predict([a, flipped], seq.intrinsics.K)
