@@ -155,29 +155,43 @@ def completion_figure(ratios: dict[str, float | None], reasons: dict[str, str],
     return _png(fig, dpi)
 
 
+def _part_label(key: str) -> str:
+    k = key[5:] if key.startswith("time_") else key
+    k = k[:-2] if k.endswith("_s") else k
+    return k.replace("_", " ")
+
+
 def runtime_figure(times: dict[str, dict[str, float]], dpi: int = 110) -> bytes:
-    """Horizontal stacked bars: seconds per stage part, one bar per method."""
+    """Horizontal stacked bars: seconds per stage part, one bar per stage/method.
+
+    Parts whose name says "eval" (scoring against GT, not the method's own work) are drawn hatched grey.
+    """
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(7.5, 0.9 + 0.6 * len(times)))
+    fig, ax = plt.subplots(figsize=(8.5, 1.0 + 0.6 * len(times)))
     cmap = plt.get_cmap("tab20")
-    parts = sorted({p for t in times.values() for p in t})
+    labels = sorted({_part_label(p) for t in times.values() for p in t if "eval" not in p})
+    colour = {lab: cmap(j % 20) for j, lab in enumerate(labels)}
+    seen: set[str] = set()
+    right = 0.0
     for i, (name, t) in enumerate(times.items()):
         left = 0.0
-        for j, p in enumerate(parts):
-            v = t.get(p)
-            if not v:
+        for p, v in sorted(t.items(), key=lambda kv: ("eval" in kv[0], kv[0])):
+            if not v or v <= 0:
                 continue
-            ax.barh(i, v, left=left, color=cmap(j % 20), edgecolor="white",
-                    label=p if i == 0 or p not in [h.get_label() for h in ax.patches] else None)
+            is_eval = "eval" in p
+            lab = "evaluation vs GT (not method time)" if is_eval else _part_label(p)
+            ax.barh(i, v, left=left, color="#dddddd" if is_eval else colour[lab], hatch="//" if is_eval else None,
+                    edgecolor="white" if not is_eval else "#999999", label=None if lab in seen else lab)
+            seen.add(lab)
             left += v
         ax.text(left, i, f" {left:.1f} s", va="center", fontsize=8)
+        right = max(right, left)
+    ax.set_xlim(0, right * 1.15 if right > 0 else 1)
     ax.set_yticks(range(len(times)))
     ax.set_yticklabels([LABELS.get(n, n) for n in times])
     ax.set_xlabel("seconds")
-    ax.set_title("Runtime per stage part")
-    handles, labels = ax.get_legend_handles_labels()
-    uniq = dict(zip(labels, handles))
-    ax.legend(uniq.values(), uniq.keys(), fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
+    ax.set_title("Runtime per stage part (as each stage reports it)")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
     return _png(fig, dpi)
 
 

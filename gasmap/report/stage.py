@@ -245,8 +245,9 @@ def _times(metrics: dict | None, prefix_ok=("time_",)) -> dict[str, float]:
             continue
         if (k.startswith(prefix_ok) and k.endswith("_s")) or k.endswith("_seconds") or k in ("runtime_s",):
             out[k] = float(v)
-    # a total would double the stacked bar: keep it out of the parts
-    return {k: v for k, v in out.items() if "total" not in k}
+    # a total, or a part that has sub-parts (``frontend`` beside ``frontend_predict``), would count twice
+    return {k: v for k, v in out.items()
+            if "total" not in k and not any(o != k and o.startswith(k + "_") for o in out)}
 
 
 def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfig) -> Path:
@@ -555,12 +556,16 @@ def _html_page(spec, m, table, na, figs, fig_reason, results, objs, objs_reason,
              "green where that method's map covers it, red where it misses.")
 
     h.h2("COLMAP (pycolmap SfM on the same keyframes)")
-    crow = []
-    for k in COLMAP_KEYS:
-        v = table["colmap"].get(k)
-        crow.append([METRIC_LABELS.get(k, k) + f" <small><code>{k}</code></small>",
-                     _fmt(v, k) if v is not None else html.na(na["colmap"].get(k, "not available"))])
-    h.table(["metric", LABELS["colmap"]], crow, raw=True)
+    if methods["colmap"].metrics is None:
+        h.p(html.na(methods["colmap"].reason), raw=True)
+    crow = [] if methods["colmap"].metrics is None else None
+    if crow is None:
+        crow = []
+        for k in COLMAP_KEYS:
+            v = table["colmap"].get(k)
+            crow.append([METRIC_LABELS.get(k, k) + f" <small><code>{k}</code></small>",
+                         _fmt(v, k) if v is not None else html.na(na["colmap"].get(k, "not available"))])
+        h.table(["metric", LABELS["colmap"]], crow, raw=True)
 
     h.h2("Runtime")
     rt_rows = []
@@ -578,8 +583,6 @@ def _html_page(spec, m, table, na, figs, fig_reason, results, objs, objs_reason,
                  fp_reason or "floorplan/floorplan.png not found")
     if m["floorplan"].get("available"):
         h.kv({k: v for k, v in m["floorplan"].items() if k != "available"})
-    else:
-        h.p(html.na(m["floorplan"]["reason"]), raw=True)
 
     h.h2("Detections and objects")
     overlays = sorted((results / "semantics" / "overlays").glob("*.png"))
