@@ -176,7 +176,10 @@ def read_matrix(path: str | Path, shape: tuple[int, int], *, rigid: bool = False
     if not np.all(np.isfinite(M)):
         raise InputError("non-finite value (nan/inf)", path, fix="the pose of this frame is invalid; remove the frame")
     if rigid:
-        M[:3, :3] = orthonormalize(M[:3, :3]) if np.allclose(M[:3, :3] @ M[:3, :3].T, np.eye(3), atol=1e-2) else M[:3, :3]
+        R = M[:3, :3]
+        # Re-orthonormalise poses stored with few digits, but never turn a reflection (det -1) into a rotation.
+        if np.linalg.det(R) > 0 and np.allclose(R @ R.T, np.eye(3), atol=1e-2):
+            M[:3, :3] = orthonormalize(R)
         if not is_rigid(M, tol=1e-2):
             raise InputError("not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)", path)
     return M

@@ -46,6 +46,9 @@ def test_read_matrix_checks_shape_and_rigidity(tmp_path):
     f.write_text("2 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n")
     with pytest.raises(InputError, match="not a rigid transform"):
         read_matrix(f, (4, 4), rigid=True)
+    f.write_text("1 0 0 0\n0 1 0 0\n0 0 -1 0\n0 0 0 1\n")   # a mirror, not a rotation
+    with pytest.raises(InputError, match="not a rigid transform"):
+        read_matrix(f, (4, 4), rigid=True)
     f.write_text("1 0 0 0\n0 1 0 0\n0 0 1 inf\n0 0 0 1\n")
     with pytest.raises(InputError, match="non-finite"):
         read_matrix(f, (4, 4), rigid=True)

@@ -10,6 +10,7 @@ rule baseline:
         f"{RESULTS}/{{scene}}/logs/baseline.log",
     params:
         scene=scene_json,
+        conf=section_json("baseline"),
         out=lambda wildcards, output: os.path.dirname(output.metrics),
     threads: 1
     resources:
@@ -19,7 +20,7 @@ rule baseline:
         "../../envs/gasmap.yaml"
     shell:
         "python -m gasmap.baselines --scene {params.scene:q} --frames {input.frames:q} "
-        "-o {params.out:q} > {log:q} 2>&1"
+        "--conf {params.conf:q} -o {params.out:q} > {log:q} 2>&1"
 
 
 rule report:
