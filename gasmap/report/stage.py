@@ -320,6 +320,9 @@ def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfi
             log.info("no floor plane in the reference (%s); keeping the camera up", exc)
     floor_area = floor_area_m2(ref.points, up, conf.floor_cell_m) if ref.available else None
     ref_xy = figures.top_down(ref.points, up) if ref.available else None
+    sub = None                 # the coverage maps draw at most coverage_max_points (the metrics use all)
+    if ref.available and len(ref.points) > conf.coverage_max_points:
+        sub = np.sort(np.random.default_rng(0).choice(len(ref.points), conf.coverage_max_points, replace=False))
 
     # --- per-method values -------------------------------------------------------------------
     table: dict[str, dict] = {}
@@ -378,7 +381,7 @@ def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfi
                 row[k] = rm[k]
                 na[name].pop(k, None)
             cov = coverage(ref.points, pred, conf.coverage_threshold_m)
-            cov_maps[name] = (ref_xy, cov)
+            cov_maps[name] = (ref_xy, cov) if sub is None else (ref_xy[sub], cov[sub])
         else:
             for k in RECON_KEYS:
                 if row.get(k) is not None:
