@@ -45,8 +45,16 @@ def sim3_ate(est_world_from_cam: np.ndarray, gt_world_from_cam: np.ndarray) -> d
         return {"ate_sim3_rmse_m": None, "n": int(len(a))}
     s, R, t = umeyama(a, b, with_scale=True)
     err = np.linalg.norm((a @ R.T) * s + t - b, axis=1)
-    return {"ate_sim3_rmse_m": float(np.sqrt(np.mean(err ** 2))), "sim3_scale": s, "n": int(len(a)),
-            "gt_path_m": float(np.sum(np.linalg.norm(np.diff(b, axis=0), axis=1)))}
+    # scale drift: aligned step lengths over GT step lengths, first vs last quarter of the sequence
+    step_e = np.linalg.norm(np.diff(a, axis=0), axis=1) * s
+    step_g = np.linalg.norm(np.diff(b, axis=0), axis=1)
+    ok = step_g > 1e-3
+    r = step_e[ok] / step_g[ok]
+    q = max(1, len(r) // 4)
+    return {"ate_sim3_rmse_m": float(np.sqrt(np.mean(err ** 2))), "ate_sim3_max_m": float(err.max()),
+            "sim3_scale": s, "n": int(len(a)), "gt_path_m": float(step_g.sum()),
+            "step_scale_first_quarter": float(np.median(r[:q])) if len(r) else None,
+            "step_scale_last_quarter": float(np.median(r[-q:])) if len(r) else None}
 
 
 def depth_metrics(pred: np.ndarray, gt: np.ndarray, scale: float | None) -> dict:
@@ -74,47 +82,84 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
     gt_T = np.stack([f.world_from_cam for f in frames])
     H, W = frames[0].color.shape[:2]
     pred = get_predictor("mono_mvs", conf)
-    windows = []
-    t_all = time.perf_counter()
-    cpu_all = time.process_time()
+    pos = {f.index: k for k, f in enumerate(frames)}
+    windows: list[dict] = []
     n = conf.window
-    for w0 in range(0, len(frames) - n + 1):
-        win = frames[w0:w0 + n]
-        before = dict(pred.seconds)
-        t0 = time.perf_counter()
-        try:
-            out = pred.predict(win, K)
-        except PredictorFailure as exc:
-            windows.append({"first": idx[w0], "failure": str(exc)})
-            continue
-        rec = {"first": idx[w0], "seconds": time.perf_counter() - t0,
-               "split": {k: pred.seconds[k] - before[k] for k in pred.seconds}}
+
+    def evaluate(win, out, seconds, split):
+        w = [pos[f.index] for f in win]
+        rec = {"first": win[0].index, "frames": [f.index for f in win], "seconds": seconds, "split": split}
         rot, tdir = [], []
-        for j in range(1, n):
-            gt = invert(gt_T[w0 + j]) @ gt_T[w0]
+        for j in range(1, len(win)):
+            gt = invert(gt_T[w[j]]) @ gt_T[w[0]]
             est = out.cam_from_first[j]
             rot.append(rotation_angle_deg(gt[:3, :3].T @ est[:3, :3]))
             c = est[:3, 3] @ gt[:3, 3] / (np.linalg.norm(est[:3, 3]) * np.linalg.norm(gt[:3, 3]) + 1e-12)
             tdir.append(float(np.degrees(np.arccos(np.clip(c, -1, 1)))))
         rec["rot_err_deg"], rec["tdir_err_deg"] = rot, tdir
-        if n >= 3:
-            g01 = np.linalg.norm((invert(gt_T[w0 + 1]) @ gt_T[w0])[:3, 3])
-            g02 = np.linalg.norm((invert(gt_T[w0 + 2]) @ gt_T[w0])[:3, 3])
+        if len(win) >= 3:
+            g01 = np.linalg.norm((invert(gt_T[w[1]]) @ gt_T[w[0]])[:3, 3])
+            g02 = np.linalg.norm((invert(gt_T[w[2]]) @ gt_T[w[0]])[:3, 3])
             e01, e02 = (np.linalg.norm(out.cam_from_first[k][:3, 3]) for k in (1, 2))
             rec["scale_consistency"] = float((e02 / e01) / (g02 / g01))
-        if gt_depth[w0] is not None:
-            gd = [gt_depth[w0 + j] for j in range(n)]
-            m = [(out.depth_m[j] > 0) & (gd[j] > 0) for j in range(n)]
-            ratios = np.concatenate([gd[j][m[j]] / out.depth_m[j][m[j]] for j in range(n)])
+        gd = [gt_depth[k] for k in w]
+        if all(g is not None for g in gd):
+            m = [(out.depth_m[j] > 0) & (gd[j] > 0) for j in range(len(win))]
+            ratios = np.concatenate([gd[j][m[j]] / out.depth_m[j][m[j]] for j in range(len(win))])
             s_win = float(np.median(ratios)) if len(ratios) else None
-            rec["depth_median_scaled"] = [depth_metrics(out.depth_m[j], gd[j], None) for j in range(n)]
-            rec["depth_window_scaled"] = [depth_metrics(out.depth_m[j], gd[j], s_win) for j in range(n)]
+            rec["depth_median_scaled"] = [depth_metrics(out.depth_m[j], gd[j], None) for j in range(len(win))]
+            rec["depth_window_scaled"] = [depth_metrics(out.depth_m[j], gd[j], s_win) for j in range(len(win))]
             rec["window_scale"] = s_win
         rec["info"] = {k: out.info[k] for k in ("pairs", "ba_rms_px", "points", "features", "K_source")
                        if k in out.info}
         windows.append(rec)
-        log.info("window %d: %.2f s, rot %s deg, tdir %s deg", idx[w0], rec["seconds"],
+        log.info("window %s: %.2f s, rot %s deg, tdir %s deg", rec["frames"], seconds,
                  np.round(rot, 2).tolist(), np.round(tdir, 1).tolist())
+
+    def timed_predict(win):
+        before = dict(pred.seconds)
+        t0 = time.perf_counter()
+        try:
+            out = pred.predict(win, K)
+        except PredictorFailure as exc:
+            if len(win) == n:
+                windows.append({"first": win[0].index, "frames": [f.index for f in win], "failure": str(exc)})
+            raise
+        if len(win) == n:     # the engine's 2-frame re-localisation windows are not scored
+            evaluate(win, out, time.perf_counter() - t0, {k: pred.seconds[k] - before[k] for k in pred.seconds})
+        return out
+
+    t_all = time.perf_counter()
+    cpu_all = time.process_time()
+    if args.no_engine:
+        for w0 in range(0, len(frames) - n + 1):
+            try:
+                timed_predict(frames[w0:w0 + n])
+            except PredictorFailure:
+                pass
+    else:
+        # the engine's own windows are scored as they are predicted (one pass over the sequence)
+        from gasmap.geometry.engine import TripletEngine
+
+        class Scored(type(pred)):
+            def __init__(self):  # noqa: D401 - a thin proxy, shares the predictor's state
+                self.__dict__ = pred.__dict__
+
+            def predict(self, win, K_):
+                return timed_predict(list(win))
+
+        with tempfile.TemporaryDirectory(prefix="bench_mono_") as tmp:
+            t0 = time.perf_counter()
+            try:
+                res = TripletEngine(Scored(), conf, Path(tmp), K).run(iter(frames), total=len(frames))
+                placed = {k.frame_index: k.world_from_cam for k in res.keyframes}
+                keep = [i for i, f in enumerate(frames) if f.index in placed]
+                est = np.stack([placed[frames[i].index] for i in keep])
+                engine = {**sim3_ate(est, gt_T[keep]), "placed": len(keep), "segments": res.segments,
+                          "failures": res.failures, "seconds": time.perf_counter() - t0,
+                          "window_failures": [w.failure for w in res.windows if w.failure][:5]}
+            except GasmapError as exc:
+                engine = {"error": str(exc)}
     total = time.perf_counter() - t_all
     cpu_total = time.process_time() - cpu_all
     ok = [w for w in windows if "failure" not in w]
@@ -146,20 +191,7 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
     result = {"summary": summary, "windows": windows}
 
     if not args.no_engine:
-        from gasmap.geometry.engine import TripletEngine
-        with tempfile.TemporaryDirectory(prefix="bench_mono_") as tmp:
-            eng_pred = get_predictor("mono_mvs", conf)
-            t0 = time.perf_counter()
-            try:
-                res = TripletEngine(eng_pred, conf, Path(tmp), K).run(iter(frames), total=len(frames))
-                placed = {k.frame_index: k.world_from_cam for k in res.keyframes}
-                keep = [i for i, f in enumerate(frames) if f.index in placed]
-                est = np.stack([placed[frames[i].index] for i in keep])
-                ate = sim3_ate(est, gt_T[keep])
-                summary["engine"] = {**ate, "placed": len(keep), "segments": res.segments,
-                                     "failures": res.failures, "seconds": time.perf_counter() - t0}
-            except GasmapError as exc:
-                summary["engine"] = {"error": str(exc)}
+        summary["engine"] = engine
     if not args.no_sfm:
         from gasmap.geometry import colmap
         paths = [f.info.color_path for f in frames]

@@ -247,3 +247,16 @@ def test_sun3d_pair_pose_and_depth(sun3d_fragment):
     assert max(absrel) < 0.15
     assert out.conf[out.depth_m > 0].min() > 0 and np.all(out.conf[out.depth_m == 0] == 0)
     assert out.info["K_source"] == "given" and out.info["pairs"]["0-1"]["inliers"] >= 20
+
+
+@pytest.mark.slow
+def test_self_calibration_recovers_sun3d_focal(sun3d_fragment):
+    """No K and no image files: focal by window BA.  Measured 576.0 px against 570.34 px (+1 %)."""
+    frames, _, _, _ = _sun3d(sun3d_fragment, [3160, 3170, 3180], size=(640, 480))
+    pred = _predictor(features="sift")
+    out = pred.predict(frames, None)
+    assert out.info["K_source"] == "self_calibrated_ba"
+    assert abs(out.K[0][0, 0] - F_SUN3D) / F_SUN3D < 0.03
+    # kept for the next window
+    out2 = pred.predict(frames, None)
+    assert out2.info["K_source"] == "self_calibrated_ba" and out2.K[0][0, 0] == out.K[0][0, 0]
