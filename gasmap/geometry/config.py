@@ -154,8 +154,11 @@ class LoopConfig:
         "help": "correspondence distance of the loop ICP and of the global optimisation"})
     edge_prune_threshold: float = field(default=0.25, metadata={
         "help": "Open3D global optimisation: prune loop edges whose line-process weight falls below this"})
-    preference_loop_closure: float = field(default=0.1, metadata={
-        "help": "Open3D global optimisation: weight of loop edges relative to odometry"})
+    preference_loop_closure: float = field(default=1.0, metadata={
+        "help": "Open3D global optimisation: weight of loop edges relative to odometry (line-process weight)"})
+    line_process_distance_m: float = field(default=0.3, metadata={
+        "help": "Open3D global optimisation max_correspondence_distance: the residual scale at which a verified "
+                "loop edge is still trusted (larger = tolerate more drift before pruning a loop)"})
 
 
 @dataclass(frozen=True)

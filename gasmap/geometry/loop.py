@@ -17,7 +17,10 @@ Pose graph (Open3D :class:`~open3d.pipelines.registration.PoseGraph`):
   correspondences (``get_information_matrix_from_point_clouds``).
 - **optimisation**: ``global_optimization`` with ``GlobalOptimizationLevenbergMarquardt``, convergence
   criteria defaults, ``edge_prune_threshold`` / ``preference_loop_closure`` from the config, reference node
-  0 (the world frame stays the first keyframe's camera).
+  0 (the world frame stays the first keyframe's camera).  The line-process weight of a loop edge is
+  ``preference · line_process_distance² · mean loop information[5, 5]`` against its residual
+  ``eᵀ Λ e``: with ``loop.line_process_distance_m = 0.3`` a verified loop correcting a few degrees / several
+  cm of drift is kept, a geometrically inconsistent one (metres) is pruned.
 
 The global descriptor is a 32×24 grey thumbnail, mean-removed and L2-normalised (cosine = normalised cross
 correlation).  It is cheap (768 floats per keyframe, kept in memory) and recognises revisits from a similar
@@ -192,7 +195,8 @@ def optimise(pg, conf):
     the number of loop edges kept (confidence above the prune threshold)."""
     import open3d as o3d
     reg = o3d.pipelines.registration
-    option = reg.GlobalOptimizationOption(max_correspondence_distance=conf.loop.max_correspondence_m,
+    loop_pairs = {(e.source_node_id, e.target_node_id) for e in pg.edges if e.uncertain}
+    option = reg.GlobalOptimizationOption(max_correspondence_distance=conf.loop.line_process_distance_m,
                                           edge_prune_threshold=conf.loop.edge_prune_threshold,
                                           preference_loop_closure=conf.loop.preference_loop_closure,
                                           reference_node=0)
@@ -200,7 +204,9 @@ def optimise(pg, conf):
         reg.global_optimization(pg, reg.GlobalOptimizationLevenbergMarquardt(),
                                 reg.GlobalOptimizationConvergenceCriteria(), option)
     poses = np.stack([np.asarray(n.pose) for n in pg.nodes])
-    kept = sum(1 for e in pg.edges if e.uncertain and e.confidence >= conf.loop.edge_prune_threshold)
+    # Open3D removes pruned edges from the graph; what is left (uncertain) was kept
+    kept = sum(1 for e in pg.edges if e.uncertain and (e.source_node_id, e.target_node_id) in loop_pairs
+               and e.confidence >= conf.loop.edge_prune_threshold)
     return poses, kept
 
 

@@ -1,0 +1,110 @@
+"""Loop closure: pose-graph optimisation with injected drift, candidates, geometric verification."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from gasmap.core.transforms import invert, make_T, rotation_angle_deg
+from gasmap.geometry.config import GeometryConfig
+from gasmap.geometry.loop import LoopEdge, build_pose_graph, find_candidates, optimise, verify_pair
+from gasmap.io import Keyframe
+
+
+def _circle(n=40, radius=2.0):
+    """Cameras on a circle, looking outwards, world z up."""
+    poses = []
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        R = Rotation.from_euler("z", a).as_matrix() @ np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]]).T
+        poses.append(make_T(R, [radius * np.cos(a), radius * np.sin(a), 0.0]))
+    return np.stack(poses)
+
+
+def _ate(est, gt):
+    return float(np.sqrt(np.mean(np.sum((est[:, :3, 3] - gt[:, :3, 3]) ** 2, 1))))
+
+
+def test_pose_graph_removes_injected_drift():
+    from gasmap.eval.trajectory import trajectory_metrics
+    gt = _circle()
+    n = len(gt)
+    rng = np.random.default_rng(0)
+
+    def error(i):   # odometry noise (0.2 deg, 5 mm per step) and one bad edge (3 deg, 6 cm) in the middle
+        rv, t = rng.normal(scale=np.radians(0.2), size=3), rng.normal(scale=0.005, size=3)
+        if i == 20:
+            rv, t = np.radians([0, 3.0, 0]), np.array([0.05, 0, 0.03])
+        return make_T(Rotation.from_rotvec(rv).as_matrix(), t)
+
+    # odometry measurements cam_target_from_cam_source with the injected drift
+    edges = [{"source": i, "target": i + 1, "target_from_source": error(i) @ (invert(gt[i + 1]) @ gt[i]),
+              "information": np.eye(6) * 1e3} for i in range(n - 1)]
+    est = [gt[0]]                                       # dead reckoning accumulates the drift
+    for e in edges:
+        est.append(est[-1] @ invert(e["target_from_source"]))
+    est = np.stack(est)
+    before = trajectory_metrics(est, gt)["ate_rmse_m"]
+    assert before > 0.02
+    loops = [LoopEdge(j, k, invert(gt[k]) @ gt[j], np.eye(6) * 1e4, 100, 0.9, 0.9)
+             for j, k in [(0, n - 1), (1, n - 1), (0, n - 2), (10, 30)]]
+    # a wrong loop edge must be pruned by the line process, not bend the map
+    loops.append(LoopEdge(5, 25, make_T(np.eye(3), [1.5, 0, 0]), np.eye(6) * 1e4, 100, 0.9, 0.9))
+    refined, kept = optimise(build_pose_graph(est, edges, loops), GeometryConfig())
+    after = trajectory_metrics(refined, gt)["ate_rmse_m"]
+    assert after < 0.65 * before, (before, after)   # 3.5 cm -> 2.1 cm: the bad edge is corrected, the noise is not
+    assert kept == 4                                   # the wrong loop is pruned, the right ones kept
+    assert np.allclose(refined[0], est[0], atol=1e-9)  # reference node fixed
+    # exact odometry from a drifted start: the optimum is the truth
+    exact = [dict(e, target_from_source=invert(gt[e["target"]]) @ gt[e["source"]]) for e in edges]
+    refined2, _ = optimise(build_pose_graph(est, exact, loops[:4]), GeometryConfig())
+    assert np.abs(refined2[:, :3, 3] - gt[:, :3, 3]).max() < 1e-4
+
+
+def test_find_candidates_by_appearance_and_proximity():
+    conf = GeometryConfig(loop=dataclasses.replace(GeometryConfig().loop, min_gap=5, radius_m=0.5,
+                                                   min_similarity=0.9, max_candidates=2))
+    n = 12
+    centres = np.zeros((n, 3))
+    centres[:, 0] = np.arange(n) * 1.0           # a straight line, 1 m apart: nothing is close...
+    centres[11] = centres[0] + [0.1, 0, 0]       # ...except keyframe 11, back at the start
+    rng = np.random.default_rng(0)
+    desc = rng.normal(size=(n, 16))
+    desc[9] = desc[2] + 0.01 * rng.normal(size=16)   # 9 looks like 2
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    segs = np.zeros(n, int)
+    pairs = {(j, k) for j, k, _ in find_candidates(centres, desc, segs, conf)}
+    assert (2, 9) in pairs                        # appearance
+    assert (0, 11) in pairs                       # proximity
+    assert all(k - j >= 5 for j, k in pairs)
+
+
+@pytest.fixture(scope="module")
+def sun3d_kfs(sun3d_fragment):
+    from gasmap.datasets import open_sequence
+    seq = open_sequence(sun3d_fragment)
+    out = []
+    for i in (0, 12, 40):
+        f = seq[i]
+        out.append(Keyframe(kf=i, frame_index=i, frame_id=f.frame_id, timestamp=f.timestamp, color=f.color,
+                            depth_m=f.depth_m, conf=np.ones_like(f.depth_m), K=seq.intrinsics.K,
+                            cam_from_world=invert(f.world_from_cam)))
+    return out
+
+
+def test_verify_pair_on_real_frames(sun3d_kfs):
+    a, b, c = sun3d_kfs
+    conf = GeometryConfig()
+    edge, reason = verify_pair(a, b, conf)
+    assert edge is not None, reason
+    gt = b.cam_from_world @ invert(a.cam_from_world)      # cam_b_from_cam_a
+    err = invert(gt) @ edge.target_from_source
+    assert np.linalg.norm(err[:3, 3]) < 0.03 and rotation_angle_deg(err[:3, :3]) < 1.5
+    assert edge.inliers >= conf.loop.min_inliers
+    # a frame against its own mirror image: no consistent rigid motion exists
+    mirrored = dataclasses.replace(c, color=c.color[:, ::-1].copy(), depth_m=c.depth_m[:, ::-1].copy())
+    edge2, reason2 = verify_pair(a, mirrored, conf)
+    assert edge2 is None and reason2
