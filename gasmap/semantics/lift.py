@@ -73,4 +73,8 @@ def lift_mask(mask: np.ndarray, depth_m: np.ndarray, K: np.ndarray, world_from_c
     pts = clean_points(pts, conf)
     if len(pts) < conf.min_points:
         return np.zeros((0, 3), np.float32), f"only {len(pts)} 3D points after cleaning (min_points {conf.min_points})"
+    # a sliver along an occluder's silhouette lies on a line: no object surface is one-dimensional
+    spread = np.linalg.svd(pts - pts.mean(0), compute_uv=False) / np.sqrt(len(pts))
+    if spread[1] < conf.voxel_size_m / 4:
+        return np.zeros((0, 3), np.float32), "degenerate observation (points on a line)"
     return pts, ""

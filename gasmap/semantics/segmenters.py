@@ -61,14 +61,16 @@ def depth_edges(depth_m: np.ndarray, rel: float) -> np.ndarray:
 
 
 def depth_band(depth_box: np.ndarray, bin_m: float = 0.05, floor_frac: float = 0.05,
-               max_half_m: float = 1.0) -> tuple[float, float, float] | None:
-    """Dominant depth mode of a box crop and the depth interval of the surface around it.
+               max_half_m: float = 1.0, min_mass: float = 0.3) -> tuple[float, float, float] | None:
+    """The object's depth mode in a box crop, and the depth interval of its surface.
 
-    The mode is the peak of a centre-weighted, smoothed 5 cm histogram of the valid depths (objects are
-    centred in their boxes; background fills the corners).  The interval grows from the peak while the
-    histogram stays above ``floor_frac`` of the peak (at most ``max_half_m`` each way), so an object
-    seen obliquely keeps its whole depth range and a gap in depth separates it from what is behind.
-    Returns ``(mode, lo, hi)`` in metres, or None when the box has fewer than 10 valid pixels.
+    A centre-weighted 5 cm histogram of the valid depths (objects are centred in their boxes,
+    background fills the corners) is split into clusters: runs of bins above ``floor_frac`` of the
+    peak, so a gap in depth separates an object from what is behind it.  The object is the nearest
+    cluster holding at least ``min_mass`` of the heaviest cluster's weight (it occludes its background,
+    so it is in front); comparing masses rather than peaks keeps an object seen obliquely (spread over
+    many bins) ahead of a flat wall behind it (one bin).  Returns ``(mode, lo, hi)`` in metres
+    (``lo``/``hi`` at most ``max_half_m`` from the mode), or None with fewer than 10 valid pixels.
     """
     h, w = depth_box.shape
     valid = np.isfinite(depth_box) & (depth_box > 0)
@@ -82,18 +84,22 @@ def depth_band(depth_box: np.ndarray, bin_m: float = 0.05, floor_frac: float = 0
     hist, edges = np.histogram(d, bins=nb, range=(lo0, lo0 + nb * bin_m), weights=wgt[valid])
     if nb >= 3:
         hist = np.convolve(hist, [0.25, 0.5, 0.25], mode="same")
-    k = int(np.argmax(hist))
+    on = hist > floor_frac * hist.max()
+    runs, start = [], None
+    for i, flag in enumerate(np.append(on, False)):
+        if flag and start is None:
+            start = i
+        elif not flag and start is not None:
+            runs.append((start, i - 1, float(hist[start:i].sum())))
+            start = None
+    heaviest = max(m for _, _, m in runs)
+    i0, i1, _ = next(r for r in runs if r[2] >= min_mass * heaviest)
+    k = i0 + int(np.argmax(hist[i0:i1 + 1]))
     in_peak = (d >= edges[max(0, k - 1)]) & (d <= edges[min(nb, k + 2)])
     mode = float(np.median(d[in_peak])) if in_peak.any() else float(edges[k] + bin_m / 2)
-    thr = floor_frac * hist[k]
-    steps = int(np.ceil(max_half_m / bin_m))
-    i = k
-    while i > 0 and k - i < steps and hist[i - 1] > thr:
-        i -= 1
-    j = k
-    while j < nb - 1 and j - k < steps and hist[j + 1] > thr:
-        j += 1
-    return mode, float(edges[i]), float(edges[j + 1])
+    lo = max(float(edges[i0]), mode - max_half_m)
+    hi = min(float(edges[i1 + 1]), mode + max_half_m)
+    return mode, lo, hi
 
 
 def dominant_depth(depth_box: np.ndarray, bin_m: float = 0.05) -> float | None:

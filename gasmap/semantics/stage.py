@@ -196,6 +196,7 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
                 overlays_written += 1
 
         t5 = time.perf_counter()
+        online_instances = len(imap.instances)
         final_merges = imap.merge_oversplit() if conf.final_merge else 0
         pruned = imap.prune(conf.min_observations)
         t_fuse += time.perf_counter() - t5
@@ -207,7 +208,7 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
             "keyframes_total": len(kf_paths), "keyframes_processed": len(chosen),
             "keyframes_without_detections": n_frames_nodet, "detections": n_det,
             "observations_fused": n_obs, "observations_skipped": dict(skipped),
-            "final_pass_merges": final_merges, "instances_pruned": pruned,
+            "instances_before_final_pass": online_instances, "final_pass_merges": final_merges, "instances_pruned": pruned,
             "num_instances": len(objects), "instances_per_class": dict(Counter(o["class"] for o in objects)),
             "up": up, "up_source": up_source,
             "floor_height_m": floor.height_m if floor is not None else None,

@@ -1,0 +1,115 @@
+"""Voxel keys, voxel IoU / overlap by hand, and the merge/split decisions of the instance map."""
+
+import numpy as np
+import pytest
+
+from gasmap.semantics.fusion import (InstanceMap, Observation, contact_count, dilate_keys, intersection_count,
+                                     overlap_ratio, pack_keys, unpack_keys, voxel_iou, voxel_keys)
+
+V = 0.05
+
+
+def block(i0, i1, j0, j1, k0, k1, per_voxel=3, seed=0):
+    """Points filling voxels [i0, i1) × [j0, j1) × [k0, k1) of a 5 cm grid (a few per voxel)."""
+    rng = np.random.default_rng(seed)
+    ijk = np.array([[i, j, k] for i in range(i0, i1) for j in range(j0, j1) for k in range(k0, k1)], float)
+    ijk = np.repeat(ijk, per_voxel, axis=0)
+    return ((ijk + rng.uniform(0.05, 0.95, ijk.shape)) * V).astype(np.float32)
+
+
+def test_pack_roundtrip_and_negative_coordinates():
+    ijk = np.array([[0, 0, 0], [-1, 2, -3], [1000, -1000, 5], [-(1 << 20), (1 << 20) - 1, 0]])
+    assert np.array_equal(unpack_keys(pack_keys(ijk)), ijk)
+    # -1 cm lies in voxel -1, +1 cm in voxel 0
+    keys = voxel_keys(np.array([[-0.01, 0.01, 0.0], [0.01, 0.01, 0.0]]), V)
+    assert sorted(unpack_keys(keys)[:, 0].tolist()) == [-1, 0]
+    with pytest.raises(ValueError):
+        pack_keys(np.array([[1 << 20, 0, 0]]))
+
+
+def test_voxel_iou_by_hand():
+    # A: 2×2×1 voxels; B: the same block shifted by one voxel in x -> 2 shared, union 6
+    a = voxel_keys(block(0, 2, 0, 2, 0, 1), V)
+    b = voxel_keys(block(1, 3, 0, 2, 0, 1, seed=1), V)
+    assert len(a) == 4 and len(b) == 4
+    assert intersection_count(a, b) == 2
+    assert voxel_iou(a, b) == pytest.approx(2 / 6)
+    assert overlap_ratio(a, b) == pytest.approx(2 / 4)
+    assert voxel_iou(a, a) == 1.0
+    assert voxel_iou(a, np.zeros(0, np.int64)) == 0.0 and overlap_ratio(a, np.zeros(0, np.int64)) == 0.0
+
+
+def test_partial_view_iou_vs_overlap():
+    # a whole table top (10×10 voxels) and a partial view of one corner (3×3): IoU 0.09, overlap 1
+    whole = voxel_keys(block(0, 10, 0, 10, 0, 1), V)
+    part = voxel_keys(block(0, 3, 0, 3, 0, 1, seed=2), V)
+    assert voxel_iou(whole, part) == pytest.approx(9 / 100)
+    assert overlap_ratio(whole, part) == pytest.approx(1.0)
+
+
+def test_merge_and_split_decisions():
+    imap = InstanceMap(V, "iou", 0.3)
+    i0, _ = imap.add(Observation(block(0, 2, 0, 2, 0, 1), "chair", 62, 0.9, 0))
+    # IoU 1/3 > 0.3 -> merged
+    i1, s = imap.add(Observation(block(1, 3, 0, 2, 0, 1, seed=1), "chair", 62, 0.8, 1))
+    assert i1 == i0 and s == pytest.approx(1 / 3)
+    assert len(imap.instances) == 1 and imap.instances[0].observations == 2
+    assert len(imap.instances[0].keys) == 6
+    # same voxels, other class -> a new instance
+    i2, _ = imap.add(Observation(block(0, 2, 0, 2, 0, 1, seed=3), "sofa", 63, 0.9, 1))
+    assert i2 != i0
+    # far away chair -> new instance
+    i3, _ = imap.add(Observation(block(40, 42, 0, 2, 0, 1), "chair", 62, 0.9, 2))
+    assert i3 not in (i0, i2)
+    # IoU 2/10 (4 vs 8 voxels, 2 shared) < 0.3 -> split under "iou", merged under "overlap" (2/4 > 0.3)
+    a, b = block(0, 2, 0, 2, 0, 1), block(1, 5, 0, 2, 0, 1, seed=4)
+    m_iou, m_ov = InstanceMap(V, "iou", 0.3), InstanceMap(V, "overlap", 0.3)
+    for m in (m_iou, m_ov):
+        m.add(Observation(a, "chair", 62, 0.9, 0))
+        m.add(Observation(b, "chair", 62, 0.9, 1))
+    assert len(m_iou.instances) == 2 and len(m_ov.instances) == 1
+
+
+def test_class_vote_is_score_weighted():
+    imap = InstanceMap(V, "overlap", 0.5)
+    pts = block(0, 3, 0, 3, 0, 3)
+    imap.add(Observation(pts, "chair", 62, 0.55, 0))
+    imap.add(Observation(pts, "chair", 62, 0.55, 1))
+    inst = imap.instances[0]
+    assert inst.class_name == "chair"
+    # a different class never merges online (class must match) ...
+    imap.add(Observation(pts, "sofa", 63, 0.99, 2))
+    assert len(imap.instances) == 2
+    # ... but the vote inside one instance is weighted by score
+    imap._absorb(inst, inst.keys, pts, {"sofa": 1.5}, {"sofa": 63}, [0.99], [3])
+    assert inst.class_name == "sofa" and inst.coco_id == 63
+
+
+def test_final_pass_merges_oversplit_and_contact():
+    # two faces of one box seen from different sides share only the seam
+    face_x = block(0, 1, 0, 10, 0, 10)        # the x = 0 face
+    face_y = block(1, 10, 0, 1, 0, 10, seed=1)  # the y = 0 face, touching it along the edge
+    assert intersection_count(voxel_keys(face_x, V), voxel_keys(face_y, V)) == 0
+    assert contact_count(voxel_keys(face_x, V), voxel_keys(face_y, V)) == 10
+    imap = InstanceMap(V, "overlap", 0.5, contact_voxels=8)
+    imap.add(Observation(face_x, "sofa", 63, 0.9, 0))
+    imap.add(Observation(face_y, "sofa", 63, 0.9, 1))
+    other = block(30, 35, 0, 5, 0, 5)           # a separate sofa 1 m away
+    imap.add(Observation(other, "sofa", 63, 0.9, 2))
+    assert len(imap.instances) == 3
+    assert imap.merge_oversplit() == 1
+    assert len(imap.instances) == 2
+    assert sorted(i.observations for i in imap.instances) == [1, 2]
+    assert imap.prune(2) == 1 and len(imap.instances) == 1
+
+
+def test_dilate_keys_counts():
+    k = voxel_keys(block(0, 1, 0, 1, 0, 1), V)
+    assert len(dilate_keys(k)) == 27
+
+
+def test_observation_without_points_is_rejected():
+    with pytest.raises(ValueError):
+        InstanceMap().add(Observation(np.zeros((0, 3)), "chair", 62, 0.9))
+    with pytest.raises(ValueError):
+        InstanceMap(criterion="dice")

@@ -1,0 +1,59 @@
+"""Segmenters on rendered frames: the box, depth-seeded GrabCut against the true masks, occlusion."""
+
+import numpy as np
+import pytest
+
+from gasmap.errors import ConfigError
+from gasmap.semantics.config import SemanticsConfig
+from gasmap.semantics.detectors import Detection, detections_from_masks
+from gasmap.semantics.segmenters import depth_band, dominant_depth, get_segmenter
+
+from sem_fixtures import ROOM, look_at, render
+
+
+def iou(a, b):
+    return (a & b).sum() / max(1, (a | b).sum())
+
+
+def test_depth_band_by_hand():
+    d = np.full((40, 40), 4.0, np.float32)      # wall at 4 m in the corners
+    d[8:32, 8:32] = np.linspace(1.8, 2.2, 24)[None, :]  # an object seen obliquely, 1.8 .. 2.2 m
+    mode, lo, hi = depth_band(d)
+    assert 1.8 <= mode <= 2.2 and lo <= 1.81 and 2.2 <= hi < 2.5
+    assert dominant_depth(np.zeros((5, 5))) is None
+
+
+def test_box_segmenter_fills_the_box():
+    img = np.zeros((30, 40, 3), np.uint8)
+    m = get_segmenter("box", SemanticsConfig()).segment(img, None, [Detection(np.array([5.2, 3, 20, 10.5]),
+                                                                              "chair", 62, 1.0)])[0]
+    assert m.sum() == (20 - 5) * (11 - 3) and m[3, 5] and not m[2, 5]
+
+
+def test_depth_grabcut_matches_true_masks_and_handles_occlusion():
+    Twc = look_at((3.2 * np.cos(0.5), 3.2 * np.sin(0.5), 1.5), (0, -0.2, 0.4))
+    color, depth, inst, cls = render(ROOM, Twc)
+    dets = detections_from_masks(inst, cls)
+    assert len(dets) == 4
+    floor = (depth > 0) & (inst == 0)
+    seg = get_segmenter("depth_grabcut", SemanticsConfig())
+    masks = seg.segment(color, depth, dets, floor)
+    box_masks = get_segmenter("box", SemanticsConfig()).segment(color, depth, dets)
+    for det, m, bm in zip(dets, masks, box_masks):
+        assert iou(m, det.mask) > 0.8, det.class_name
+        assert iou(m, det.mask) > iou(bm, det.mask)
+    # no pixel goes to two objects
+    assert (np.sum(masks, axis=0) <= 1).all()
+
+
+def test_no_depth_in_box_gives_colour_only_mask():
+    img = np.full((60, 80, 3), 30, np.uint8)
+    img[20:40, 30:50] = (200, 40, 40)
+    m = get_segmenter("depth_grabcut", SemanticsConfig()).segment(
+        img, np.zeros((60, 80), np.float32), [Detection(np.array([25, 15, 55, 45.0]), "chair", 62, 0.9)])[0]
+    assert m[30, 40] and not m[16, 26]
+
+
+def test_unknown_segmenter():
+    with pytest.raises(ConfigError, match="unknown segmenter"):
+        get_segmenter("magic", SemanticsConfig())
