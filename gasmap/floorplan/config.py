@@ -39,6 +39,8 @@ class FloorplanConfig:
     max_walls: int = field(default=40, metadata={"help": "RANSAC rounds when extracting walls"})
     min_wall_points: int = field(default=150, metadata={"help": "fewest inliers of a wall plane"})
     min_wall_height_m: float = field(default=1.0, metadata={"help": "a wall plane must span at least this height"})
+    min_wall_top_frac: float = field(
+        default=0.6, metadata={"help": "a wall plane must reach this fraction of the ceiling height (2.5 m without ceiling)"})
     min_wall_length_m: float = field(default=0.3, metadata={"help": "shorter wall segments are dropped"})
     wall_bridge_gap_m: float = field(
         default=0.2, metadata={"help": "gaps in a wall up to this length are bridged (occlusion, noise)"})

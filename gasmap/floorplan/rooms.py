@@ -35,17 +35,26 @@ def closest_point_on_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.
     return a + t * ab
 
 
-def door_closures(walls: list[WallSegment], max_width_m: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Line pieces that close gaps between walls: from each end point to the nearest point of every other
-    wall within ``max_width_m`` (doors between collinear walls, small gaps at corners)."""
+def door_closures(walls: list[WallSegment], max_width_m: float, max_angle_deg: float = 20.0
+                  ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Line pieces that close gaps between walls: from each end point, straight on along its wall, to the
+    nearest point of another wall within ``max_width_m``.  "Straight on" (within ``max_angle_deg``) is
+    what a door gap in a wall line or a missed corner looks like; a closure across the room is not."""
     out = []
+    cos_tol = np.cos(np.radians(max_angle_deg))
     for i, w in enumerate(walls):
-        for p in (w.start, w.end):
+        for p, outward in ((w.start, -w.direction), (w.end, w.direction)):
             for j, v in enumerate(walls):
                 if i == j:
                     continue
                 q = closest_point_on_segment(p, v.start, v.end)
-                if 1e-9 < np.linalg.norm(q - p) <= max_width_m:
+                gap = q - p
+                dist = float(np.linalg.norm(gap))
+                if dist <= 1e-9 or dist > max_width_m:
+                    continue
+                # a corner gap can be reached only sideways when it is tiny (the wall stops short of the
+                # other wall by a cell or two); otherwise the gap must continue the wall
+                if dist <= 0.15 or float(gap @ outward) / dist >= cos_tol:
                     out.append((p, q))
     return out
 

@@ -149,10 +149,12 @@ def extract_walls(points_floor: np.ndarray, conf, ceiling_height_m: float | None
     planes = segment_planes(band, conf.plane_dist_m, conf.ransac_iterations, conf.min_wall_points, conf.max_walls,
                             accept=lambda n: abs(float(n[2])) <= sin_tilt, seed=1,
                             coherent_gap_m=conf.wall_coherence_gap_m)
+    # walls reach (nearly) the ceiling; tall furniture (a fridge, a bookcase side) usually does not
+    min_top = conf.min_wall_top_frac * (ceiling_height_m if ceiling_height_m is not None else 2.5)
     segments = []
     for plane, inliers in planes:
         z = inliers[:, 2]
-        if np.percentile(z, 99) - np.percentile(z, 1) < conf.min_wall_height_m:
+        if np.percentile(z, 99) - np.percentile(z, 1) < conf.min_wall_height_m or np.percentile(z, 99) < min_top:
             continue
         segments.extend(plane_to_segments(inliers, plane.normal, conf))
     segments = merge_collinear(segments, angle_deg=5.0, offset_m=2 * conf.plane_dist_m, gap_m=conf.wall_bridge_gap_m)
