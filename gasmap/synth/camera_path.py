@@ -54,7 +54,8 @@ def ellipse_path(center, semi_axes, rng: np.random.Generator, yaw_offset_deg: fl
     return PathSpec(pts, 0.0, yaw_offset_deg)
 
 
-def dumbbell_path(door_xy, half_gap: float, lobe_offset: float, lobe_radius: float) -> PathSpec:
+def dumbbell_path(door_xy, half_gap: float, lobe_offset: float, lobe_radius: float,
+                  yaw_offset_deg: float = 0.0) -> PathSpec:
     """Two rooms joined by a door in a wall of constant x (room A west of it, room B east).
 
     ``half_gap``: the two legs pass the door at ``door_y ∓ half_gap``; ``lobe_offset``: distance of each
@@ -71,7 +72,7 @@ def dumbbell_path(door_xy, half_gap: float, lobe_offset: float, lobe_radius: flo
     for a in (70, 130, 180, 230, 290):
         pts.append(tuple(ca + r * np.array([np.cos(np.radians(a)), np.sin(np.radians(a))])))
     pts.append((xd - 0.45, yd - e))
-    return PathSpec(np.array(pts, dtype=np.float64), 0.0, 0.0)
+    return PathSpec(np.array(pts, dtype=np.float64), 0.0, yaw_offset_deg)
 
 
 @dataclass(frozen=True)

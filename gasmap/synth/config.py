@@ -16,4 +16,7 @@ class SynthConfig:
     width: int = 640
     height: int = 480
     fov_deg: float = field(default=70.0, metadata={"help": "horizontal field of view"})
+    texture_size: int = field(default=1024, metadata={
+        "help": "texels per side of each material texture (power of two, 2.5 mm per texel; smaller is faster "
+                "to build but repeats sooner)"})
     jpeg_quality: int = field(default=95, metadata={"help": "JPEG quality of the colour frames (95-100)"})

@@ -33,6 +33,7 @@ from gasmap.cli import add_conf_argument, conf_from_args
 from gasmap.config import to_dict
 from gasmap.core.camera import Intrinsics
 from gasmap.core.transforms import relative_motion
+from gasmap.datasets.replica import write_traj
 from gasmap.errors import ConfigError
 from gasmap.io import staged_dir, write_json
 from gasmap.progress import progress
@@ -60,6 +61,8 @@ def check_config(conf: SynthConfig) -> None:
         raise ConfigError(f"synth.width/height: {conf.width}x{conf.height} is outside 16..4096 pixels")
     if not 20.0 <= conf.fov_deg <= 120.0:
         raise ConfigError(f"synth.fov_deg: {conf.fov_deg} is outside 20..120 degrees")
+    if conf.texture_size not in (128, 256, 512, 1024, 2048):
+        raise ConfigError(f"synth.texture_size: {conf.texture_size} (use a power of two, 128..2048)")
     if not 95 <= conf.jpeg_quality <= 100:
         raise ConfigError(f"synth.jpeg_quality: {conf.jpeg_quality} is outside 95..100")
 
@@ -89,7 +92,7 @@ def build_world(conf: SynthConfig) -> SynthWorld:
     s_scene, s_tex, s_path = (np.random.default_rng(s) for s in seq.spawn(3))
     K = intrinsics_for(conf)
     scene = build_scene(s_scene, conf.rooms, conf.num_objects, conf.fov_deg, conf.width / conf.height)
-    textures = TextureBank.build(s_tex)
+    textures = TextureBank.build(s_tex, size=conf.texture_size)
     path = sample_path(scene.path, conf.frames, s_path)
     renderer = Renderer(scene.mesh, textures, scene.lights, K, {o.id: o.coco_id for o in scene.objects})
     return SynthWorld(conf, scene, textures, path, K, renderer)
@@ -173,8 +176,7 @@ def generate(out: Path, conf: SynthConfig) -> Path:
             for inst, cnt in zip(ids, counts):
                 if inst and cnt >= 50:
                     seen_frames[int(inst)] += 1
-        lines = [" ".join(f"{v:.10e}" for v in T.reshape(-1)) for T in world.path.world_from_cam]
-        (tmp / "traj.txt").write_text("\n".join(lines) + "\n")
+        write_traj(tmp / "traj.txt", world.path.world_from_cam)
         write_json(tmp / "cam_params.json", {"camera": {"w": K.width, "h": K.height, "fx": K.fx, "fy": K.fy,
                                                          "cx": K.cx, "cy": K.cy, "scale": DEPTH_SCALE}})
         objects, floorplan = _scene_json(world)

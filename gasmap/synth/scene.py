@@ -31,6 +31,8 @@ DOOR_HALF_GAP = 0.15   # the two path legs pass the door at its centre ± this
 PATH_CLEARANCE = 0.5   # no furniture within this distance (floor plane) of the camera path
 WALL_MARGIN = 0.04     # gap between furniture and walls
 OBJECT_GAP = 0.06      # gap between furniture footprints
+#: rooms -> least spread (deg) of the directions an object is seen from along the path when placing it
+MIN_VIEW_SPREAD_DEG = {1: 25.0, 2: 8.0}
 
 #: COCO category ids of the 90-id label map (the ids detectors trained on COCO return)
 COCO_IDS = {"bench": 15, "chair": 62, "couch": 63, "potted plant": 64, "bed": 65, "dining table": 67,
@@ -299,11 +301,13 @@ def _path_spec(rooms: list[Room], doors: list[Door], rng: np.random.Generator) -
     if len(rooms) == 1:
         r = rooms[0]
         W, D = r.x1 - r.x0, r.y1 - r.y0
-        return ellipse_path(r.center, (0.21 * W, 0.21 * D), rng)
+        # capped so the loop stays about 8 m long: ~2.7 cm per frame at the default 300 frames
+        return ellipse_path(r.center, (min(0.26 * W, 1.4), min(0.26 * D, 1.15)), rng, yaw_offset_deg=60.0)
     door = doors[0]
     width = min(rooms[0].x1 - rooms[0].x0, rooms[1].x1 - rooms[1].x0)
     offset = min(1.15, width / 2 - 0.6)
-    return dumbbell_path(door.center, DOOR_HALF_GAP, offset, 0.55)
+    # looking 45 deg to the right of travel: outwards in the lobes, still through the door when passing it
+    return dumbbell_path(door.center, DOOR_HALF_GAP, offset, 0.55, yaw_offset_deg=-45.0)
 
 
 def _walls(rooms: list[Room], doors: list[Door]) -> list[dict]:
@@ -368,6 +372,9 @@ def build_scene(rng: np.random.Generator, n_rooms: int, n_objects: int, fov_x_de
     probe = sample_path(spec, 120, np.random.default_rng(0)).world_from_cam
     tan_x = np.tan(np.radians(fov_x_deg) / 2)
     tan_xy = (tan_x, tan_x / aspect)
+    # the one-room loop looks inwards and sees everything from a wide arc; the two-room dumbbell looks
+    # along its lobes, so objects there are seen from narrower (but still distinct) arcs
+    min_spread = MIN_VIEW_SPREAD_DEG[len(rooms)]
 
     # classes: weighted draw honouring the per-class caps, biggest footprints placed first
     names = list(CLASS_RULES)
@@ -390,7 +397,7 @@ def build_scene(rng: np.random.Generator, n_rooms: int, n_objects: int, fov_x_de
     attempts_left = 3 * n_objects + 10
     while queue and len(objects) < n_objects:
         cls, parts = queue.pop(0)
-        placed = _place(cls, parts, rooms, doors, taken, free, probe, tan_xy, rng)
+        placed = _place(cls, parts, rooms, doors, taken, free, probe, tan_xy, rng, min_spread_deg=min_spread)
         if placed is None:
             attempts_left -= 1
             if attempts_left <= 0:
@@ -442,7 +449,7 @@ def build_scene(rng: np.random.Generator, n_rooms: int, n_objects: int, fov_x_de
 
 
 def _place(cls: str, parts: list[Part], rooms: list[Room], doors: list[Door], taken: list, free: Polygon,
-           probe: np.ndarray, tan_xy, rng: np.random.Generator, tries: int = 160):
+           probe: np.ndarray, tan_xy, rng: np.random.Generator, tries: int = 160, min_spread_deg: float = 25.0):
     """Rejection-sample a pose for one object; returns (room, xy of the object origin, yaw, footprint)."""
     lo, hi = parts_bounds(parts)
     against_wall = CLASS_RULES[cls][2]
@@ -456,8 +463,8 @@ def _place(cls: str, parts: list[Part], rooms: list[Room], doors: list[Door], ta
             side = int(rng.integers(4))
             # yaw so that the object's +y (front) points into the room, its back against the wall
             yaw = {0: 0.0, 1: np.pi / 2, 2: np.pi, 3: -np.pi / 2}[side]
-            depth_back = -lo[1]
-            half_w = (hi[0] - lo[0]) / 2
+            depth_back = -lo[1] + WALL_MARGIN * 0.5   # stand a little off the wall: no touching faces
+            half_w = (hi[0] - lo[0]) / 2 + WALL_MARGIN * 0.5
             if side == 0:    # south wall, facing +y
                 x = rng.uniform(room.x0 + half_w + WALL_MARGIN, room.x1 - half_w - WALL_MARGIN)
                 y = room.y0 + WALL_MARGIN + depth_back
@@ -483,7 +490,7 @@ def _place(cls: str, parts: list[Part], rooms: list[Room], doors: list[Door], ta
             continue
         c_world = np.array([*(R[:2, :2] @ ((lo[:2] + hi[:2]) / 2) + [x, y]), (lo[2] + hi[2]) / 2])
         seen, spread = _visible_from_path(c_world, probe, free, tan_xy)
-        if seen < 10 or spread < 20.0:
+        if seen < 12 or spread < min_spread_deg:
             continue
         return room.id, (float(x), float(y)), yaw_obj, foot
     return None
@@ -522,16 +529,16 @@ def _structure(mb: MeshBuilder, rooms: list[Room], doors: list[Door], H: float, 
 
 
 def _posters(mb: MeshBuilder, rooms: list[Room], doors: list[Door], H: float, rng: np.random.Generator) -> int:
-    """Pictures on the walls (thin boxes, 1.5 cm proud of the wall), 3–5 per room, not over a door."""
+    """Pictures on the walls (thin boxes, 1.5 cm proud of the wall), 5–8 per room, not over a door."""
     n = 0
     door_zone = [shp_box(d.x0 - 0.3, d.y0 - 0.3, d.x1 + 0.3, d.y1 + 0.3) for d in doors]
     for r in rooms:
         placed = []
-        for _ in range(int(rng.integers(3, 6))):
+        for _ in range(int(rng.integers(5, 9))):
             for _try in range(30):
                 side = int(rng.integers(4))
-                w, h = rng.uniform(0.4, 1.0), rng.uniform(0.35, 0.8)
-                zc = rng.uniform(1.0 + h / 2, min(H - 0.25 - h / 2, 2.1))
+                w, h = rng.uniform(0.5, 1.1), rng.uniform(0.4, 0.9)
+                zc = rng.uniform(0.9 + h / 2, max(0.9 + h / 2, min(H - 0.2 - h / 2, 2.1)))
                 if side in (0, 2):
                     x = rng.uniform(r.x0 + w / 2 + 0.15, r.x1 - w / 2 - 0.15)
                     y = r.y0 + 0.0075 if side == 0 else r.y1 - 0.0075
