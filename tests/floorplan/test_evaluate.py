@@ -74,6 +74,13 @@ def test_readers(tmp_path):
     p.write_text(json.dumps({"gt_from_world": {"se3": np.eye(4).tolist(), "sim3": S.tolist()}}))
     T, kind = read_alignment(p)
     assert kind == "sim3" and np.allclose(T, S)
+    # as the geometry stage writes it: SE(3) for metric maps, Sim(3) otherwise
+    both = {"gt_from_world_se3": np.eye(4).tolist(), "gt_from_world_sim3": S.tolist()}
+    p.write_text(json.dumps({**both, "metric": True}))
+    assert read_alignment(p)[1] == "se3"
+    p.write_text(json.dumps({**both, "metric": False}))
+    T, kind = read_alignment(p)
+    assert kind == "sim3" and np.allclose(T, S)
     p.write_text(json.dumps({"gt_from_world": [1, 2, 3]}))
     with pytest.raises(InputError, match="4×4"):
         read_alignment(p)
