@@ -548,7 +548,7 @@ class Tracker:
                 continue
             ic, io = free_c[qi], free_o[ti]
             xyz, ok = triangulate(other.cam_from_world, kf.cam_from_world, other.feats.uv[io],
-                                  kf.feats.uv[ic], self.K, max_err_px=2.0, min_parallax_deg=0.5)
+                                  kf.feats.uv[ic], self.K, max_err_px=2.0, min_parallax_deg=1.0)
             if len(ok) == 0:
                 continue
             ids = self.map.add(xyz, kf.feats.desc[ic[ok]], kf.feats.color[ic[ok]], kf.segment)

@@ -409,8 +409,12 @@ def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfi
     ratios = {n: table[n].get("recon_completion_ratio_5cm") for n in METHODS}
     cov_reasons = {n: (na[n].get("recon_completion_ratio_5cm") or methods[n].points_reason or methods[n].reason
                        or "no GT alignment") for n in METHODS}
-    figs["completion"] = figures.completion_figure(
-        ratios, cov_reasons, cov_maps, conf.coverage_threshold_m, ref.description or f"none ({ref.reason})", conf.figure_dpi)
+    if cov_maps or any(v is not None for v in ratios.values()):
+        figs["completion"] = figures.completion_figure(
+            ratios, cov_reasons, cov_maps, conf.coverage_threshold_m,
+            ref.description or f"none ({ref.reason})", conf.figure_dpi)
+    else:
+        fig_reason["completion"] = f"no completion ratio for any method ({ref.reason or 'no maps'})"
     runtime = {"gasmap": _times(methods["gasmap"].metrics), "orb_baseline": _times(methods["orb_baseline"].metrics)}
     if methods["colmap"].metrics:
         runtime["colmap"] = {k: float(v) for k, v in methods["colmap"].metrics.items()
@@ -556,7 +560,7 @@ def _html_page(spec, m, table, na, figs, fig_reason, results, objs, objs_reason,
     h.h3("How much of the scene each map covers")
     h.figure(figs.get("completion"),
              "Left: share of reference points within 5 cm of each map. Right: the reference seen from above, "
-             "green where that method's map covers it, red where it misses.")
+             "green where that method's map covers it, red where it misses.", fig_reason.get("completion"))
 
     h.h2("COLMAP (pycolmap SfM on the same keyframes)")
     if methods["colmap"].metrics is None:
