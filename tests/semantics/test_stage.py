@@ -1,0 +1,100 @@
+"""The semantics stage end to end on a rendered room (oracle detector), its outputs and its errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from gasmap.errors import ConfigError, InputError
+from gasmap.io import Keyframe, write_json, write_keyframe
+from gasmap.scenes import SceneSpec
+from gasmap.semantics.config import SemanticsConfig
+from gasmap.semantics.stage import main, run, select_keyframes
+
+from sem_fixtures import K, ROOM, make_room
+
+
+def test_select_keyframes():
+    assert select_keyframes([0, 3, 9, 10, 12, 25, 26, 40], 10) == [0, 3, 5, 7]
+    assert select_keyframes([0, 1, 2], 1) == [0, 1, 2]
+
+
+def test_room_with_oracle_detections(room, tmp_path):
+    scene_dir, geo, seq = room
+    out = tmp_path / "sem"
+    conf = SemanticsConfig(detector="auto", frame_step=1)
+    run(SceneSpec("room", str(scene_dir), "replica"), geo, out, conf, sequence=seq)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["detector"] == "gt"
+    assert m["precision_iou25"] >= 0.9 and m["recall_iou25"] >= 0.9, m["eval"]
+    assert m["duplicates"] == 0 and m["merges"] == 0
+    objs = json.loads((out / "objects.json").read_text())
+    assert sorted(o["class"] for o in objs["objects"]) == sorted(b.cls for b in ROOM)
+    np.testing.assert_allclose(objs["up"], [0, 0, 1], atol=0.01)   # the floor plane
+    o = objs["objects"][0]
+    for key in ("id", "class", "coco_id", "score", "observations", "num_points", "voxels", "aabb", "obb",
+                "footprint", "height_range", "points_file"):
+        assert key in o
+    import open3d as o3d
+    pcd = o3d.io.read_point_cloud(str(out / o["points_file"]))
+    assert len(pcd.points) == o["num_points"] > 0
+    total = len(o3d.io.read_point_cloud(str(out / "instances.ply")).points)
+    assert total == sum(x["num_points"] for x in objs["objects"])
+    assert len(list((out / "overlays").glob("*.png"))) == conf.overlays
+    # every fused chair sits where the GT chair is (within 10 cm)
+    gt_chairs = sorted(b.center[:2] for b in ROOM if b.cls == "chair")
+    got = sorted(tuple(o["obb"]["center"][:2]) for o in objs["objects"] if o["class"] == "chair")
+    np.testing.assert_allclose(got, gt_chairs, atol=0.1)
+
+
+def test_keyframe_without_depth_is_skipped_with_a_reason(tmp_path):
+    scene_dir, geo, seq = make_room(tmp_path, n_views=4)
+    # keyframe 2 loses its depth (e.g. everything filtered by confidence)
+    kf = Keyframe(2, 2, "000002", 2.0, seq[2].color, np.zeros_like(seq[2].depth_m),
+                  np.ones_like(seq[2].depth_m), K, np.linalg.inv(seq[2].world_from_cam))
+    write_keyframe(geo / "keyframes", kf)
+    out = tmp_path / "sem"
+    run(SceneSpec("room", str(scene_dir)), geo, out, SemanticsConfig(detector="gt", frame_step=1), sequence=seq)
+    m = json.loads((out / "metrics.json").read_text())
+    n_dets_kf2 = m["frames"][2]["detections"]
+    assert n_dets_kf2 >= 1
+    assert m["observations_skipped"]["no valid depth inside the mask"] == n_dets_kf2
+    assert m["keyframes_processed"] == 4 and m["num_instances"] >= 1
+
+
+def test_bad_inputs(tmp_path, room):
+    scene_dir, geo, seq = room
+    with pytest.raises(InputError, match="keyframe folder not found"):
+        run(None, tmp_path / "nowhere", tmp_path / "o", SemanticsConfig(detector="ssd_coco"))
+    (tmp_path / "empty" / "keyframes").mkdir(parents=True)
+    with pytest.raises(InputError, match="no keyframes"):
+        run(None, tmp_path / "empty", tmp_path / "o", SemanticsConfig(detector="ssd_coco"))
+    with pytest.raises(ConfigError, match="needs --scene"):
+        run(None, geo, tmp_path / "o", SemanticsConfig(detector="gt"))
+    write_json(geo / "alignment.json", {"gt_from_world": [[1, 0, 0]]})
+    with pytest.raises(InputError, match="gt_from_world"):
+        run(SceneSpec("room", str(scene_dir)), geo, tmp_path / "o", SemanticsConfig(detector="gt"), sequence=seq)
+    assert not (tmp_path / "o" / "objects.json").exists()
+    with pytest.raises(ConfigError, match="unknown config key"):
+        main(["--scene", "{}", "--geometry", str(geo), "-o", str(tmp_path / "o"), "--conf", '{"detectr": "gt"}'])
+    with pytest.raises(ConfigError, match="scene"):
+        main(["--scene", '{"path": "x"}', "--geometry", str(geo), "-o", str(tmp_path / "o")])
+    from gasmap.config import parse_section
+    with pytest.raises(ConfigError, match="min_score"):
+        parse_section("semantics", {"min_score": 1.5})
+    with pytest.raises(ConfigError, match="merge_criterion"):
+        parse_section("semantics", {"merge_criterion": "dice"})
+
+
+def test_cli_on_a_frame_without_objects(tmp_path):
+    """ssd_coco through the CLI on a keyframe of plain grey: no detections, empty but valid outputs."""
+    img = np.full((120, 160, 3), 128, np.uint8)
+    depth = np.full((120, 160), 2.0, np.float32)
+    write_keyframe(tmp_path / "geo" / "keyframes", Keyframe(0, 0, "0", 0.0, img, depth, np.ones_like(depth), K,
+                                                             np.eye(4)))
+    scene = json.dumps({"scene": "grey", "path": str(tmp_path / "none")})
+    assert main(["--scene", scene, "--geometry", str(tmp_path / "geo"), "-o", str(tmp_path / "out"),
+                 "--conf", '{"detector": "ssd_coco", "floor": false}', "--set", "ssd_tiles=0"]) == 0
+    objs = json.loads((tmp_path / "out" / "objects.json").read_text())
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert objs["objects"] == [] and m["keyframes_without_detections"] == 1 and m["detector"] == "ssd_coco"
