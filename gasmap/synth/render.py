@@ -81,37 +81,47 @@ class Renderer:
     def render(self, world_from_cam: np.ndarray) -> RenderOutput:
         H, W = self.K.height, self.K.width
         t_hit, prim, dirs = self.cast(world_from_cam)
-        idx = np.flatnonzero(prim >= 0)
-        tri = prim[idx]
-        depth = t_hit[idx]
-        d = dirs[idx]
-        p = np.asarray(world_from_cam[:3, 3], np.float32) + d * depth[:, None]
-        a = self.tri_attr[tri]
-        u = a[:, 0] * p[:, 0] + a[:, 1] * p[:, 1] + a[:, 2] * p[:, 2] + a[:, 3]
-        v = a[:, 4] * p[:, 0] + a[:, 5] * p[:, 1] + a[:, 6] * p[:, 2] + a[:, 7]
+        hit = prim >= 0
+        full = bool(hit.all())          # closed rooms: the usual case, no compaction needed
+        idx = None if full else np.flatnonzero(hit)
+        tri = prim if full else prim[idx]
+        depth = t_hit if full else t_hit[idx]
+        d = dirs if full else dirs[idx]
+        fp_per_m = self.footprint_per_m if full else self.footprint_per_m[idx]
+        p = d * depth[:, None]
+        p += np.asarray(world_from_cam[:3, 3], np.float32)
+        a = np.take(self.tri_attr, tri, axis=0)
+        u = np.einsum("ij,ij->i", a[:, 0:3], p) + a[:, 3]
+        v = np.einsum("ij,ij->i", a[:, 4:7], p) + a[:, 7]
         n = a[:, 8:11]
-        # pixel footprint on the surface: ray length / fx / |cos(incidence)|
-        ray_len = depth / (self.footprint_per_m[idx] * np.float32(self.K.fx))
-        cos_view = np.abs(n[:, 0] * d[:, 0] + n[:, 1] * d[:, 1] + n[:, 2] * d[:, 2]) * ray_len / depth
-        footprint = depth * self.footprint_per_m[idx] / np.maximum(cos_view, np.float32(0.3))
-        albedo = self.tex.sample(self.tri_material[tri], u, v, footprint)
+        # pixel footprint on the surface: (z-depth · |ray| / fx) / |cos(incidence)|, cos = |n·d| / |ray|
+        ray_len_fx = depth * fp_per_m
+        cos_view = np.abs(np.einsum("ij,ij->i", n, d)) / (fp_per_m * np.float32(self.K.fx))
+        footprint = ray_len_fx / np.maximum(cos_view, np.float32(0.3))
+        albedo = self.tex.sample(np.take(self.tri_material, tri), u, v, footprint)
         albedo *= a[:, 11:14]
-        shade = np.full(len(idx), self.ambient, np.float32)
+        shade = np.full(len(tri), self.ambient, np.float32)
         for L in self.lights:
             dl = L - p
-            dist2 = (dl * dl).sum(1)
-            ndl = (n * dl).sum(1) / np.sqrt(dist2)
-            shade += self.light_power * np.maximum(ndl, 0.0) * (np.float32(4.0) / (np.float32(2.0) + dist2))
+            dist2 = np.einsum("ij,ij->i", dl, dl)
+            ndl = np.einsum("ij,ij->i", n, dl) / np.sqrt(dist2)
+            np.maximum(ndl, 0.0, out=ndl)
+            shade += (self.light_power * np.float32(4.0)) * ndl / (np.float32(2.0) + dist2)
         albedo *= shade[:, None] * np.float32(255.0)
         albedo += np.float32(0.5)
         np.clip(albedo, 0, 255, out=albedo)
-        color = np.zeros((H * W, 3), np.uint8)
-        color[idx] = albedo.astype(np.uint8)
-        depth_img = np.zeros(H * W, np.float32)
-        depth_img[idx] = depth
-        inst = np.zeros(H * W, np.uint16)
-        inst[idx] = self.tri_instance[tri]
-        coco = np.zeros(H * W, np.uint16)
-        coco[idx] = self.tri_coco[tri]
-        return RenderOutput(color.reshape(H, W, 3), depth_img.reshape(H, W), inst.reshape(H, W),
-                            coco.reshape(H, W), prim.reshape(H, W))
+        rgb = albedo.astype(np.uint8)
+        inst = np.take(self.tri_instance, tri)
+        coco = np.take(self.tri_coco, tri)
+        if not full:
+            rgb_full = np.zeros((H * W, 3), np.uint8)
+            rgb_full[idx] = rgb
+            depth_full = np.zeros(H * W, np.float32)
+            depth_full[idx] = depth
+            inst_full = np.zeros(H * W, np.uint16)
+            inst_full[idx] = inst
+            coco_full = np.zeros(H * W, np.uint16)
+            coco_full[idx] = coco
+            rgb, depth, inst, coco = rgb_full, depth_full, inst_full, coco_full
+        return RenderOutput(rgb.reshape(H, W, 3), depth.reshape(H, W).astype(np.float32, copy=False),
+                            inst.reshape(H, W), coco.reshape(H, W), prim.reshape(H, W))

@@ -209,6 +209,9 @@ class TextureBank:
         if len(self.atlas) >= 2 ** 31:
             raise ValueError("texture atlas too large for 32-bit texel indices")
         self.offsets32 = self.offsets.astype(np.int32)
+        # RGB packed in one uint32 per texel: one 4-byte gather per lookup instead of three bytes
+        a = self.atlas.astype(np.uint32)
+        self.packed = a[:, 0] | (a[:, 1] << 8) | (a[:, 2] << 16)
 
     @classmethod
     def build(cls, rng: np.random.Generator, size: int = 1024, texel_m: float = 0.0025,
@@ -239,12 +242,12 @@ class TextureBank:
         level = np.clip(np.floor(np.log2(ratio) + np.float32(0.5)), 0, self.levels - 1).astype(np.int32)
         side = np.right_shift(np.int32(self.size), level)
         scale = np.float32(1.0 / self.texel_m) / np.left_shift(np.int32(1), level).astype(np.float32)
-        # float64 for the coordinates: u can be tens of metres and texels are 2.5 mm
-        x = np.asarray(u_m, np.float64) * scale - 0.5
-        y = np.asarray(v_m, np.float64) * scale - 0.5
+        # float32 is enough: 20 m / 2.5 mm = 8000 texels, resolved to 1e-3 texel
+        x = np.asarray(u_m, np.float32) * scale - np.float32(0.5)
+        y = np.asarray(v_m, np.float32) * scale - np.float32(0.5)
         x0f, y0f = np.floor(x), np.floor(y)
-        fx = (x - x0f).astype(np.float32)[:, None]
-        fy = (y - y0f).astype(np.float32)[:, None]
+        fx = (x - x0f)[:, None]
+        fy = (y - y0f)[:, None]
         mask = side - 1
         x0 = x0f.astype(np.int32) & mask
         y0 = y0f.astype(np.int32) & mask
@@ -253,11 +256,11 @@ class TextureBank:
         base = self.offsets32[material, level]
         r0 = base + y0 * side
         r1 = base + y1 * side
-        a = self.atlas
-        c00 = a[r0 + x0].astype(np.float32)
-        c01 = a[r0 + x1].astype(np.float32)
-        c10 = a[r1 + x0].astype(np.float32)
-        c11 = a[r1 + x1].astype(np.float32)
+
+        def texel(i):
+            return np.take(self.packed, i).view(np.uint8).reshape(-1, 4)[:, :3].astype(np.float32)
+
+        c00, c01, c10, c11 = texel(r0 + x0), texel(r0 + x1), texel(r1 + x0), texel(r1 + x1)
         c00 += (c01 - c00) * fx
         c10 += (c11 - c10) * fx
         c00 += (c10 - c00) * fy

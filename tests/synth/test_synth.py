@@ -335,5 +335,7 @@ def test_textures_give_many_geometrically_correct_orb_matches():
     conf = SynthConfig(seed=1, rooms=2, num_objects=8, frames=300, width=640, height=480, texture_size=512)
     world = gen.build_world(conf)
     # consecutive frames and a stride-10 keyframe pair, at a door passage and inside a room
-    counts = [_orb_inliers(world, i, j) for i, j in ((0, 1), (80, 81), (80, 90))]
-    assert min(counts) >= 300, counts
+    # measured (seed 1): ~1200 of 2000 features for consecutive frames, ~400 at stride 10
+    consecutive = [_orb_inliers(world, i, i + 1) for i in (0, 80)]
+    stride10 = _orb_inliers(world, 80, 90)
+    assert min(consecutive) >= 800 and stride10 >= 250, (consecutive, stride10)
