@@ -64,6 +64,8 @@ class FloorplanConfig:
     carve_band_m: float = field(default=0.3, metadata={"help": "obstacles within this height of a camera stop its view"})
     carve_max_range_m: float = field(default=8.0, metadata={"help": "longest line of sight carved"})
     carve_max_cameras: int = field(default=300, metadata={"help": "cameras used for carving (spread along the path)"})
+    split_neck_width_m: float = field(
+        default=1.0, metadata={"help": "split free space where it narrows below this width (0 = never)"})
     room_simplify_m: float = field(default=0.05, metadata={"help": "Douglas-Peucker tolerance of room outlines"})
 
     # --- object footprints
@@ -85,8 +87,8 @@ class FloorplanConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        if self.smooth_sigma_m < 0:
-            raise ValueError(f"smooth_sigma_m must be >= 0, got {self.smooth_sigma_m!r}")
+        if self.smooth_sigma_m < 0 or self.split_neck_width_m < 0:
+            raise ValueError("smooth_sigma_m and split_neck_width_m must be >= 0")
         if not 0 <= self.map_conf_percentile < 100:
             raise ValueError(f"map_conf_percentile must be in [0, 100), got {self.map_conf_percentile!r}")
         if not 0 < self.footprint_threshold < 1:

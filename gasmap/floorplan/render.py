@@ -7,7 +7,6 @@ of the classes and a 1 m-style scale bar.
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -18,11 +17,12 @@ from gasmap.floorplan.plan import Floorplan
 ROOM_COLOURS = ["#a6cee3", "#b2df8a", "#fdbf6f", "#cab2d6", "#fb9a99", "#ffff99", "#8dd3c7", "#bebada"]
 
 
-def class_colour(name: str) -> tuple[float, float, float]:
-    """A stable colour per class name (tab20, chosen by a hash so it does not change between scenes)."""
+def class_colours(names) -> dict[str, tuple[float, float, float]]:
+    """Distinct colours for the classes of one plan (tab10, then tab20), in sorted class order."""
     import matplotlib
-    k = int(hashlib.md5(name.encode()).hexdigest(), 16) % 20
-    return tuple(matplotlib.colormaps["tab20"](k)[:3])
+    names = sorted(set(names))
+    cmap = matplotlib.colormaps["tab10" if len(names) <= 10 else "tab20"]
+    return {n: tuple(cmap(i % cmap.N)[:3]) for i, n in enumerate(names)}
 
 
 def _nice_length(span: float) -> float:
@@ -31,6 +31,17 @@ def _nice_length(span: float) -> float:
         if v >= target:
             return float(v)
     return 100.0
+
+
+def _figsize(plan: Floorplan, occ: Occupancy | None) -> tuple[float, float]:
+    """Figure size following the plan's aspect ratio (plus room for the legend on the right)."""
+    if occ is not None:
+        x0, x1, y0, y1 = occ.grid.extent()
+        w, h = max(x1 - x0, 1.0), max(y1 - y0, 1.0)
+    else:
+        w = h = 1.0
+    aspect = float(np.clip(h / w, 0.3, 2.0))
+    return 11.0, 1.2 + 8.0 * aspect
 
 
 def render(plan: Floorplan, occ: Occupancy | None, png: Path | None, svg: Path | None, title: str = "") -> None:
@@ -43,7 +54,7 @@ def render(plan: Floorplan, occ: Occupancy | None, png: Path | None, svg: Path |
     from matplotlib.patches import Polygon as MplPolygon
     from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
 
-    fig, ax = plt.subplots(figsize=(9, 8))
+    fig, ax = plt.subplots(figsize=_figsize(plan, occ))
     handles = []
     if occ is not None:
         rgb = np.ones(occ.state.shape + (3,))
@@ -65,8 +76,9 @@ def render(plan: Floorplan, occ: Occupancy | None, png: Path | None, svg: Path |
     if plan.walls:
         handles.append(Line2D([], [], color="black", linewidth=2.5, label="wall"))
     seen = {}
+    colours = class_colours(o.cls for o in plan.objects)
     for o in plan.objects:
-        colour = class_colour(o.cls)
+        colour = colours[o.cls]
         ax.add_patch(MplPolygon(np.asarray(o.polygon.exterior.coords), closed=True, facecolor=colour, alpha=0.6,
                                 edgecolor=colour, linewidth=1.5, zorder=4))
         c = o.polygon.centroid
@@ -106,8 +118,10 @@ def render(plan: Floorplan, occ: Occupancy | None, png: Path | None, svg: Path |
         ax.text(0.5, 0.5, "empty floorplan", transform=ax.transAxes, ha="center", va="center", fontsize=14)
     ax.set_aspect("equal")
     bar = _nice_length(span)
-    ax.add_artist(AnchoredSizeBar(ax.transData, bar, f"{bar:g} m", loc="lower left", pad=0.5, sep=4,
-                                  frameon=True, size_vertical=span / 150))
+    # below the plot, so it never hides a wall or an object
+    ax.add_artist(AnchoredSizeBar(ax.transData, bar, f"{bar:g} m", loc="upper left", pad=0.3, sep=3,
+                                  frameon=False, size_vertical=span / 150, bbox_to_anchor=(0.0, -0.08),
+                                  bbox_transform=ax.transAxes))
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(title or "floorplan")

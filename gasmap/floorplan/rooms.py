@@ -8,6 +8,8 @@
    filled (``scipy.ndimage``) and the wall cells taken out.
 3. Its 4-connected components are the room candidates; those smaller than ``min_room_area_m2`` or
    narrower than ``min_room_width_m`` everywhere are dropped (slivers behind walls, wall interiors).
+   A candidate that narrows below ``split_neck_width_m`` (a door whose walls were never seen) is split
+   there (erosion, cores, nearest-core assignment: a morphological room segmentation).
 4. Each room's outline is traced (``cv2.findContours``), grown by one cell to reach the wall line
    (the contour runs through cell centres), and simplified (shapely, Douglas-Peucker).
 """
@@ -99,10 +101,42 @@ def room_masks(occ: Occupancy, walls: list[WallSegment], conf, visible: np.ndarr
             continue
         if erode_r > 0 and not ndimage.binary_erosion(mask, structure=_disk(erode_r)).any():
             continue
-        rooms.append(mask)
+        rooms.extend(split_at_necks(mask, grid, conf))
     rooms.sort(key=lambda m: -int(m.sum()))
     log.info("rooms: %d free-space components, %d rooms", n, len(rooms))
     return rooms
+
+
+def split_at_necks(mask: np.ndarray, grid: Grid, conf) -> list[np.ndarray]:
+    """Split a free-space region where it narrows below ``split_neck_width_m`` (a door whose walls were
+    never seen): erode by half that width, keep the cores of at least half ``min_room_area_m2``, and give
+    every cell of the region to its nearest core.  Returns ``[mask]`` when there is nothing to split."""
+    r = int(round(conf.split_neck_width_m / 2 / grid.res))
+    if r <= 0:
+        return [mask]
+    core, k = ndimage.label(ndimage.binary_erosion(mask, structure=_disk(r)),
+                            structure=ndimage.generate_binary_structure(2, 1))
+    if k < 2:
+        return [mask]
+    min_core = 0.5 * conf.min_room_area_m2 / grid.res ** 2
+    sizes = np.bincount(core.ravel(), minlength=k + 1)
+    big = [lab for lab in range(1, k + 1) if sizes[lab] >= min_core]
+    if len(big) < 2:
+        return [mask]
+    seeds = np.zeros(mask.shape, dtype=np.int32)
+    for i, lab in enumerate(big, 1):
+        seeds[core == lab] = i
+    _, (ri, ci) = ndimage.distance_transform_edt(seeds == 0, return_indices=True)
+    owner = np.where(mask, seeds[ri, ci], 0)
+    parts = []
+    for i in range(1, len(big) + 1):
+        part, m = ndimage.label(owner == i, structure=ndimage.generate_binary_structure(2, 1))
+        if m == 0:
+            continue
+        largest = 1 + int(np.argmax(np.bincount(part.ravel())[1:]))
+        parts.append(part == largest)
+    log.info("rooms: a region narrows below %.2f m: split into %d", conf.split_neck_width_m, len(parts))
+    return parts
 
 
 def mask_to_polygon(mask: np.ndarray, grid: Grid, simplify_m: float) -> Polygon | None:

@@ -5,7 +5,7 @@ from shapely.geometry import box
 from gasmap.floorplan import gravity
 from gasmap.floorplan.config import FloorplanConfig
 from gasmap.floorplan.evaluate import iou
-from gasmap.floorplan.occupancy import FREE, OCCUPIED, UNKNOWN, Grid, occupancy_grid
+from gasmap.floorplan.occupancy import FREE, OCCUPIED, UNKNOWN, Grid, Occupancy, occupancy_grid
 from gasmap.floorplan.rooms import door_closures, extract_rooms
 from gasmap.floorplan.walls import WallSegment, extract_walls
 
@@ -60,7 +60,8 @@ def test_two_rooms_joined_by_a_door_come_out_as_two(two_room_layers):
 
 def test_without_door_closing_the_rooms_merge(two_room_layers):
     occ, walls = two_room_layers
-    rooms = extract_rooms(occ, walls, FloorplanConfig(door_close_width_m=0.5))
+    rooms = extract_rooms(occ, walls, FloorplanConfig(door_close_width_m=0.5, split_neck_width_m=0.0))
+    assert len(extract_rooms(occ, walls, FloorplanConfig(door_close_width_m=0.5))) == 2  # the neck split
     assert len(rooms) == 1
     assert rooms[0].area == pytest.approx(3.95 * 4 + 2.95 * 4 + 0.1 * 0.9, rel=0.03)
 
@@ -69,3 +70,24 @@ def test_no_observed_space_gives_no_rooms():
     g = Grid((0.0, 0.0), 0.05, (20, 20))
     occ = occupancy_grid(np.zeros((0, 3)), g, FloorplanConfig())
     assert extract_rooms(occ, [], FloorplanConfig()) == []
+
+
+def test_rooms_split_at_a_narrow_door_without_walls():
+    """Two observed 3 × 3 m areas joined by a 0.8 m wide, 0.5 m long passage, no walls at all:
+    the neck split gives two rooms of about 9 m² (each takes half of the passage)."""
+    conf = FloorplanConfig()
+    g = Grid((0.0, 0.0), 0.05, (80, 140))
+    floor = np.zeros(g.shape, dtype=bool)
+    rows, cols = np.mgrid[0:80, 0:140]
+    xy = g.centre_xy(rows.ravel(), cols.ravel()).reshape(80, 140, 2)
+    x, y = xy[..., 0], xy[..., 1]
+    floor |= (x > 0.5) & (x < 3.5) & (y > 0.5) & (y < 3.5)
+    floor |= (x > 4.0) & (x < 7.0) & (y > 0.5) & (y < 3.5)
+    floor |= (x >= 3.5) & (x <= 4.0) & (y > 1.6) & (y < 2.4)
+    state = np.where(floor, 1, 0).astype(np.uint8)
+    occ = Occupancy(g, state, floor.astype(int), np.zeros(g.shape, int))
+    rooms = extract_rooms(occ, [], conf)
+    assert len(rooms) == 2
+    for r in rooms:
+        assert r.area == pytest.approx(9.0 + 0.2, abs=0.4)
+    assert len(extract_rooms(occ, [], FloorplanConfig(split_neck_width_m=0.0))) == 1
