@@ -76,9 +76,10 @@ class MeshBuilder:
                 if abs(N[2]) > 0.9:
                     tu, tv = R @ e1, R @ e2
                 else:
-                    tv = np.array([0.0, 0.0, 1.0]) - N[2] * N
-                    tv /= np.linalg.norm(tv)
-                    tu = np.cross(tv, N)
+                    up = np.array([0.0, 0.0, 1.0]) - N[2] * N
+                    up /= np.linalg.norm(up)
+                    tu = np.cross(up, N)      # to the right of a viewer facing the face
+                    tv = -up                  # texture rows run downwards, so pictures stand upright
                 origin = world[0] - off[0] * tu - off[1] * tv
                 self.add_quad(world, material, instance, tint, origin, tu, tv)
 
@@ -94,8 +95,8 @@ class MeshBuilder:
             p0, p1 = c + ring[i], c + ring[i + 1]
             quad = np.array([p0, p1, p1 + up * height, p0 + up * height])
             tu = (p1 - p0) / np.linalg.norm(p1 - p0)
-            origin = p0 - (i * arc + uv_offset[0]) * tu - uv_offset[1] * up
-            self.add_quad(quad, material, instance, tint, origin, tu, up)
+            origin = p0 - (i * arc + uv_offset[0]) * tu + uv_offset[1] * up
+            self.add_quad(quad, material, instance, tint, origin, tu, -up)
         # caps as triangle fans
         for top in (False, True):
             z = height if top else 0.0

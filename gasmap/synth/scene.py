@@ -529,15 +529,15 @@ def _structure(mb: MeshBuilder, rooms: list[Room], doors: list[Door], H: float, 
 
 
 def _posters(mb: MeshBuilder, rooms: list[Room], doors: list[Door], H: float, rng: np.random.Generator) -> int:
-    """Pictures on the walls (thin boxes, 1.5 cm proud of the wall), 5–8 per room, not over a door."""
+    """Pictures on the walls (thin boxes, 1.5 cm proud of the wall), 8–12 per room, not over a door."""
     n = 0
     door_zone = [shp_box(d.x0 - 0.3, d.y0 - 0.3, d.x1 + 0.3, d.y1 + 0.3) for d in doors]
     for r in rooms:
         placed = []
-        for _ in range(int(rng.integers(5, 9))):
+        for _ in range(int(rng.integers(8, 13))):
             for _try in range(30):
                 side = int(rng.integers(4))
-                w, h = rng.uniform(0.5, 1.1), rng.uniform(0.4, 0.9)
+                w, h = rng.uniform(0.25, 1.1), rng.uniform(0.2, 0.9)
                 zc = rng.uniform(0.9 + h / 2, max(0.9 + h / 2, min(H - 0.2 - h / 2, 2.1)))
                 if side in (0, 2):
                     x = rng.uniform(r.x0 + w / 2 + 0.15, r.x1 - w / 2 - 0.15)

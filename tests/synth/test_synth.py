@@ -75,8 +75,9 @@ def test_box_has_outward_normals_and_metric_texture_frame():
     uv = lambda p: (m.uv_map[tri, :3] @ p + m.uv_map[tri, 3], m.uv_map[tri, 4:7] @ p + m.uv_map[tri, 7])  # noqa
     du = np.subtract(uv(np.array([2.0, 1.5, 0.0])), uv(np.array([0.0, 1.5, 0.0])))
     dv = np.subtract(uv(np.array([0.0, 1.5, 1.0])), uv(np.array([0.0, 1.5, 0.0])))
-    np.testing.assert_allclose(np.abs(du), [2.0, 0.0], atol=1e-6)
-    np.testing.assert_allclose(dv, [0.0, 1.0], atol=1e-6)   # v points up on vertical faces
+    # a viewer facing the y = 1.5 face looks along +y, so their right is +x: u grows with x (no mirroring)
+    np.testing.assert_allclose(du, [2.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(dv, [0.0, -1.0], atol=1e-6)  # texture rows run down on vertical faces
 
 
 def test_texture_sample_is_exact_at_texel_centres():
