@@ -13,8 +13,13 @@ Pose graph (Open3D :class:`~open3d.pipelines.registration.PoseGraph`):
   ``loop.radius_m``; the most similar ``loop.max_candidates`` per keyframe are verified geometrically:
   ORB matches (Lowe ratio test) lifted to 3D with the keyframes' depth, RANSAC on the 3D-3D
   correspondences (Open3D ``registration_ransac_based_on_correspondence``, >= ``loop.min_inliers``), then
-  point-to-plane ICP (fitness >= ``loop.icp_min_fitness``).  The information matrix comes from the ICP
-  correspondences (``get_information_matrix_from_point_clouds``).
+  dense refinement with the front end's RGB-D odometry (hybrid photometric + geometric, initialised by
+  RANSAC; it must stay within a few RANSAC thresholds of the RANSAC pose) and a geometric ICP-fitness check
+  of the two depth maps at the refined pose (``evaluate_registration`` >= ``loop.icp_min_fitness``).  We
+  refine densely rather than by point-to-plane ICP because on SUN3D geometric ICP disagrees with the GT by
+  more than the odometry does (walls and floor leave it degenerate).  Information matrices of both loop and
+  odometry edges come from the same estimator (``compute_odometry_information_matrix``), so the two kinds
+  of edges are weighted consistently.
 - **optimisation**: ``global_optimization`` with ``GlobalOptimizationLevenbergMarquardt``, convergence
   criteria defaults, ``edge_prune_threshold`` / ``preference_loop_closure`` from the config, reference node
   0 (the world frame stays the first keyframe's camera).  The line-process weight of a loop edge is
@@ -130,16 +135,31 @@ def verify_pair(kf_source, kf_target, conf, voxel_m: float = 0.025, seed: int = 
                    < lc.ransac_threshold_m).sum())
     if inliers < lc.min_inliers:
         return None, f"{inliers} RANSAC inliers < {lc.min_inliers}"
+    # dense refinement with the front end's own RGB-D odometry (hybrid photometric + geometric), which on
+    # SUN3D is more accurate than geometric ICP; initialised by RANSAC
+    from gasmap.core.transforms import rotation_angle_deg
+    from gasmap.errors import PredictorFailure
+    from gasmap.geometry.rgbd import make_rgbd_image, odometry, odometry_information, scaled_K
+    s_ = conf.rgbd.odometry_scale
+    H, W = kf_source.depth_m.shape
+    img_s = make_rgbd_image(kf_source.color, kf_source.depth_m, s_)
+    img_t = make_rgbd_image(kf_target.color, kf_target.depth_m, s_)
+    Ko = scaled_K(kf_source.K, W, H, s_)
+    try:
+        T, fit = odometry(img_s, img_t, Ko, T0, conf.rgbd, conf.max_depth_m, "loop refinement")
+    except PredictorFailure as exc:
+        return None, str(exc)
+    D = invert(T0) @ T
+    if np.linalg.norm(D[:3, 3]) > 3 * lc.ransac_threshold_m or rotation_angle_deg(D[:3, :3]) > 5.0:
+        return None, "dense refinement moved far from the RANSAC pose"
+    # geometric check: overlap of the two depth maps at the refined pose (ICP fitness, no iterations)
     cs = _cloud(kf_source.depth_m, kf_source.K, voxel_m)
     ct = _cloud(kf_target.depth_m, kf_target.K, voxel_m)
-    icp = reg.registration_icp(cs, ct, lc.max_correspondence_m, T0,
-                               reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=lc.max_correspondence_m)),
-                               reg.ICPConvergenceCriteria(max_iteration=30))
-    if icp.fitness < lc.icp_min_fitness:
-        return None, f"ICP fitness {icp.fitness:.2f} < {lc.icp_min_fitness}"
-    T = np.asarray(icp.transformation)
-    info = reg.get_information_matrix_from_point_clouds(cs, ct, lc.max_correspondence_m, T)
-    return LoopEdge(kf_source.kf, kf_target.kf, T, np.asarray(info), inliers, float(icp.fitness), 0.0), ""
+    ev = reg.evaluate_registration(cs, ct, lc.max_correspondence_m, T)
+    if ev.fitness < lc.icp_min_fitness:
+        return None, f"ICP fitness {ev.fitness:.2f} < {lc.icp_min_fitness}"
+    info = odometry_information(img_s, img_t, Ko, T, conf.rgbd.depth_outlier_trunc_m, conf.max_depth_m)
+    return LoopEdge(kf_source.kf, kf_target.kf, T, info, inliers, float(ev.fitness), 0.0), ""
 
 
 def find_candidates(centres: np.ndarray, descriptors: np.ndarray, segments: np.ndarray, conf) -> list[tuple[int, int, float]]:
@@ -249,19 +269,24 @@ def close_loops(keyframes, odometry_edges: list[dict], descriptors: np.ndarray, 
     info["loop_verified"] = len(loops)
     if not loops:
         return poses, info
-    # odometry information from the keyframes' clouds (only needed when there is something to optimise)
+    # odometry information with the same estimator as the loop edges (depth correspondences), so that
+    # the two kinds of edges are weighted consistently
+    from gasmap.geometry.rgbd import make_rgbd_image, odometry_information, scaled_K
     edges = []
-    clouds: dict[int, object] = {}
+    imgs: dict[int, tuple] = {}
     for e in odometry_edges:
         for i in (e["source"], e["target"]):
-            if i not in clouds:
-                if len(clouds) > 2 * conf.window + 2:
-                    clouds.pop(next(iter(clouds)))
+            if i not in imgs:
+                if len(imgs) > 2 * conf.window + 2:
+                    imgs.pop(next(iter(imgs)))
                 k_ = read_keyframe(keyframes[i].path)
-                clouds[i] = _cloud(k_.depth_m, k_.K, 0.05)
-        inf = reg.get_information_matrix_from_point_clouds(clouds[e["source"]], clouds[e["target"]],
-                                                           conf.loop.max_correspondence_m, e["target_from_source"])
-        edges.append(dict(e, information=np.asarray(inf)))
+                H, W = k_.depth_m.shape
+                imgs[i] = (make_rgbd_image(k_.color, k_.depth_m, conf.rgbd.odometry_scale),
+                           scaled_K(k_.K, W, H, conf.rgbd.odometry_scale))
+        (img_s, Ko), (img_t, _) = imgs[e["source"]], imgs[e["target"]]
+        inf = odometry_information(img_s, img_t, Ko, e["target_from_source"], conf.rgbd.depth_outlier_trunc_m,
+                                   conf.max_depth_m)
+        edges.append(dict(e, information=inf))
     pg = build_pose_graph(poses, edges, loops, segments)
     refined, kept = optimise(pg, conf)
     info["loop_kept"] = kept

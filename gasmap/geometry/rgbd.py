@@ -58,6 +58,59 @@ def _resize_intrinsics(K: np.ndarray, width: int, height: int, new_w: int, new_h
     return Intrinsics.from_K(K, width, height).scaled(new_w, new_h).K
 
 
+def make_rgbd_image(color: np.ndarray, depth_m: np.ndarray, scale: float):
+    """Open3D tensor RGBDImage (colour as float RGB in [0, 1], depth float metres) resized by ``scale``."""
+    import cv2
+    import open3d as o3d
+    if scale != 1.0:
+        H, W = depth_m.shape
+        size = (int(round(W * scale)), int(round(H * scale)))
+        color = cv2.resize(color, size, interpolation=cv2.INTER_AREA)
+        depth_m = cv2.resize(depth_m, size, interpolation=cv2.INTER_NEAREST)
+    return o3d.t.geometry.RGBDImage(
+        o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(color.astype(np.float32) / 255.0))),
+        o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(depth_m.astype(np.float32)))))
+
+
+def odometry(img_s, img_t, K_scaled: np.ndarray, init: np.ndarray, rconf, max_depth_m: float,
+             where: str = "RGB-D odometry") -> tuple[np.ndarray, float]:
+    """Multi-scale hybrid RGB-D odometry; ``(cam_t_from_cam_s, fitness)`` or PredictorFailure."""
+    import open3d as o3d
+    odo = o3d.t.pipelines.odometry
+    criteria = [odo.OdometryConvergenceCriteria(int(n)) for n in rconf.iterations]
+    params = odo.OdometryLossParams(rconf.depth_outlier_trunc_m, rconf.depth_huber_delta_m,
+                                    rconf.intensity_huber_delta)
+    try:
+        res = odo.rgbd_odometry_multi_scale(img_s, img_t, o3d.core.Tensor(np.asarray(K_scaled, np.float64)),
+                                            o3d.core.Tensor(np.asarray(init, np.float64)), 1.0, float(max_depth_m),
+                                            criteria, odo.Method.Hybrid, params)
+    except RuntimeError as exc:  # Open3D raises when the system is singular (no texture/geometry)
+        raise PredictorFailure(f"{where} failed: {exc}") from None
+    T = res.transformation.numpy().astype(np.float64)
+    fitness = float(res.fitness)
+    if not is_rigid(T, tol=1e-4):
+        raise PredictorFailure(f"{where}: result is not a finite rigid transform")
+    if fitness < rconf.min_fitness:
+        raise PredictorFailure(f"{where}: fitness {fitness:.2f} < rgbd.min_fitness {rconf.min_fitness}")
+    return T, fitness
+
+
+def odometry_information(img_s, img_t, K_scaled: np.ndarray, T: np.ndarray, dist_m: float,
+                         max_depth_m: float) -> np.ndarray:
+    """6×6 information matrix of an RGB-D alignment (Open3D, from the depth correspondences)."""
+    import open3d as o3d
+    info = o3d.t.pipelines.odometry.compute_odometry_information_matrix(
+        img_s.depth, img_t.depth, o3d.core.Tensor(np.asarray(K_scaled, np.float64)),
+        o3d.core.Tensor(np.asarray(T, np.float64)), float(dist_m), 1.0, float(max_depth_m))
+    return info.numpy().astype(np.float64)
+
+
+def scaled_K(K: np.ndarray, width: int, height: int, scale: float) -> np.ndarray:
+    if scale == 1.0:
+        return np.asarray(K, dtype=np.float64)
+    return _resize_intrinsics(K, width, height, int(round(width * scale)), int(round(height * scale)))
+
+
 class RGBDPredictor(Predictor):
     """Sensor depth + cached pairwise RGB-D odometry.  ``conf``: the GeometryConfig."""
 
@@ -97,28 +150,14 @@ class RGBDPredictor(Predictor):
 
     def _odometry_K(self, K: np.ndarray, frame: Frame) -> np.ndarray:
         H, W = frame.color.shape[:2]
-        s = self.rconf.odometry_scale
-        if s == 1.0:
-            return K
-        return _resize_intrinsics(K, W, H, int(round(W * s)), int(round(H * s)))
+        return scaled_K(K, W, H, self.rconf.odometry_scale)
 
     def _image(self, frame: Frame, depth: np.ndarray):
         """Open3D tensor RGBDImage at odometry resolution (cached per frame index)."""
         if frame.index in self._images:
             self._images.move_to_end(frame.index)
             return self._images[frame.index]
-        import cv2
-        o3d = self._o3d
-        color, d = frame.color, depth
-        s = self.rconf.odometry_scale
-        if s != 1.0:
-            H, W = d.shape
-            size = (int(round(W * s)), int(round(H * s)))
-            color = cv2.resize(color, size, interpolation=cv2.INTER_AREA)
-            d = cv2.resize(d, size, interpolation=cv2.INTER_NEAREST)
-        img = o3d.t.geometry.RGBDImage(
-            o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(color.astype(np.float32) / 255.0))),
-            o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(d))))
+        img = make_rgbd_image(frame.color, depth, self.rconf.odometry_scale)
         self._images[frame.index] = img
         while len(self._images) > self._max_images:
             self._images.popitem(last=False)
@@ -131,29 +170,13 @@ class RGBDPredictor(Predictor):
             self._pairs.move_to_end(key)
             self.stats["pairs_cached"] += 1
             return self._pairs[key]
-        o3d = self._o3d
-        odo = o3d.t.pipelines.odometry
         img_s = self._image(src, self._depth(src))
         img_d = self._image(dst, self._depth(dst))
         Ko = self._odometry_K(K, src)
-        criteria = [odo.OdometryConvergenceCriteria(int(n)) for n in self.rconf.iterations]
-        params = odo.OdometryLossParams(self.rconf.depth_outlier_trunc_m, self.rconf.depth_huber_delta_m,
-                                        self.rconf.intensity_huber_delta)
         init = np.eye(4) if init is None else np.asarray(init, dtype=np.float64)
-        try:
-            res = odo.rgbd_odometry_multi_scale(img_s, img_d, o3d.core.Tensor(Ko), o3d.core.Tensor(init),
-                                                1.0, float(self.conf.max_depth_m), criteria,
-                                                odo.Method.Hybrid, params)
-        except RuntimeError as exc:  # Open3D raises when the system is singular (no texture/geometry)
-            raise PredictorFailure(f"RGB-D odometry {src.frame_id} -> {dst.frame_id} failed: {exc}") from None
-        T = res.transformation.numpy().astype(np.float64)
-        fitness = float(res.fitness)
-        self.stats["pairs_computed"] += 1
         where = f"RGB-D odometry {src.frame_id} -> {dst.frame_id}"
-        if not is_rigid(T, tol=1e-4):
-            raise PredictorFailure(f"{where}: result is not a finite rigid transform")
-        if fitness < self.rconf.min_fitness:
-            raise PredictorFailure(f"{where}: fitness {fitness:.2f} < rgbd.min_fitness {self.rconf.min_fitness}")
+        T, fitness = odometry(img_s, img_d, Ko, init, self.rconf, self.conf.max_depth_m, where)
+        self.stats["pairs_computed"] += 1
         dt, dr = float(np.linalg.norm(T[:3, 3])), rotation_angle_deg(T[:3, :3])
         if dt > self.rconf.max_translation_m or dr > self.rconf.max_rotation_deg:
             raise PredictorFailure(f"{where}: implausible motion {dt:.2f} m / {dr:.1f} deg "
