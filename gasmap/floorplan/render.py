@@ -112,16 +112,15 @@ def render(plan: Floorplan, occ: Occupancy | None, png: Path | None, svg: Path |
         span = max(max(xs) - min(xs), max(ys) - min(ys), 1.0)
         m = 0.05 * span
         ax.set_xlim(min(xs) - m, max(xs) + m)
-        ax.set_ylim(min(ys) - m, max(ys) + m)
+        ax.set_ylim(min(ys) - m - 0.06 * span, max(ys) + m)
     else:
         span = 1.0
         ax.text(0.5, 0.5, "empty floorplan", transform=ax.transAxes, ha="center", va="center", fontsize=14)
     ax.set_aspect("equal")
     bar = _nice_length(span)
-    # below the plot, so it never hides a wall or an object
-    ax.add_artist(AnchoredSizeBar(ax.transData, bar, f"{bar:g} m", loc="upper left", pad=0.3, sep=3,
-                                  frameon=False, size_vertical=span / 150, bbox_to_anchor=(0.0, -0.08),
-                                  bbox_transform=ax.transAxes))
+    # in the empty strip kept below the drawing (see the y limits), so it never hides a wall or an object
+    ax.add_artist(AnchoredSizeBar(ax.transData, bar, f"{bar:g} m", loc="lower left", pad=0.4, sep=3,
+                                  frameon=False, size_vertical=span / 150))
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(title or "floorplan")
