@@ -14,7 +14,7 @@ cv2 = pytest.importorskip("cv2")
 from gasmap.config import from_dict
 from gasmap.core.transforms import invert, make_T, rotation_angle_deg
 from gasmap.datasets.base import Frame, FrameInfo
-from gasmap.errors import ConfigError, PredictorFailure
+from gasmap.errors import ConfigError, DependencyError, PredictorFailure
 from gasmap.geometry.config import GeometryConfig
 from gasmap.geometry.mono.bundle import build_tracks, bundle_adjust
 from gasmap.geometry.mono.relpose import relative_pose, triangulate
@@ -219,34 +219,45 @@ def test_learned_matcher_loads_bundled_weights_without_download(monkeypatch):
     assert np.mean(mm.idx[:, 0] == mm.idx[:, 1]) > 0.98
 
 
-def test_sun3d_pair_pose_and_depth(sun3d_fragment):
-    """Frames 3160 and 3170 (0.14 m apart) at 320×240, default DISK+LightGlue (SIFT when unavailable).
+# Measured here on frames 3160 -> 3170 (0.14 m apart); bounds have margin.  The SUN3D poses themselves
+# disagree by 4-12 degrees in translation direction with PnP on their own depth at these baselines.
+# features -> image size.  Measured: disk_lightglue at 320×240: rotation error 0.38°, translation
+# direction error 9.6°, AbsRel 0.097/0.099 after median scaling; sift at 640×480: 0.20°, 5.2°, 0.100/0.106.
+SUN3D_PAIR_CASES = {"disk_lightglue": (320, 240), "sift": (640, 480)}
 
-    Measured here: rotation error 0.38°, translation direction error 9.6° (the SUN3D poses themselves
-    disagree by 4-12° with PnP on their own depth at these baselines), depth AbsRel 0.097 after median
-    scaling, 0.12 at the window's scale, 49 % of pixels valid.
-    """
-    frames, poses, depths, K = _sun3d(sun3d_fragment, [3160, 3170])
-    pred = _predictor(stereo_width=160, min_matches=30, min_inliers=20)
-    out = pred.predict(frames, K)
-    assert out.metric is False and out.depth_m.shape == (2, 240, 320) and out.conf.shape == (2, 240, 320)
+
+@pytest.mark.parametrize("features", [pytest.param("disk_lightglue", marks=pytest.mark.slow), "sift"])
+def test_sun3d_pair_pose_and_depth(sun3d_fragment, features):
+    """Two real frames, colour only (depth and poses are used only as ground truth)."""
+    size = SUN3D_PAIR_CASES[features]
+    frames, poses, depths, K = _sun3d(sun3d_fragment, [3160, 3170], size=size)
+    pred = _predictor(features=features, fallback="none", stereo_width=160, min_matches=30, min_inliers=20)
+    try:
+        out = pred.predict(frames, K)
+    except DependencyError as exc:
+        pytest.skip(f"{features} unavailable: {exc}")
+    H, W = size[1], size[0]
+    assert out.metric is False and out.depth_m.shape == (2, H, W) and out.conf.shape == (2, H, W)
     assert np.allclose(out.cam_from_first[0], np.eye(4))
     gt = invert(poses[1]) @ poses[0]
     est = out.cam_from_first[1]
-    assert rotation_angle_deg(gt[:3, :3].T @ est[:3, :3]) < 1.5
+    rot_err = rotation_angle_deg(gt[:3, :3].T @ est[:3, :3])
     cosang = est[:3, 3] @ gt[:3, 3] / np.linalg.norm(est[:3, 3]) / np.linalg.norm(gt[:3, 3])
-    assert np.degrees(np.arccos(np.clip(cosang, -1, 1))) < 20.0
-    # median-depth normalisation: median sparse depth of view 0 is 1
+    tdir_err = np.degrees(np.arccos(np.clip(cosang, -1, 1)))
     absrel = []
     for d, g in zip(out.depth_m, depths):
         m = (d > 0) & (g > 0)
         assert m.mean() > 0.3
         s = np.median(g[m]) / np.median(d[m])
         absrel.append(np.mean(np.abs(d[m] * s - g[m]) / g[m]))
+        # median-depth normalisation: the median sparse depth of view 0 is 1
         assert 0.5 < np.median(d[d > 0]) < 2.0
+    assert rot_err < 1.5
+    assert tdir_err < 20.0
     assert max(absrel) < 0.15
     assert out.conf[out.depth_m > 0].min() > 0 and np.all(out.conf[out.depth_m == 0] == 0)
     assert out.info["K_source"] == "given" and out.info["pairs"]["0-1"]["inliers"] >= 20
+    assert out.info["features"] == features
 
 
 @pytest.mark.slow

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.sparse import lil_matrix
+from scipy.sparse import coo_matrix
 from scipy.spatial.transform import Rotation
 
 from gasmap.core.transforms import make_T
@@ -72,12 +72,6 @@ def build_tracks(n_views: int, n_kp: list[int], pair_matches: dict[tuple[int, in
     return Tracks(np.concatenate(obs).astype(np.int64), len(obs))
 
 
-def _project(pts_cam: np.ndarray, f: float, cx: float, cy: float) -> np.ndarray:
-    z = pts_cam[:, 2:3]
-    z = np.where(np.abs(z) < 1e-9, 1e-9, z)
-    return np.c_[f * pts_cam[:, 0:1] / z + cx, f * pts_cam[:, 1:2] / z + cy]
-
-
 @dataclass
 class BAResult:
     cam_from_first: np.ndarray   # n×4×4
@@ -126,22 +120,29 @@ def bundle_adjust(cam_from_first: np.ndarray, points: np.ndarray, obs_view: np.n
         gauge = 100.0 * (np.linalg.norm(t[1]) - s0) if n > 1 else 0.0
         return np.r_[r, gauge]
 
-    A = lil_matrix((2 * O + 1, len(x0)), dtype=np.int8)
-    rows = np.arange(O)
-    for k in range(6):
-        sel = obs_view > 0
-        A[2 * rows[sel], 6 * (obs_view[sel] - 1) + k] = 1
-        A[2 * rows[sel] + 1, 6 * (obs_view[sel] - 1) + k] = 1
-    for k in range(3):
-        A[2 * rows, 6 * (n - 1) + 3 * obs_point + k] = 1
-        A[2 * rows + 1, 6 * (n - 1) + 3 * obs_point + k] = 1
+    # Jacobian sparsity: each residual row depends on its view's 6 pose parameters (view 0 fixed),
+    # its point's 3 coordinates and the focal; the gauge row on view 1's translation.
+    rows, cols = [], []
+    obs_rows = np.repeat(np.arange(2 * O), 1).reshape(O, 2)
+    moving = obs_view > 0
+    pose_cols = 6 * (obs_view[moving] - 1)[:, None] + np.arange(6)[None]             # M×6
+    for k in range(2):
+        rows.append(np.repeat(obs_rows[moving, k], 6))
+        cols.append(pose_cols.ravel())
+        rows.append(np.repeat(obs_rows[:, k], 3))
+        cols.append((6 * (n - 1) + 3 * obs_point[:, None] + np.arange(3)[None]).ravel())
     if refine_focal:
-        A[:2 * O, -1] = 1
+        rows.append(np.arange(2 * O))
+        cols.append(np.full(2 * O, len(x0) - 1))
     if n > 1:
-        A[2 * O, 3:6] = 1
+        rows.append(np.full(3, 2 * O))
+        cols.append(np.arange(3, 6))
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    A = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(2 * O + 1, len(x0))).tocsr()
+    A.data[:] = 1
 
     r0 = residuals(x0)[:-1].reshape(-1, 2)
-    sol = least_squares(residuals, x0, jac_sparsity=A.tocsr(), method="trf", loss="huber", f_scale=huber_px,
+    sol = least_squares(residuals, x0, jac_sparsity=A, method="trf", loss="huber", f_scale=huber_px,
                         x_scale="jac", max_nfev=max_nfev, xtol=1e-10, ftol=1e-8)
     poses, pts, f = unpack(sol.x)
     out = [np.eye(4)] + [make_T(Rotation.from_rotvec(p[:3]).as_matrix(), p[3:]) for p in poses]

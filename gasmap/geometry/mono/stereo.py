@@ -38,6 +38,15 @@ def _box(x: np.ndarray, k: int) -> np.ndarray:
     return cv2.boxFilter(x, -1, (k, k), normalize=True, borderType=cv2.BORDER_REPLICATE)
 
 
+def _evaluate(expr: str, local: dict) -> np.ndarray:
+    """Fused element-wise expression: numexpr (one multi-threaded pass; installed with evo) or numpy."""
+    try:
+        import numexpr
+    except ImportError:  # pragma: no cover - numexpr comes with evo
+        return eval(expr, {"where": np.where, "sqrt": np.sqrt}, local)  # noqa: S307 - fixed internal strings
+    return numexpr.evaluate(expr, local_dict=local)
+
+
 def plane_sweep(ref: np.ndarray, sources: list[np.ndarray], K: np.ndarray, src_from_ref: list[np.ndarray],
                 depth_min: float, depth_max: float, *, num_planes: int = 64, window: int = 7,
                 aggregation: int = 5, min_texture: float = 2.0 / 255.0) -> SweepResult:
@@ -45,10 +54,10 @@ def plane_sweep(ref: np.ndarray, sources: list[np.ndarray], K: np.ndarray, src_f
 
     ``src_from_ref``: 4×4 ``cam_src_from_cam_ref`` per source.  Depths in the units of the translations.
     Pixels whose ZNCC window has a grey standard deviation below ``min_texture`` are invalid.
-    Cost volumes are H×W×D (planes last) so that OpenCV filters all planes in one call.
+    Cost volumes are H×W×D (planes last) so that OpenCV box-filters all planes in one call; the
+    element-wise ZNCC algebra runs fused (numexpr), since on a busy 2-core machine memory passes over
+    the D×H×W volume, not arithmetic, set the time.
     """
-    import torch
-
     if not (0 < depth_min < depth_max):
         raise ValueError(f"plane_sweep: need 0 < depth_min < depth_max, got {depth_min}, {depth_max}")
     if num_planes > 512:
@@ -58,62 +67,68 @@ def plane_sweep(ref: np.ndarray, sources: list[np.ndarray], K: np.ndarray, src_f
     r = window // 2
     Kinv = np.linalg.inv(K)
     inv_d = np.linspace(1.0 / depth_min, 1.0 / depth_max, D)
-    depths = torch.from_numpy((1.0 / inv_d).astype(np.float32))                 # D
+    dd = (1.0 / inv_d).astype(np.float32)[:, None, None]                      # D×1×1
     ref = np.ascontiguousarray(ref, dtype=np.float32)
-    mI_np = _box(ref, window)
-    varI_np = np.maximum(_box(ref * ref, window) - mI_np * mI_np, 0)
-    textured = varI_np > min_texture ** 2
-    I = torch.from_numpy(ref)[..., None]                                         # H×W×1
-    mI = torch.from_numpy(mI_np)[..., None]
-    sdI = torch.from_numpy(np.sqrt(varI_np))[..., None]
+    mI = _box(ref, window)
+    varI = np.maximum(_box(ref * ref, window) - mI * mI, 0)
+    textured = varI > min_texture ** 2
+    I3, mI3, sdI3 = ref[..., None], mI[..., None], np.sqrt(varI)[..., None]   # H×W×1
     vs, us = np.mgrid[0:H, 0:W].astype(np.float64)
-    rays = np.stack([us, vs, np.ones_like(us)], -1) @ Kinv.T                     # H×W×3
+    rays = np.stack([us, vs, np.ones_like(us)], -1) @ Kinv.T                  # H×W×3
+    t2 = np.float32(min_texture ** 2)
 
-    cost_sum = torch.zeros(H, W, D)
-    cost_n = torch.zeros(H, W, D)
+    cost_sum = np.zeros((H, W, D), np.float32)
+    cost_n = np.zeros((H, W, D), np.float32)
     for src, T in zip(sources, src_from_ref):
         src = np.ascontiguousarray(src, dtype=np.float32)
-        A = torch.from_numpy((rays @ (K @ T[:3, :3]).T).astype(np.float32)).permute(2, 0, 1)   # 3×H×W
-        b = torch.from_numpy((K @ T[:3, 3]).astype(np.float32))
-        dd = depths[:, None, None]
+        A = (rays @ (K @ T[:3, :3]).T).astype(np.float32)
+        b = (K @ T[:3, 3]).astype(np.float32)
+        loc = {"d": dd, "a0": A[None, :, :, 0], "a1": A[None, :, :, 1], "a2": A[None, :, :, 2],
+               "b0": b[0], "b1": b[1], "b2": b[2], "lo": np.float32(r), "hu": np.float32(W - 1 - r),
+               "hv": np.float32(H - 1 - r)}
         # x_src(d) ~ d·K R K⁻¹ x + K t : the homography of the fronto-parallel plane at depth d
-        z = dd * A[2] + b[2]                                                     # D×H×W
-        u = (dd * A[0] + b[0]) / z
-        v = (dd * A[1] + b[1]) / z
-        inside = ((z > 1e-6) & (u >= r) & (u <= W - 1 - r) & (v >= r) & (v <= H - 1 - r)).permute(1, 2, 0)
-        un, vn = u.numpy(), v.numpy()
-        Sw_np = np.empty((H, W, D), np.float32)
-        for d in range(D):   # one remap per plane (not per pixel)
-            Sw_np[:, :, d] = cv2.remap(src, un[d], vn[d], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        Sw = torch.from_numpy(Sw_np)
-        mS = torch.from_numpy(_box(Sw_np, window))
-        varS = (torch.from_numpy(_box(Sw_np * Sw_np, window)) - mS * mS).clamp_min_(0)
-        cov = torch.from_numpy(_box((Sw * I).numpy(), window)) - mS * mI
-        sdS = varS.sqrt_()
-        zncc = cov.div_(sdS * sdI + 1e-6).clamp_(-1, 1)
-        zncc = torch.where(sdS > min_texture, zncc, torch.zeros_like(zncc))
-        valid = inside.float()
-        cost_sum += (1.0 - zncc) * valid
-        cost_n += valid
-        del Sw, Sw_np, mS, varS, cov, zncc, u, v, z
-    cost = torch.where(cost_n > 0, cost_sum / cost_n.clamp_min(1), torch.full_like(cost_sum, 2.0))
+        u = _evaluate("(d*a0 + b0) / (d*a2 + b2)", loc)                       # D×H×W
+        v = _evaluate("(d*a1 + b1) / (d*a2 + b2)", loc)
+        loc.update(u=u, v=v)
+        inside = _evaluate("(d*a2 + b2 > 1e-6) & (u >= lo) & (u <= hu) & (v >= lo) & (v <= hv)", loc)
+        inside = np.ascontiguousarray(inside.transpose(1, 2, 0))             # H×W×D
+        Sw = np.empty((H, W, D), np.float32)
+        for k in range(D):   # one remap per plane (not per pixel)
+            Sw[:, :, k] = cv2.remap(src, u[k], v[k], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        del u, v
+        mS = _box(Sw, window)
+        mS2 = _box(_evaluate("Sw*Sw", {"Sw": Sw}), window)
+        mIS = _box(_evaluate("Sw*I", {"Sw": Sw, "I": I3}), window)
+        del Sw
+        c = _evaluate(
+            "where(ins & (mS2 - mS*mS > t2), "
+            "1 - (mIS - mS*mI) / (sqrt(where(mS2 - mS*mS > 0, mS2 - mS*mS, 0)) * sdI + 1e-6), "
+            "where(ins, 1.0, 0.0))",
+            {"ins": inside, "mS2": mS2, "mS": mS, "mIS": mIS, "mI": mI3, "sdI": sdI3, "t2": t2})
+        # 1 - ZNCC is in [0, 2]; clamp rounding excursions
+        np.clip(c, 0.0, 2.0, out=c)
+        cost_sum += c
+        cost_n += inside
+        del mS, mS2, mIS, c, inside
+    cost = _evaluate("where(n > 0, s / where(n > 0, n, 1), 2.0)", {"n": cost_n, "s": cost_sum}).astype(np.float32)
     if aggregation > 1:
-        cost = torch.from_numpy(_box(cost.numpy(), aggregation))
-    best = torch.argmin(cost, -1, keepdim=True)                 # H×W×1
-    cmin = torch.gather(cost, -1, best)[..., 0]
-    lo = torch.gather(cost, -1, (best - 1).clamp_min(0))[..., 0]
-    hi = torch.gather(cost, -1, (best + 1).clamp_max(D - 1))[..., 0]
-    n_src = torch.gather(cost_n, -1, best)[..., 0]
+        cost = _box(cost, aggregation)
+    best = np.argmin(cost, axis=-1)[..., None]                                 # H×W×1
+    cmin = np.take_along_axis(cost, best, -1)[..., 0]
+    lo = np.take_along_axis(cost, np.maximum(best - 1, 0), -1)[..., 0]
+    hi = np.take_along_axis(cost, np.minimum(best + 1, D - 1), -1)[..., 0]
+    n_src = np.take_along_axis(cost_n, best, -1)[..., 0]
     best = best[..., 0]
     denom = lo - 2 * cmin + hi
-    off = torch.where(denom > 1e-9, 0.5 * (lo - hi) / denom.clamp_min(1e-9), torch.zeros_like(denom)).clamp(-0.5, 0.5)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = np.where(denom > 1e-9, 0.5 * (lo - hi) / denom, 0.0)
+    off = np.clip(off, -0.5, 0.5)
     interior = (best > 0) & (best < D - 1)
-    step = float(inv_d[1] - inv_d[0])
-    inv = torch.from_numpy(inv_d.astype(np.float32))[best] + off * step
-    ok = interior & torch.from_numpy(textured) & (n_src > 0) & (inv > 0)
-    depth = torch.where(ok, 1.0 / inv.clamp_min(1e-12), torch.zeros_like(inv))
-    return SweepResult(depth.numpy().astype(np.float32), (1.0 - cmin).numpy().astype(np.float32),
-                       n_src.numpy().astype(np.int32))
+    inv = inv_d[best] + off * (inv_d[1] - inv_d[0])
+    ok = interior & textured & (n_src > 0) & (inv > 0)
+    with np.errstate(divide="ignore"):
+        depth = np.where(ok, 1.0 / np.where(ok, inv, 1.0), 0.0)
+    return SweepResult(depth.astype(np.float32), (1.0 - cmin).astype(np.float32), n_src.astype(np.int32))
 
 
 def consistency_count(depths: list[np.ndarray], K: np.ndarray, cam_from_first: np.ndarray,
