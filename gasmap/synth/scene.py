@@ -14,7 +14,7 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
-from shapely.geometry import LineString, Point, Polygon, box as shp_box
+from shapely.geometry import LineString, Polygon, box as shp_box
 from shapely.ops import unary_union
 
 from gasmap.errors import ConfigError
@@ -392,25 +392,24 @@ def build_scene(rng: np.random.Generator, n_rooms: int, n_objects: int, fov_x_de
     objects: list[SceneObject] = []
     placed_parts: list[list[Part]] = []
     taken = [corridor]
-    fallbacks = ["chair", "potted plant", "chair", "bench", "potted plant"]
+    # an object that finds no place is replaced by a smaller one (chair, plant, bench) while the caps allow
+    smaller = ("chair", "potted plant", "bench")
     queue = list(built)
-    attempts_left = 3 * n_objects + 10
-    while queue and len(objects) < n_objects:
+    failures = 0
+    while queue:
         cls, parts = queue.pop(0)
         placed = _place(cls, parts, rooms, doors, taken, free, probe, tan_xy, rng, min_spread_deg=min_spread)
         if placed is None:
-            attempts_left -= 1
-            if attempts_left <= 0:
+            failures += 1
+            in_use = [o.cls for o in objects] + [q[0] for q in queue]
+            options = [c for c in smaller if in_use.count(c) < CLASS_RULES[c][1]]
+            if failures > 3 * n_objects or not options:
                 raise ConfigError(
                     f"synth: could only place {len(objects)} of {n_objects} objects in rooms of "
                     f"{', '.join(f'{r.x1 - r.x0:.1f}x{r.y1 - r.y0:.1f} m' for r in rooms)} "
-                    f"(use fewer --objects or more --rooms)")
-            alt = fallbacks[attempts_left % len(fallbacks)]
-            if sum(o.cls == alt for o in objects) + sum(q[0] == alt for q in queue) < CLASS_RULES[alt][1]:
-                queue.append((alt, build_parts(alt, rng)))
-            else:
-                queue.append(("potted plant" if alt != "potted plant" else "chair",
-                              build_parts("potted plant" if alt != "potted plant" else "chair", rng)))
+                    f"(use fewer --objects, more --rooms or another --seed)")
+            alt = options[int(rng.integers(len(options)))]
+            queue.append((alt, build_parts(alt, rng)))
             continue
         room_id, xy, yaw, foot = placed
         lo, hi = parts_bounds(parts)

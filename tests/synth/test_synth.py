@@ -340,3 +340,24 @@ def test_textures_give_many_geometrically_correct_orb_matches():
     consecutive = [_orb_inliers(world, i, i + 1) for i in (0, 80)]
     stride10 = _orb_inliers(world, 80, 90)
     assert min(consecutive) >= 800 and stride10 >= 250, (consecutive, stride10)
+
+
+def test_gasmap_synth_command_reports_bad_flags_in_one_line(tmp_path, capsys):
+    from gasmap.cli import main as gasmap_main
+    with pytest.raises(SystemExit) as exc:
+        gasmap_main(["synth", str(tmp_path / "x"), "--objects", "40", "--frames", "3"])
+    assert exc.value.code == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "num_objects" in err[0] and "6..15" in err[0]
+    assert not (tmp_path / "x").exists()
+
+
+def test_cli_flags_override_conf(tmp_path):
+    out = tmp_path / "cli"
+    gen.main([str(out), "--seed", "4", "--frames", "2", "--rooms", "1", "--objects", "6", "--width", "40",
+              "--height", "30", "--set", "texture_size=128"])
+    info = json.loads((out / "gt" / "scene.json").read_text())
+    assert info["config"] == {**dataclasses.asdict(SynthConfig()), "seed": 4, "frames": 2, "rooms": 1,
+                              "num_objects": 6, "width": 40, "height": 30, "texture_size": 128}
+    assert len(json.loads((out / "gt" / "floorplan.json").read_text())["walls"]) == 4
+    assert cv2.imread(str(out / "results" / "frame000001.jpg")).shape == (30, 40, 3)
