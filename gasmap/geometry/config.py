@@ -114,6 +114,8 @@ class RGBDConfig:
         "help": "depth residuals above this are outliers in the geometric term"})
     depth_huber_delta_m: float = field(default=0.05, metadata={"help": "Huber delta of the geometric term"})
     intensity_huber_delta: float = field(default=0.1, metadata={"help": "Huber delta of the photometric term (0..1)"})
+    feature_init: bool = field(default=True, metadata={
+        "help": "when odometry fails from the default start (wide baseline), retry from an ORB + 3D RANSAC pose"})
     direct_pairs: bool = field(default=True, metadata={
         "help": "also align the window's first frame directly with each later frame (initialised by the chain "
                 "of consecutive pairs); off = chain the consecutive pairs only"})

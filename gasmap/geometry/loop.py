@@ -99,28 +99,28 @@ def _cloud(depth, K, voxel):
     return pcd
 
 
-def verify_pair(kf_source, kf_target, conf, voxel_m: float = 0.025, seed: int = 0) -> tuple[LoopEdge | None, str]:
-    """Geometric verification of a loop candidate between two :class:`gasmap.io.Keyframe` objects.
+def feature_ransac(color_s, depth_s, K_s, color_t, depth_t, K_t, conf, seed: int = 0):
+    """Relative pose ``cam_t_from_cam_s`` from ORB matches lifted to 3D with depth and RANSAC.
 
-    Returns ``(edge, "")`` with ``target_from_source`` = ``cam_target_from_cam_source``, or
-    ``(None, reason)``."""
+    Returns ``(T 4×4, inliers, "")`` or ``(None, 0, reason)``.  Used to verify loops and to initialise
+    wide-baseline RGB-D odometry (dense odometry only converges from a nearby start)."""
     import cv2
     import open3d as o3d
     reg = o3d.pipelines.registration
     lc = conf.loop
-    kps_s, des_s = _orb(kf_source.color, lc.orb_features)
-    kps_t, des_t = _orb(kf_target.color, lc.orb_features)
+    kps_s, des_s = _orb(color_s, lc.orb_features)
+    kps_t, des_t = _orb(color_t, lc.orb_features)
     if des_s is None or des_t is None or len(kps_s) < lc.min_inliers or len(kps_t) < lc.min_inliers:
-        return None, "too few ORB features"
-    p_s, i_s = _lift(kps_s, kf_source.depth_m, kf_source.K)
-    p_t, i_t = _lift(kps_t, kf_target.depth_m, kf_target.K)
+        return None, 0, "too few ORB features"
+    p_s, i_s = _lift(kps_s, depth_s, K_s)
+    p_t, i_t = _lift(kps_t, depth_t, K_t)
     if len(p_s) < lc.min_inliers or len(p_t) < lc.min_inliers:
-        return None, "too few features with depth"
+        return None, 0, "too few features with depth"
     matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
     knn = matcher.knnMatch(des_s[i_s], des_t[i_t], k=2)
     pairs = [(m[0].queryIdx, m[0].trainIdx) for m in knn if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
     if len(pairs) < lc.min_inliers:
-        return None, f"{len(pairs)} ORB matches < {lc.min_inliers}"
+        return None, 0, f"{len(pairs)} ORB matches < {lc.min_inliers}"
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p_s))
     tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p_t))
     corres = o3d.utility.Vector2iVector(np.array(pairs, dtype=np.int32))
@@ -134,7 +134,22 @@ def verify_pair(kf_source, kf_target, conf, voxel_m: float = 0.025, seed: int = 
     inliers = int((np.linalg.norm(d[[a for a, _ in pairs]] - p_t[[b for _, b in pairs]], axis=1)
                    < lc.ransac_threshold_m).sum())
     if inliers < lc.min_inliers:
-        return None, f"{inliers} RANSAC inliers < {lc.min_inliers}"
+        return None, inliers, f"{inliers} RANSAC inliers < {lc.min_inliers}"
+    return T0, inliers, ""
+
+
+def verify_pair(kf_source, kf_target, conf, voxel_m: float = 0.025, seed: int = 0) -> tuple[LoopEdge | None, str]:
+    """Geometric verification of a loop candidate between two :class:`gasmap.io.Keyframe` objects.
+
+    Returns ``(edge, "")`` with ``target_from_source`` = ``cam_target_from_cam_source``, or
+    ``(None, reason)``."""
+    import open3d as o3d
+    reg = o3d.pipelines.registration
+    lc = conf.loop
+    T0, inliers, reason = feature_ransac(kf_source.color, kf_source.depth_m, kf_source.K, kf_target.color,
+                                         kf_target.depth_m, kf_target.K, conf, seed)
+    if T0 is None:
+        return None, reason
     # dense refinement with the front end's own RGB-D odometry (hybrid photometric + geometric), which on
     # SUN3D is more accurate than geometric ICP; initialised by RANSAC
     from gasmap.core.transforms import rotation_angle_deg

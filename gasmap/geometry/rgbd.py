@@ -9,6 +9,8 @@ so odometry with source ``f0`` and target ``fj`` is exactly ``cam_j_from_cam_0``
 - Consecutive pairs ``(f(j-1), fj)`` are computed once and cached (a sliding window shares all but its
   last pair with the previous one); their composition initialises the direct pair ``(f0, fj)``, which is
   what the window reports (a wider baseline than chaining, so less accumulated drift).
+- When odometry from the default start fails its checks (a wide baseline), it is retried from an ORB +
+  3D-RANSAC initialisation (:func:`gasmap.geometry.loop.feature_ransac`, ``rgbd.feature_init``).
 - Each pair is checked: Open3D's success flag, a finite rigid result, fitness (the fraction of pixels with
   a valid correspondence) >= ``rgbd.min_fitness``, and motion within ``rgbd.max_translation_m`` /
   ``rgbd.max_rotation_deg``; a failed check raises :class:`~gasmap.errors.PredictorFailure` with the reason.
@@ -175,8 +177,19 @@ class RGBDPredictor(Predictor):
         Ko = self._odometry_K(K, src)
         init = np.eye(4) if init is None else np.asarray(init, dtype=np.float64)
         where = f"RGB-D odometry {src.frame_id} -> {dst.frame_id}"
-        T, fitness = odometry(img_s, img_d, Ko, init, self.rconf, self.conf.max_depth_m, where)
         self.stats["pairs_computed"] += 1
+        try:
+            T, fitness = odometry(img_s, img_d, Ko, init, self.rconf, self.conf.max_depth_m, where)
+        except PredictorFailure as first:
+            if not self.rconf.feature_init:
+                raise
+            # wide baseline: dense odometry only converges from a nearby start; start from ORB + RANSAC
+            from gasmap.geometry.loop import feature_ransac
+            T0, _, reason = feature_ransac(src.color, self._depth(src), K, dst.color, self._depth(dst), K, self.conf)
+            if T0 is None:
+                raise PredictorFailure(f"{first}; feature initialisation: {reason}") from None
+            T, fitness = odometry(img_s, img_d, Ko, T0, self.rconf, self.conf.max_depth_m, where + " (feature init)")
+            self.stats["feature_init"] = self.stats.get("feature_init", 0) + 1
         dt, dr = float(np.linalg.norm(T[:3, 3])), rotation_angle_deg(T[:3, :3])
         if dt > self.rconf.max_translation_m or dr > self.rconf.max_rotation_deg:
             raise PredictorFailure(f"{where}: implausible motion {dt:.2f} m / {dr:.1f} deg "

@@ -98,8 +98,13 @@ def _gt_views(seq, infos, max_depth_m):
         yield K, info.world_from_cam, d
 
 
-def evaluate(seq, scene: SceneSpec, kf_infos, est_before, est_after, metric: bool, map_xyz, conf) -> tuple[dict, dict]:
-    """Trajectory and reconstruction metrics against ground truth; returns ``(metrics, alignment)``."""
+def evaluate(seq, scene: SceneSpec, kf_infos, est_before, est_after, metric: bool, map_xyz, conf,
+             segments=None) -> tuple[dict, dict]:
+    """Trajectory and reconstruction metrics against ground truth; returns ``(metrics, alignment)``.
+
+    With several segments (tracking was lost) the whole-trajectory ATE charges the unknown jumps between
+    segments; ``ate_rmse_per_segment_m`` aligns each segment (>= 3 keyframes) on its own and combines
+    them (RMSE weighted by keyframes)."""
     from gasmap.eval.recon import fused_depth_reference, recon_metrics, visible_mesh_reference
     from gasmap.eval.trajectory import trajectory_metrics
 
@@ -115,6 +120,19 @@ def evaluate(seq, scene: SceneSpec, kf_infos, est_before, est_after, metric: boo
     out["ate_rmse_before_loop_m"] = before["ate_rmse_m"]
     out["ate_sim3_rmse_before_loop_m"] = before["ate_sim3_rmse_m"]
     out["alignment_method"] = after["alignment_method"]
+    if segments is not None and len(set(segments)) > 1:
+        segs = np.asarray(segments)
+        sq, n_used, used = 0.0, 0, 0
+        for sid in sorted(set(segs.tolist())):
+            sel = np.flatnonzero(segs == sid)
+            if len(sel) < 3:
+                continue
+            mseg = trajectory_metrics(est_after[sel], gt[sel], ts[sel])
+            sq += len(sel) * mseg["ate_rmse_m"] ** 2
+            n_used += len(sel)
+            used += 1
+        out["ate_rmse_per_segment_m"] = float(np.sqrt(sq / n_used)) if n_used else float("nan")
+        out["ate_segments_evaluated"] = used
     alignment = {"gt_from_world_se3": after["gt_from_world_se3_pose"],
                  "gt_from_world_sim3": after["gt_from_world_sim3_pose"],
                  "ate_gt_from_world_se3": after["gt_from_world_se3"],
@@ -214,7 +232,8 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
 
         kf_infos = [seq.infos[k.frame_index] for k in res.keyframes]
         t0 = time.perf_counter()
-        evaluation, alignment = evaluate(seq, scene, kf_infos, before, after, res.metric, fused.map_xyz, conf)
+        evaluation, alignment = evaluate(seq, scene, kf_infos, before, after, res.metric, fused.map_xyz, conf,
+                                         [k.segment for k in res.keyframes])
         seconds["evaluation"] = time.perf_counter() - t0
         if alignment:
             write_json(tmp / "alignment.json", alignment)
