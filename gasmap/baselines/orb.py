@@ -12,7 +12,7 @@ In the spirit of ORB-SLAM (tracking + local mapping, no loop closure):
   only with enough parallax and triangulated points), then PnP against the map and triangulation of
   new points against the previous keyframe.  The scale is arbitrary (median initial depth = 1).
 * **Local bundle adjustment** over the last ``local_window`` keyframes and the points they observe,
-  by ``scipy.optimize.least_squares`` with a sparse Jacobian pattern and a Huber loss.  The oldest
+  by ``scipy.optimize.least_squares`` with an analytic sparse Jacobian and a soft-L1 robust loss.  The oldest
   keyframe of the window is held fixed (two for monocular, which also fixes the scale gauge).
   RGB-D observations add a disparity residual ``bf·(1/z_pred − 1/z_meas)`` as ORB-SLAM's RGB-D BA does.
 * **Failures**: too few PnP inliers = tracking lost.  The tracker counts the event, tries to
@@ -269,6 +269,112 @@ def triangulate(T1: np.ndarray, T2: np.ndarray, uv1: np.ndarray, uv2: np.ndarray
     return xyz[idx], idx
 
 
+class BundleProblem:
+    """Bundle adjustment of ``n`` poses (the first ``n_fixed`` held fixed) and ``P`` points.
+
+    ``cam_from_world``: n×4×4 initial poses; ``xyz``: P×3 initial points (world); observation ``j`` is
+    point ``obs_pt[j]`` seen by pose ``obs_kf[j]`` at pixel ``obs_uv[j]`` with sensor depth ``obs_z[j]``
+    (NaN: none).  Residuals: reprojection (u, v) in pixels, plus ``bf·(1/z_pred − 1/z_meas)`` for
+    observations with depth (ORB-SLAM's RGB-D term, ``bf = fx · 0.08 m``).  Free pose parameters are left
+    increments ``(dω, dt)``: ``R = exp(dω)·R0``, ``t = t0 + dt``; the analytic Jacobian uses
+    ``∂(exp(dω)·y)/∂dω ≈ −[y]ₓ`` (exact at dω = 0, where each solver step starts its linearisation
+    from the increments found so far, which stay small in a local window).
+    """
+
+    def __init__(self, cam_from_world: np.ndarray, n_fixed: int, xyz: np.ndarray, obs_kf: np.ndarray,
+                 obs_pt: np.ndarray, obs_uv: np.ndarray, obs_z: np.ndarray, K: np.ndarray):
+        self.T0 = np.asarray(cam_from_world, dtype=np.float64)
+        self.n = len(self.T0)
+        self.n_fixed = int(n_fixed)
+        self.n_free = self.n - self.n_fixed
+        self.xyz0 = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+        self.obs_kf = np.asarray(obs_kf, dtype=np.int64)
+        self.obs_pt = np.asarray(obs_pt, dtype=np.int64)
+        self.obs_uv = np.asarray(obs_uv, dtype=np.float64)
+        self.obs_z = np.asarray(obs_z, dtype=np.float64)
+        self.K = np.asarray(K, dtype=np.float64)
+        self.bf = self.K[0, 0] * VIRTUAL_BASELINE_M
+        self.z_idx = np.flatnonzero(np.isfinite(self.obs_z))
+        self.m = len(self.obs_kf)
+        self.free_obs = self.obs_kf >= self.n_fixed
+        self.x0 = np.concatenate([np.zeros(6 * self.n_free), self.xyz0.ravel()])
+
+    def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Parameters -> ``(cam_from_world n×4×4, xyz P×3)``."""
+        d = np.zeros((self.n, 6))
+        d[self.n_fixed:] = x[:6 * self.n_free].reshape(-1, 6)
+        R = Rotation.from_rotvec(d[:, :3]).as_matrix() @ self.T0[:, :3, :3]
+        T = np.repeat(np.eye(4)[None], self.n, 0)
+        T[:, :3, :3] = R
+        T[:, :3, 3] = self.T0[:, :3, 3] + d[:, 3:]
+        return T, x[6 * self.n_free:].reshape(-1, 3)
+
+    def _camera_points(self, x):
+        T, X = self.unpack(x)
+        RX = np.einsum("nij,nj->ni", T[self.obs_kf, :3, :3], X[self.obs_pt])
+        return RX, RX + T[self.obs_kf, :3, 3], T[:, :3, :3]
+
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        K, obs_uv = self.K, self.obs_uv
+        _, pc, _ = self._camera_points(x)
+        z = np.maximum(pc[:, 2], 1e-6)
+        r_uv = np.stack([K[0, 0] * pc[:, 0] / z + K[0, 2] - obs_uv[:, 0],
+                         K[1, 1] * pc[:, 1] / z + K[1, 2] - obs_uv[:, 1]], 1).ravel()
+        r_z = self.bf * (1.0 / z[self.z_idx] - 1.0 / self.obs_z[self.z_idx])
+        return np.concatenate([r_uv, r_z])
+
+    def jacobian(self, x: np.ndarray):
+        K, m, n_free, n_fixed = self.K, self.m, self.n_free, self.n_fixed
+        obs_kf, obs_pt, z_idx = self.obs_kf, self.obs_pt, self.z_idx
+        RX, pc, R = self._camera_points(x)
+        z = np.maximum(pc[:, 2], 1e-6)
+        # rows 0, 1: d(u, v)/d(pc); row 2: d(disparity)/d(pc) = [0, 0, -bf/z²]
+        J_proj = np.zeros((m, 3, 3))
+        J_proj[:, 0, 0] = K[0, 0] / z
+        J_proj[:, 0, 2] = -K[0, 0] * pc[:, 0] / z ** 2
+        J_proj[:, 1, 1] = K[1, 1] / z
+        J_proj[:, 1, 2] = -K[1, 1] * pc[:, 1] / z ** 2
+        J_proj[:, 2, 2] = -self.bf / z ** 2
+        J_pt = J_proj @ R[obs_kf]                       # d/dX
+        skew = np.zeros((m, 3, 3))                       # d(pc)/d(dω) ≈ -[R X]ₓ
+        skew[:, 0, 1], skew[:, 0, 2] = RX[:, 2], -RX[:, 1]
+        skew[:, 1, 0], skew[:, 1, 2] = -RX[:, 2], RX[:, 0]
+        skew[:, 2, 0], skew[:, 2, 1] = RX[:, 1], -RX[:, 0]
+        J_rot = J_proj @ skew
+        rows, cols, vals = [], [], []
+        fo = np.flatnonzero(self.free_obs)
+        pose_col = 6 * (obs_kf[fo] - n_fixed)
+        for r, row in ((0, 2 * np.arange(m)), (1, 2 * np.arange(m) + 1)):
+            for c in range(3):
+                rows += [row, row[fo], row[fo]]
+                cols += [6 * n_free + 3 * obs_pt + c, pose_col + c, pose_col + 3 + c]
+                vals += [J_pt[:, r, c], J_rot[fo, r, c], J_proj[fo, r, c]]
+        zr = 2 * m + np.arange(len(z_idx))
+        fz = np.flatnonzero(self.free_obs[z_idx])
+        zc = 6 * (obs_kf[z_idx[fz]] - n_fixed)
+        for c in range(3):
+            rows += [zr, zr[fz], zr[fz]]
+            cols += [6 * n_free + 3 * obs_pt[z_idx] + c, zc + c, zc + 3 + c]
+            vals += [J_pt[z_idx, 2, c], J_rot[z_idx[fz], 2, c], J_proj[z_idx[fz], 2, c]]
+        return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(2 * m + len(z_idx), len(self.x0))).tocsr()
+
+    def solve(self, max_nfev: int = 10, f_scale_px: float = 2.0):
+        """Robust trust-region solve (soft-L1 loss, scale ``f_scale_px``).
+
+        Returns ``(cam_from_world n×4×4, xyz P×3, reprojection error per observation (px))``, or
+        ``(None, None, None)`` when the solution is not finite.  Soft-L1 rather than Huber: scipy's Huber
+        stalls when most residuals start beyond its threshold (its second derivative is zero there).
+        """
+        sol = least_squares(self.residuals, self.x0, jac=self.jacobian, method="trf", loss="soft_l1",
+                            f_scale=f_scale_px, x_scale="jac", max_nfev=max_nfev, tr_solver="lsmr")
+        if not np.all(np.isfinite(sol.x)):
+            return None, None, None
+        T, X = self.unpack(sol.x)
+        err = np.linalg.norm(self.residuals(sol.x)[:2 * self.m].reshape(-1, 2), axis=1)
+        return T, X, err
+
+
 class Tracker:
     """Incremental ORB tracker.  ``mode`` is ``"rgbd"`` (metric, needs depth) or ``"mono"``.
 
@@ -324,6 +430,7 @@ class Tracker:
             self.stats.tracking_failures += 1
             self._state = "lost"
             self._lost_run = 1
+            self._scale_hint = self._median_depth_last_keyframe() or self._scale_hint
             log.info("frame %d: tracking lost (%s)", frame, res.status)
             return res
         # lost: relocalise against the whole segment map, then give up and start a new segment
@@ -588,94 +695,36 @@ class Tracker:
             return
         obs_kf, obs_uv, obs_z = obs_kf[keep], obs_uv[keep], obs_z[keep]
         pts, obs_pt = np.unique(obs_pt_global[keep], return_inverse=True)
-        n_free = len(window) - n_fixed
-        # Pose parameters are left increments (dω, dt) on the tracked poses: R = exp(dω)·R0, t = t0 + dt.
-        R0 = np.stack([k.cam_from_world[:3, :3] for k in window])
-        t0_ = np.stack([k.cam_from_world[:3, 3] for k in window])
-        x0 = np.concatenate([np.zeros(6 * n_free), self.map.xyz[pts].ravel()])
-        K = self.K
-        bf = K[0, 0] * VIRTUAL_BASELINE_M
-        z_idx = np.flatnonzero(np.isfinite(obs_z))
-        m = len(obs_kf)
-        free_obs = obs_kf >= n_fixed
-
-        def camera_points(x):
-            d = np.zeros((len(window), 6))
-            d[n_fixed:] = x[:6 * n_free].reshape(-1, 6)
-            R = Rotation.from_rotvec(d[:, :3]).as_matrix() @ R0
-            t = t0_ + d[:, 3:]
-            X = x[6 * n_free:].reshape(-1, 3)
-            RX = np.einsum("nij,nj->ni", R[obs_kf], X[obs_pt])
-            return RX, RX + t[obs_kf], R
-
-        def residuals(x):
-            _, pc, _ = camera_points(x)
-            z = np.maximum(pc[:, 2], 1e-6)
-            r_uv = np.stack([K[0, 0] * pc[:, 0] / z + K[0, 2] - obs_uv[:, 0],
-                             K[1, 1] * pc[:, 1] / z + K[1, 2] - obs_uv[:, 1]], 1).ravel()
-            r_z = bf * (1.0 / z[z_idx] - 1.0 / obs_z[z_idx])
-            return np.concatenate([r_uv, r_z])
-
-        def jacobian(x):
-            RX, pc, R = camera_points(x)
-            z = np.maximum(pc[:, 2], 1e-6)
-            # d(u,v)/d(pc): 2×3 per observation; d(disparity)/d(pc) = [0, 0, -bf/z²]
-            J_proj = np.zeros((m, 3, 3))
-            J_proj[:, 0, 0] = K[0, 0] / z
-            J_proj[:, 0, 2] = -K[0, 0] * pc[:, 0] / z ** 2
-            J_proj[:, 1, 1] = K[1, 1] / z
-            J_proj[:, 1, 2] = -K[1, 1] * pc[:, 1] / z ** 2
-            J_proj[:, 2, 2] = -bf / z ** 2
-            J_pt = J_proj @ R[obs_kf]                                  # m×3×3, d/dX
-            skew = np.zeros((m, 3, 3))                                  # d(pc)/d(dω) ≈ -[R X]ₓ
-            skew[:, 0, 1], skew[:, 0, 2] = RX[:, 2], -RX[:, 1]
-            skew[:, 1, 0], skew[:, 1, 2] = -RX[:, 2], RX[:, 0]
-            skew[:, 2, 0], skew[:, 2, 1] = RX[:, 1], -RX[:, 0]
-            J_rot = J_proj @ skew
-            J_tr = J_proj
-            rows, cols, vals = [], [], []
-            row_of = [2 * np.arange(m), 2 * np.arange(m) + 1]
-            for r in range(2):
-                for c in range(3):
-                    rows.append(row_of[r]); cols.append(6 * n_free + 3 * obs_pt + c); vals.append(J_pt[:, r, c])
-                    fo = np.flatnonzero(free_obs)
-                    pc_col = 6 * (obs_kf[fo] - n_fixed)
-                    rows.append(row_of[r][fo]); cols.append(pc_col + c); vals.append(J_rot[fo, r, c])
-                    rows.append(row_of[r][fo]); cols.append(pc_col + 3 + c); vals.append(J_tr[fo, r, c])
-            zr = 2 * m + np.arange(len(z_idx))
-            rows.append(zr); cols.append(6 * n_free + 3 * obs_pt[z_idx] + 2); vals.append(J_pt[z_idx, 2, 2])
-            for c in range(3):
-                rows.append(zr); cols.append(6 * n_free + 3 * obs_pt[z_idx] + c)
-                vals.append(J_pt[z_idx, 2, c] * (c != 2))
-            fz = np.flatnonzero(free_obs[z_idx])
-            zc = 6 * (obs_kf[z_idx[fz]] - n_fixed)
-            for c in range(3):
-                rows.append(zr[fz]); cols.append(zc + c); vals.append(J_rot[z_idx[fz], 2, c])
-                rows.append(zr[fz]); cols.append(zc + 3 + c); vals.append(J_tr[z_idx[fz], 2, c])
-            return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                              shape=(2 * m + len(z_idx), len(x0))).tocsr()
-
+        problem = BundleProblem(np.stack([k.cam_from_world for k in window]), n_fixed, self.map.xyz[pts],
+                                obs_kf, obs_pt, obs_uv, obs_z, self.K)
         try:
-            sol = least_squares(residuals, x0, jac=jacobian, method="trf", loss="huber", f_scale=2.0,
-                                x_scale="jac", max_nfev=conf.ba_iterations, tr_solver="lsmr", verbose=0)
+            poses, xyz, err = problem.solve(conf.ba_iterations)
         except (ValueError, np.linalg.LinAlgError) as exc:   # degenerate window: keep the tracked poses
             log.debug("local BA skipped: %s", exc)
             self.stats.time_ba_s += time.perf_counter() - t0
             return
-        x = sol.x
-        if np.all(np.isfinite(x)):
-            _, _, R = camera_points(x)
-            d = x[:6 * n_free].reshape(-1, 6)
-            for i, k in enumerate(window[n_fixed:], start=n_fixed):
-                k.cam_from_world = make_T(R[i], t0_[i] + d[i - n_fixed, 3:])
-            self.map.xyz[pts] = x[6 * n_free:].reshape(-1, 3)
+        if poses is not None:
+            for k, T in zip(window[n_fixed:], poses[n_fixed:]):
+                k.cam_from_world = T
+            self.map.xyz[pts] = xyz
             # Cull points whose observations stay far off after BA (outliers).
-            r = residuals(x)[:2 * m].reshape(-1, 2)
-            bad = np.linalg.norm(r, axis=1) > 3 * conf.ransac_reproj_px
+            bad = err > 3 * conf.ransac_reproj_px
             if bad.any():
                 self.map.valid[pts[np.unique(obs_pt[bad])]] = False
             self.stats.ba_runs += 1
         self.stats.time_ba_s += time.perf_counter() - t0
+
+    def _median_depth_last_keyframe(self) -> float | None:
+        """Median depth of the points the last keyframe sees: a new monocular segment is scaled to it."""
+        if not self.keyframes:
+            return None
+        k = self.keyframes[-1]
+        ids = k.point_id[k.point_id >= 0]
+        if len(ids) < 10:
+            return None
+        z = self.map.xyz[ids] @ k.cam_from_world[2, :3] + k.cam_from_world[2, 3]
+        z = z[z > 0]
+        return float(np.median(z)) if len(z) else None
 
     # ------------------------------------------------------------------------------------------
     def poses(self) -> dict[int, np.ndarray]:

@@ -155,3 +155,46 @@ def test_baseline_config_is_strict():
     with pytest.raises(ConfigError):
         config.parse_section("baseline", {"min_depth_m": 7.0})
     assert config.parse_section("baseline", '{"local_window": 4}').local_window == 4
+
+
+def _ba_scene(rng, n_kf=4, n_pts=150):
+    X = rng.uniform([-2, -1.5, 3], [2, 1.5, 6], (n_pts, 3))
+    poses = [make_T(_rot([0, 1, 0], 3 * i), [-0.15 * i, 0.02 * i, 0.05 * i]) for i in range(n_kf)]
+    obs_kf, obs_pt, obs_uv, obs_z = [], [], [], []
+    for i, T in enumerate(poses):
+        uv = _project(T, X)
+        z = X @ T[2, :3] + T[2, 3]
+        obs_kf.append(np.full(n_pts, i)); obs_pt.append(np.arange(n_pts)); obs_uv.append(uv); obs_z.append(z)
+    return X, np.stack(poses), [np.concatenate(a) for a in (obs_kf, obs_pt, obs_uv, obs_z)]
+
+
+def test_bundle_problem_jacobian_matches_finite_differences():
+    from scipy.optimize._numdiff import approx_derivative
+
+    from gasmap.baselines.orb import BundleProblem
+    rng = np.random.default_rng(3)
+    X, poses, (kf, pt, uv, z) = _ba_scene(rng, n_kf=3, n_pts=12)
+    z[::3] = np.nan                                         # some observations without depth
+    prob = BundleProblem(poses, 1, X + rng.normal(0, 0.02, X.shape), kf, pt, uv, z, K)
+    x = prob.x0.copy()
+    J = prob.jacobian(x).toarray()
+    J_num = approx_derivative(prob.residuals, x, method="3-point")
+    np.testing.assert_allclose(J, J_num, atol=1e-4 * np.abs(J_num).max())
+
+
+def test_bundle_problem_recovers_perturbed_poses_and_points():
+    from gasmap.baselines.orb import BundleProblem
+    rng = np.random.default_rng(4)
+    X, poses, (kf, pt, uv, z) = _ba_scene(rng)
+    noisy = poses.copy()
+    for i in range(1, len(noisy)):                          # pose 0 stays fixed (the gauge)
+        noisy[i] = make_T(_rot(rng.normal(size=3), 0.5), [0.01, -0.01, 0.02]) @ noisy[i]
+    X_noisy = X + rng.normal(0, 0.03, X.shape)
+    prob = BundleProblem(noisy, 1, X_noisy, kf, pt, uv + rng.normal(0, 0.2, uv.shape), z, K)
+    before = np.median(np.linalg.norm(prob.residuals(prob.x0)[:2 * len(kf)].reshape(-1, 2), axis=1))
+    T, Xs, err = prob.solve(max_nfev=30)
+    assert before > 3 and np.median(err) < 0.5             # pixels
+    for i in range(len(poses)):
+        assert np.abs(T[i][:3, 3] - poses[i][:3, 3]).max() < 5e-3
+    np.testing.assert_allclose(T[0], noisy[0])             # the fixed pose did not move
+    assert np.median(np.linalg.norm(Xs - X, axis=1)) < 0.03        # points 3-6 m away, 0.45 m baseline
