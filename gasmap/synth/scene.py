@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from shapely.geometry import LineString, Polygon, box as shp_box
 from shapely.ops import unary_union
+from shapely.prepared import prep
 
 from gasmap.errors import ConfigError
 from gasmap.synth.camera_path import PathSpec, dumbbell_path, ellipse_path, path_polyline, sample_path
@@ -334,10 +335,13 @@ def _walls(rooms: list[Room], doors: list[Door]) -> list[dict]:
     return walls
 
 
-def _visible_from_path(center_xyz: np.ndarray, poses: np.ndarray, free: Polygon, K_half_tan: tuple[float, float],
+def _visible_from_path(center_xyz: np.ndarray, poses: np.ndarray, free, K_half_tan: tuple[float, float],
                        margin: float = 0.85) -> tuple[int, float]:
     """(number of path poses that see ``center_xyz`` in their frustum with an unblocked line of sight,
-    spread of the viewing directions in degrees).  A cheap test used while placing furniture."""
+    spread of the viewing directions in degrees).  A cheap test used while placing furniture.
+
+    ``free``: the free floor space (a shapely geometry, ideally prepared), lines of sight must stay in it.
+    """
     hx, hy = K_half_tan[0] * margin, K_half_tan[1] * margin
     seen, dirs = 0, []
     for T in poses:
@@ -345,7 +349,7 @@ def _visible_from_path(center_xyz: np.ndarray, poses: np.ndarray, free: Polygon,
         if pc[2] < 0.6 or pc[2] > 7.0 or abs(pc[0] / pc[2]) > hx or abs(pc[1] / pc[2]) > hy:
             continue
         seg = LineString([tuple(T[:2, 3]), tuple(center_xyz[:2])])
-        if not free.buffer(1e-6).contains(seg):
+        if not free.contains(seg):
             continue
         seen += 1
         v = center_xyz[:2] - T[:2, 3]
@@ -364,6 +368,7 @@ def build_scene(rng: np.random.Generator, n_rooms: int, n_objects: int, fov_x_de
     poly = path_polyline(spec)
     walls = _walls(rooms, doors)
     free = unary_union([r.shape for r in rooms] + [shp_box(d.x0, d.y0, d.x1, d.y1) for d in doors])
+    free_prepared = prep(free.buffer(1e-6))
     wall_lines = unary_union([LineString(w["segment"]) for w in walls])
     clearance = LineString(poly).distance(wall_lines)
     if clearance < 0.4:  # pragma: no cover - the layout constants guarantee this
@@ -398,7 +403,8 @@ def build_scene(rng: np.random.Generator, n_rooms: int, n_objects: int, fov_x_de
     failures = 0
     while queue:
         cls, parts = queue.pop(0)
-        placed = _place(cls, parts, rooms, doors, taken, free, probe, tan_xy, rng, min_spread_deg=min_spread)
+        placed = _place(cls, parts, rooms, doors, taken, free_prepared, probe, tan_xy, rng,
+                        min_spread_deg=min_spread)
         if placed is None:
             failures += 1
             in_use = [o.cls for o in objects] + [q[0] for q in queue]
@@ -447,7 +453,7 @@ def build_scene(rng: np.random.Generator, n_rooms: int, n_objects: int, fov_x_de
                  stats={"path_wall_clearance_m": round(float(clearance), 4)})
 
 
-def _place(cls: str, parts: list[Part], rooms: list[Room], doors: list[Door], taken: list, free: Polygon,
+def _place(cls: str, parts: list[Part], rooms: list[Room], doors: list[Door], taken: list, free,
            probe: np.ndarray, tan_xy, rng: np.random.Generator, tries: int = 160, min_spread_deg: float = 25.0):
     """Rejection-sample a pose for one object; returns (room, xy of the object origin, yaw, footprint)."""
     lo, hi = parts_bounds(parts)
