@@ -24,7 +24,7 @@ class FloorplanConfig:
     plane_dist_m: float = field(default=0.03, metadata={"help": "RANSAC inlier distance for floor, ceiling, walls"})
     ransac_iterations: int = field(default=1000, metadata={"help": "RANSAC iterations per plane"})
     max_up_tilt_deg: float = field(
-        default=20.0, metadata={"help": "a floor/ceiling normal may deviate this much from the camera up"})
+        default=35.0, metadata={"help": "a floor/ceiling normal may deviate this much from the camera up"})
     min_floor_points: int = field(default=200, metadata={"help": "fewest inliers of a floor/ceiling plane"})
     max_horizontal_planes: int = field(default=8, metadata={"help": "horizontal planes tried when looking for the floor"})
     require_floor: bool = field(

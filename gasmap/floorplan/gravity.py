@@ -1,7 +1,8 @@
 """Gravity alignment: the up direction, the floor and ceiling planes, and the floor frame.
 
-The initial up is the mean of the cameras' −y axes (OpenCV cameras: y points down in the image, so a
-roughly level camera's −y is up).  Horizontal surfaces are then found by Open3D RANSAC
+The initial up comes from the cameras: the mean of their −y axes (OpenCV cameras: y points down in the
+image, so a roughly level camera's −y is up), or, when the camera turned enough, the direction
+orthogonal to all camera x axes (immune to a camera pitched down; see :func:`up_from_cameras`).  Horizontal surfaces are then found by Open3D RANSAC
 (``segment_plane``) on the points whose normal is close to that up, removing each plane's inliers and
 trying again; the floor is the largest such plane below the cameras, the ceiling the largest above
 them.  The floor normal is the refined up.
@@ -57,21 +58,31 @@ class FloorFit:
         return float(np.degrees(np.arccos(np.clip(self.up @ self.up_cameras, -1.0, 1.0))))
 
 
-def up_from_cameras(cam_from_world: np.ndarray) -> np.ndarray:
-    """Unit up vector in world: the mean of the cameras' −y axes.
+def up_from_cameras(cam_from_world: np.ndarray, min_yaw_spread: float = 0.3) -> np.ndarray:
+    """Unit up vector in world from the camera orientations.
 
-    ``cam_from_world``: K×4×4 (OpenCV).  Row 1 of its rotation is the camera y axis in world coordinates.
-    Raises ``ValueError`` when there are no cameras or their −y axes cancel out.
+    ``cam_from_world``: K×4×4 (OpenCV).  Row 0 / row 1 of each rotation are the camera x / y axes in world.
+    The mean of the cameras' −y axes is the estimate when the cameras are held level.  A handheld camera
+    is often pitched down (the −y mean then leans by the mean pitch), but its x axis stays horizontal
+    while it turns: when the x axes spread enough in yaw (second singular value of the stacked x axes at
+    least ``min_yaw_spread`` of the first), up is the direction orthogonal to all of them, signed like the
+    −y mean.  Raises ``ValueError`` when there are no cameras or their −y axes cancel out.
     """
     cam_from_world = np.asarray(cam_from_world, dtype=np.float64).reshape(-1, 4, 4)
     if len(cam_from_world) == 0:
         raise ValueError("no camera poses")
-    y_world = cam_from_world[:, 1, :3]
-    up = -y_world.mean(axis=0)
+    up = -cam_from_world[:, 1, :3].mean(axis=0)
     norm = np.linalg.norm(up)
     if norm < 0.1:
         raise ValueError("the cameras' -y axes cancel out (cameras are not held roughly level)")
-    return up / norm
+    up /= norm
+    if len(cam_from_world) >= 3:
+        _, sv, Vt = np.linalg.svd(cam_from_world[:, 0, :3], full_matrices=False)
+        if sv[1] >= min_yaw_spread * sv[0]:
+            n = Vt[2] if Vt[2] @ up >= 0 else -Vt[2]
+            if n @ up > np.cos(np.radians(60)):  # a rolled rig would disagree wildly: keep -y then
+                return n / np.linalg.norm(n)
+    return up
 
 
 def camera_centres(cam_from_world: np.ndarray) -> np.ndarray:

@@ -20,6 +20,17 @@ def test_up_from_level_and_pitched_cameras():
         gravity.up_from_cameras(np.zeros((0, 4, 4)))
 
 
+def test_up_from_turning_pitched_cameras():
+    """Cameras pitched down 25° while turning through 0, 90, 180, 270°: the -y mean leans, but the x axes
+    are horizontal, so up comes out exactly."""
+    level = level_cameras([[0, 0, 1.5]] * 4, [0, 90, 180, 270])
+    pitch = make_T(Rotation.from_euler("x", -25, degrees=True).as_matrix(), [0, 0, 0])
+    cams = np.array([pitch @ C for C in level])
+    np.testing.assert_allclose(gravity.up_from_cameras(cams), [0, 0, 1], atol=1e-9)
+    # two cameras only: the -y mean of cameras looking in opposite directions is vertical as well
+    np.testing.assert_allclose(gravity.up_from_cameras(cams[[0, 2]]), [0, 0, 1], atol=1e-9)
+
+
 def test_camera_centres():
     cams = level_cameras([[1, 2, 3], [-1, 0.5, 1.2]], [10, 200])
     np.testing.assert_allclose(gravity.camera_centres(cams), [[1, 2, 3], [-1, 0.5, 1.2]], atol=1e-12)
