@@ -99,7 +99,7 @@ def test_rgbd_stage_on_sun3d_fragment(sun3d_fragment, tmp_path):
     frames = subsample(spec.open(), tmp_path / "frames.csv", SubsampleConfig(stride=3))
     out = run(spec, frames, tmp_path / "baseline", BaselineConfig())
     m = json.loads((out / "metrics.json").read_text())
-    # measured 2026-12-12: ATE 0.018 m (SE3), 17/17 tracked, ~15k points
+    # measured 2026-12-12: ATE 0.016 m (SE3), 17/17 tracked, ~13k points, completion 43 % at 5 cm
     assert m["tracking_failures"] == 0 and m["tracked_keyframes"] == 17
     assert m["ate_rmse_m"] < 0.05
     assert 0.9 < m["sim3_scale"] < 1.1
@@ -127,8 +127,8 @@ def test_mono_stage_initialises_and_tracks_or_reports(sun3d_fragment, tmp_path):
     assert m["segments"] >= 1                         # the two-view initialisation succeeded
     assert m["tracked_keyframes"] + m["lost_frames"] == 17
     assert m["tracked_keyframes"] >= 10
-    # measured 2026-12-12: Sim(3) ATE ≈ 0.08 m over a 0.75 m path (monocular scale drift)
-    assert m["ate_sim3_rmse_m"] < 0.25
+    # measured 2026-12-12: Sim(3) ATE 0.013-0.024 m over the 0.75 m path (16/17 tracked)
+    assert m["ate_sim3_rmse_m"] < 0.12
     assert len(read_tum(out / "trajectory.tum")[0]) == m["tracked_keyframes"]
 
 
