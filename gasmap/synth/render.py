@@ -66,12 +66,17 @@ class Renderer:
         self._rays = np.empty((len(dirs), 6), np.float32)
 
     def cast(self, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(depth_m N float32 with inf for misses, triangle ids N int64 with -1 for misses, world dirs N×3)."""
+        """(depth_m N float32 with inf for misses, triangle ids N int64 with -1 for misses, world dirs N×3).
+
+        The directions are a view of the renderer's ray buffer: valid until the next ``cast``/``render``.
+        """
         R = np.asarray(world_from_cam[:3, :3], np.float32)
-        dirs = self.dirs_cam @ R.T
         rays = self._rays
         rays[:, :3] = np.asarray(world_from_cam[:3, 3], np.float32)
-        rays[:, 3:] = dirs
+        dx, dy = self.dirs_cam[:, 0], self.dirs_cam[:, 1]   # camera z of every direction is 1
+        for i in range(3):   # R @ d per ray, written straight into the ray buffer (faster than a matmul)
+            rays[:, 3 + i] = dx * R[i, 0] + dy * R[i, 1] + R[i, 2]
+        dirs = rays[:, 3:]
         ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
         t_hit = ans["t_hit"].numpy()
         prim = ans["primitive_ids"].numpy().astype(np.int64)
