@@ -48,10 +48,15 @@ class SceneSpec:
 
     @classmethod
     def from_json(cls, text: str) -> "SceneSpec":
-        """Parse the ``--scene`` JSON every stage takes."""
+        """Parse the ``--scene`` argument every stage takes: JSON text, or a file holding it."""
         import json
         try:
+            path = Path(text)
+            if not text.lstrip().startswith("{") and path.is_file():
+                text = path.read_text()
             data = json.loads(text)
+            if not {"scene", "path"} <= set(data):
+                raise KeyError("scene and path are required")
             if not isinstance(data, dict):
                 raise TypeError("not an object")
             return cls.from_dict(data)

@@ -82,3 +82,13 @@ def test_cli_turns_known_errors_into_one_line(tmp_path):
     assert proc.stderr.strip().count("\n") == 0 and "--scene" in proc.stderr
     proc = subprocess.run([sys.executable, "-m", "gasmap", "nosuchcommand"], capture_output=True, text=True)
     assert proc.returncode == 1 and "unknown command" in proc.stderr
+
+
+def test_scene_json_from_text_or_file(tmp_path):
+    spec = SceneSpec("s", "/data/s", "tum", "mono", None)
+    (tmp_path / "scene.json").write_text(spec.to_json())
+    assert SceneSpec.from_json(str(tmp_path / "scene.json")) == spec
+    assert SceneSpec.from_json(spec.to_json()) == spec
+    for bad in ('{"scene": "x"}', "[1, 2]", "{oops"):
+        with pytest.raises(ConfigError, match="--scene"):
+            SceneSpec.from_json(bad)
