@@ -210,8 +210,9 @@ class TextureBank:
             raise ValueError("texture atlas too large for 32-bit texel indices")
         self.offsets32 = self.offsets.astype(np.int32)
         # RGB packed in one uint32 per texel: one 4-byte gather per lookup instead of three bytes
-        a = self.atlas.astype(np.uint32)
-        self.packed = a[:, 0] | (a[:, 1] << 8) | (a[:, 2] << 16)
+        rgba = np.zeros((len(self.atlas), 4), np.uint8)
+        rgba[:, :3] = self.atlas
+        self.packed = rgba.view(np.uint32).reshape(-1)   # byte order matches the .view(uint8) in sample()
 
     @classmethod
     def build(cls, rng: np.random.Generator, size: int = 1024, texel_m: float = 0.0025,
