@@ -53,6 +53,11 @@ class FloorplanConfig:
     # --- occupancy and rooms
     obstacle_max_z_m: float = field(default=2.0, metadata={"help": "points up to this height mark occupied cells"})
     floor_band_m: float = field(default=0.05, metadata={"help": "points within this height of z = 0 mark floor cells"})
+    local_floor_window_m: float = field(
+        default=1.0, metadata={"help": "heights above a local ground (median over this window) absorb a map bent by "
+                                       "drift; 0 = above the floor plane"})
+    local_floor_search_m: float = field(
+        default=0.2, metadata={"help": "the local ground is looked for within this height of the floor plane"})
     door_close_width_m: float = field(
         default=1.5, metadata={"help": "wall gaps up to this width (doors) are closed when separating rooms"})
     min_room_area_m2: float = field(default=1.0, metadata={"help": "smaller free-space regions are not rooms"})

@@ -84,10 +84,37 @@ class Occupancy:
         return self.state != UNKNOWN
 
 
+def local_ground(points_floor: np.ndarray, grid: Grid, search_m: float, window_m: float) -> np.ndarray:
+    """rows×cols ground height: the lowest point of each cell within ``search_m`` of z = 0, gaps filled from
+    the nearest cell that has one, median-filtered over ``window_m`` (furniture bottoms and holes do not
+    count, a floor bent by drift in the map does)."""
+    from scipy import ndimage
+    pts = np.asarray(points_floor, dtype=np.float64).reshape(-1, 3)
+    low = pts[np.abs(pts[:, 2]) <= search_m]
+    ground = np.full(grid.shape, np.inf)
+    rows, cols = grid.cell_of(low[:, :2])
+    ok = (rows >= 0) & (rows < grid.shape[0]) & (cols >= 0) & (cols < grid.shape[1])
+    np.minimum.at(ground, (rows[ok], cols[ok]), low[ok, 2])
+    known = np.isfinite(ground)
+    if not known.any():
+        return np.zeros(grid.shape)
+    _, (ri, ci) = ndimage.distance_transform_edt(~known, return_indices=True)
+    ground = ground[ri, ci]
+    size = max(int(round(window_m / grid.res)) | 1, 1)
+    return ndimage.median_filter(ground, size=size, mode="nearest")
+
+
 def occupancy_grid(points_floor: np.ndarray, grid: Grid, conf, ceiling_height_m: float | None = None) -> Occupancy:
-    """Occupancy of N×3 floor-frame points on ``grid``."""
+    """Occupancy of N×3 floor-frame points on ``grid``.  With ``conf.local_floor_window_m`` > 0 heights are
+    taken above the local ground (:func:`local_ground`) instead of above z = 0."""
     pts = np.asarray(points_floor, dtype=np.float64).reshape(-1, 3)
     z = pts[:, 2]
+    if conf.local_floor_window_m > 0 and len(pts):
+        ground = local_ground(pts, grid, conf.local_floor_search_m, conf.local_floor_window_m)
+        rows, cols = grid.cell_of(pts[:, :2])
+        rows = np.clip(rows, 0, grid.shape[0] - 1)
+        cols = np.clip(cols, 0, grid.shape[1] - 1)
+        z = z - ground[rows, cols]
     top = conf.obstacle_max_z_m
     if ceiling_height_m is not None:
         top = min(top, ceiling_height_m - 2 * conf.plane_dist_m)

@@ -91,3 +91,24 @@ def test_rooms_split_at_a_narrow_door_without_walls():
     for r in rooms:
         assert r.area == pytest.approx(9.0 + 0.2, abs=0.4)
     assert len(extract_rooms(occ, [], FloorplanConfig(split_neck_width_m=0.0))) == 1
+
+
+def test_local_ground_follows_a_bent_floor():
+    """A floor rising 0.15 m over 6 m (a map bent by drift) with a 0.5 m high box on it: above the plane
+    z = 0 the far end of the floor would be 'occupied'; above the local ground it is free, the box is not."""
+    step = 0.04
+    X, Y = np.meshgrid(np.arange(0, 6, step), np.arange(0, 2, step))
+    floor = np.c_[X.ravel(), Y.ravel(), 0.025 * X.ravel()]
+    bx, by = np.meshgrid(np.arange(3.0, 3.5, step), np.arange(0.8, 1.2, step))
+    top = np.c_[bx.ravel(), by.ravel(), 0.025 * 3.25 + 0.5 + 0 * bx.ravel()]
+    pts = np.vstack([floor, top])
+    g = Grid.around(pts[:, :2], 0.05)
+    bent = occupancy_grid(pts, g, FloorplanConfig())
+    plane = occupancy_grid(pts, g, FloorplanConfig(local_floor_window_m=0.0))
+
+    def state(occ, x, y):
+        r, c = g.cell_of(np.array([[x, y]]))
+        return occ.state[r[0], c[0]]
+
+    assert state(bent, 5.5, 1.0) == FREE and state(plane, 5.5, 1.0) == OCCUPIED
+    assert state(bent, 3.25, 1.0) == OCCUPIED and state(bent, 1.0, 1.0) == FREE
