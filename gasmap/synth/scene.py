@@ -434,7 +434,10 @@ def build_scene(rng: np.random.Generator, n_rooms: int, n_objects: int, fov_x_de
     _structure(mb, rooms, doors, height, rng)
     n_posters = _posters(mb, rooms, doors, height, rng)
     for obj, parts in zip(objects, placed_parts):
-        t = np.array([*obj.center[:2], 0.0]) - obj.R @ np.array([*((parts_bounds(parts)[0] + parts_bounds(parts)[1]) / 2)[:2], 0.0])
+        # world position of the object-frame origin (footprint centre of the parts' frame, on the floor)
+        lo, hi = parts_bounds(parts)
+        local_c = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, 0.0])
+        t = np.array([obj.center[0], obj.center[1], 0.0]) - obj.R @ local_c
         for part in parts:
             uvo = tuple(rng.uniform(0, 2.0, 2))
             if part[0] == "box":
