@@ -95,3 +95,17 @@ def test_degenerate_inputs_give_a_plan_with_warnings():
     plan, occ, info = build_floorplan(rng.uniform(0, 1, (50, 3)), cams, conf)
     assert plan.rooms == [] and plan.walls == []
     assert "no walls found" in plan.warnings
+
+
+def test_read_cameras_fallback_and_malformed(tmp_path):
+    from gasmap.core.transforms import invert
+    from gasmap.floorplan.stage import read_cameras
+    from gasmap.io import write_tum
+    cams = level_cameras([[1, 2, 1.5], [2, 2, 1.4]], [0, 90])
+    write_tum(tmp_path / "trajectory.tum", [0.0, 1.0], [invert(C) for C in cams])
+    np.testing.assert_allclose(read_cameras(tmp_path), cams, atol=1e-6)
+    np.savez(tmp_path / "cam_from_world.npz", cam_from_world=np.zeros((2, 3, 4)))
+    with pytest.raises(InputError, match="K×4×4"):
+        read_cameras(tmp_path)
+    with pytest.raises(InputError, match="no camera poses"):
+        read_cameras(tmp_path / "empty")
