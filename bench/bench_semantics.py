@@ -4,7 +4,8 @@
     .venv/bin/python bench/bench_semantics.py segmenter  [--frames 5]    # ms/object per segmenter (SUN3D)
     .venv/bin/python bench/bench_semantics.py fusion     [--objects 5 10 20 40]  # fusion ms/frame vs instances
     .venv/bin/python bench/bench_semantics.py sun3d -o /tmp/sem_sun3d  # whole stage on SUN3D fragment 2
-                                                                       # (keyframes from GT poses + depth)
+    .venv/bin/python bench/bench_semantics.py scene /tmp/synth_s11 -o /tmp/sem_s11 --conf '{"detector": "gt"}'
+    (keyframes from GT poses + sensor depth, written once into OUT/geometry)
 """
 
 from __future__ import annotations
@@ -116,7 +117,25 @@ def bench_fusion(args):
               f"({ms / n_obj:.3f} ms/observation, {len(imap.instances)} instances after {args.iters} frames)")
 
 
-def bench_sun3d(args):
+def write_gt_keyframes(seq, geometry_dir: Path, step: int = 1) -> int:
+    """Keyframes from a sequence's GT poses + sensor depth (a stand-in for the geometry stage, so the
+    semantics numbers are not mixed with pose errors)."""
+    from gasmap.core.transforms import invert
+    from gasmap.io import Keyframe, write_keyframe
+    K = seq.intrinsics.K
+    n = 0
+    for i in range(0, len(seq), step):
+        f = seq[i]
+        write_keyframe(geometry_dir / "keyframes", Keyframe(n, f.index, f.frame_id, f.timestamp, f.color,
+                                                            f.depth_m, np.ones_like(f.depth_m), K,
+                                                            invert(f.world_from_cam)))
+        n += 1
+    return n
+
+
+def bench_scene(args):
+    """The whole stage on one scene, keyframes from GT poses (every frame; the stage takes every
+    ``frame_step``-th)."""
     import logging
     from gasmap.scenes import SceneSpec
     from gasmap.semantics.config import SemanticsConfig
@@ -124,15 +143,25 @@ def bench_sun3d(args):
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.out)
     geo = out / "geometry"
+    spec = SceneSpec(Path(args.path).name, str(args.path), args.layout)
     if not (geo / "keyframes").is_dir():
-        write_sun3d_keyframes(geo, step=1)
-    raw = json.loads(args.conf)
-    conf = SemanticsConfig(**{"detector": "ssd_coco", **raw})
-    run(SceneSpec("sun3d_frag2", str(FRAG2), "sun3d"), geo, out / "semantics", conf)
+        write_gt_keyframes(spec.open(), geo)
+    conf = SemanticsConfig(**json.loads(args.conf))
+    t = time.perf_counter()
+    run(spec, geo, out / "semantics", conf)
     m = json.loads((out / "semantics" / "metrics.json").read_text())
-    print(json.dumps({k: m[k] for k in ("num_instances", "instances_per_class", "detections",
-                                        "observations_fused", "observations_skipped", "detector_ms_per_frame",
-                                        "segmenter_ms_per_object", "fusion_ms_per_frame", "runtime_s")}, indent=1))
+    keys = ("detector", "num_instances", "instances_per_class", "detections", "observations_fused",
+            "observations_skipped", "instances_before_final_pass", "final_pass_merges", "detector_ms_per_frame",
+            "segmenter_ms_per_object", "fusion_ms_per_frame", "precision_iou25", "recall_iou25",
+            "precision_iou50", "recall_iou50", "duplicates", "merges")
+    print(json.dumps({k: m[k] for k in keys if k in m}, indent=1))
+    print(f"stage wall time {time.perf_counter() - t:.1f} s")
+
+
+def bench_sun3d(args):
+    args.path, args.layout = str(FRAG2), "sun3d"
+    args.conf = json.dumps({"detector": "ssd_coco", **json.loads(args.conf)})
+    bench_scene(args)
 
 
 def main():
@@ -150,8 +179,14 @@ def main():
     p = sub.add_parser("sun3d")
     p.add_argument("-o", "--out", default="/tmp/sem_sun3d")
     p.add_argument("--conf", default="{}", help="semantics config overrides as JSON")
+    p = sub.add_parser("scene")
+    p.add_argument("path", help="scene folder (e.g. the output of `gasmap synth`)")
+    p.add_argument("--layout", default="auto")
+    p.add_argument("-o", "--out", required=True)
+    p.add_argument("--conf", default="{}", help="semantics config overrides as JSON")
     args = ap.parse_args()
-    {"detector": bench_detector, "segmenter": bench_segmenter, "fusion": bench_fusion, "sun3d": bench_sun3d}[args.what](args)
+    {"detector": bench_detector, "segmenter": bench_segmenter, "fusion": bench_fusion, "sun3d": bench_sun3d,
+     "scene": bench_scene}[args.what](args)
 
 
 if __name__ == "__main__":

@@ -47,6 +47,9 @@ class SemanticsConfig:
                                      "this many voxels (pieces of one object seen from different sides); "
                                      "0 = off"})
     min_observations: int = field(default=1, metadata={"help": "drop instances seen in fewer keyframes"})
+    min_mask_fraction: float = field(
+        default=0.05, metadata={"help": "skip an observation whose mask covers less of its box (a sliver of "
+                                        "an occluded object is unreliable)"})
     min_points: int = field(default=50, metadata={"help": "skip an observation with fewer 3D points"})
     depth_edge_rel: float = field(
         default=0.05, metadata={"help": "depth discontinuity: neighbour depth differs by more than this fraction"})
@@ -60,8 +63,12 @@ class SemanticsConfig:
         default=True, metadata={"help": "find the floor plane (RANSAC): refines up and removes floor pixels "
                                         "from masks"})
     floor_tol_m: float = field(default=0.04, metadata={"help": "pixels within this of the floor are floor"})
+    cluster_keep_ratio: float = field(
+        default=0.2, metadata={"help": "keep_largest_cluster also keeps clusters at least this fraction of "
+                                       "the largest (a pot under a plant, the legs under a seat)"})
     max_depth_m: float = field(default=8.0, metadata={"help": "ignore depth beyond this"})
-    grabcut_iters: int = field(default=3, metadata={"help": "depth_grabcut: GrabCut iterations"})
+    grabcut_iters: int = field(
+        default=3, metadata={"help": "depth_grabcut: GrabCut iterations (0 = the depth band alone)"})
     overlays: int = field(default=6, metadata={"help": "write overlay PNGs for this many keyframes"})
     frcnn_weights: str | None = field(default=None, metadata={"help": "local torchvision Faster R-CNN weights"})
     sam_checkpoint: str | None = field(default=None, metadata={"help": "local Segment Anything checkpoint"})

@@ -182,9 +182,10 @@ class DepthGrabCutSegmenter(Segmenter):
             order.sort(key=near)
         masks: list[np.ndarray | None] = [None] * len(detections)
         taken = np.zeros((H, W), dtype=bool) if background is None else background.copy()
+        grow = np.ones((5, 5), np.uint8)  # mixed pixels on an occluder's silhouette are the occluder's
         for k in order:
             masks[k], claimed = self._segment_one(bgr, depth_m, edges, detections[k], taken)
-            taken |= masks[k] | claimed
+            taken |= self.cv2.dilate((masks[k] | claimed).astype(np.uint8), grow) > 0
         return masks
 
     def _segment_one(self, bgr, depth_m, edges, det, background) -> tuple[np.ndarray, np.ndarray]:
@@ -228,7 +229,7 @@ class DepthGrabCutSegmenter(Segmenter):
         roi = np.ascontiguousarray(bgr[Y0:Y1, X0:X1])
         fg_init = (gc == cv2.GC_PR_FGD) | (gc == cv2.GC_FGD)
         bg_init = (gc == cv2.GC_BGD) | (gc == cv2.GC_PR_BGD)
-        if fg_init.sum() >= 10 and bg_init.sum() >= 10:
+        if self.conf.grabcut_iters > 0 and fg_init.sum() >= 10 and bg_init.sum() >= 10:
             bgd_model = np.zeros((1, 65), np.float64)
             fgd_model = np.zeros((1, 65), np.float64)
             try:
@@ -243,8 +244,8 @@ class DepthGrabCutSegmenter(Segmenter):
         fg[:, bx1:] = False
         if seed is not None:
             box_fg = fg[by0:by1, bx0:bx1]
-            if box_fg.sum() < 0.1 * seed.sum():
-                box_fg = seed.copy()  # GrabCut collapsed: trust the depth band
+            if self.conf.grabcut_iters == 0 or box_fg.sum() < 0.1 * seed.sum():
+                box_fg = seed.copy()  # depth band only (or GrabCut collapsed: trust the depth band)
             if bg_box is not None:
                 box_fg &= ~bg_box
             box_fg = self._cut_at_depth_edges(box_fg, seed, edges[y0:y1, x0:x1])

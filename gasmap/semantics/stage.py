@@ -35,7 +35,7 @@ from gasmap.semantics.floor import estimate_floor, sample_points
 from gasmap.semantics.fusion import InstanceMap, Observation
 from gasmap.semantics.lift import lift_mask
 from gasmap.semantics.overlays import instance_color, write_overlay
-from gasmap.semantics.segmenters import depth_edges, get_segmenter
+from gasmap.semantics.segmenters import box_pixels, depth_edges, get_segmenter
 
 log = logging.getLogger(__name__)
 
@@ -190,7 +190,12 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
                 t3 = time.perf_counter()
                 if floor_px is not None:
                     mask = mask & ~floor_px
-                pts, reason = lift_mask(mask, kf.depth_m, kf.K, world_from_cam, conf, edges)
+                x0, y0, x1, y1 = box_pixels(det.box_xyxy, mask.shape[1], mask.shape[0])
+                box_area = max(1, (x1 - x0) * (y1 - y0))
+                if mask.sum() < conf.min_mask_fraction * box_area:
+                    pts, reason = np.zeros((0, 3)), "mask covers too little of its box (occluded)"
+                else:
+                    pts, reason = lift_mask(mask, kf.depth_m, kf.K, world_from_cam, conf, edges)
                 t4 = time.perf_counter()
                 t_lift += t4 - t3
                 if reason:
