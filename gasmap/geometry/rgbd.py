@@ -6,7 +6,12 @@ photometric + geometric Jacobian with Huber losses, coarse-to-fine iteration sch
 ``geometry.rgbd.iterations``).  Open3D's result maps the *source* camera into the *target* camera,
 so odometry with source ``f0`` and target ``fj`` is exactly ``cam_j_from_cam_0``.
 
-- Consecutive pairs ``(f(j-1), fj)`` are computed once and cached (a sliding window shares all but its
+- Consecutive pairs ``(f(j-1), fj)`` start from rest, from constant velocity (the previous consecutive
+  motion) and from a geometric point-to-plane odometry result, and keep the hybrid result whose median
+  depth disagreement (source depth moved into the target) is lowest: on textured synthetic scenes the
+  hybrid term locks onto a wrong minimum (≈4 cm off) from rest in a few percent of pairs, with the same
+  fitness as the right one, so fitness cannot choose.
+- Consecutive pairs are computed once and cached (a sliding window shares all but its
   last pair with the previous one); their composition initialises the direct pair ``(f0, fj)``, which is
   what the window reports (a wider baseline than chaining, so less accumulated drift).
 - When odometry from the default start fails its checks (a wide baseline), it is retried from an ORB +
@@ -75,17 +80,19 @@ def make_rgbd_image(color: np.ndarray, depth_m: np.ndarray, scale: float):
 
 
 def odometry(img_s, img_t, K_scaled: np.ndarray, init: np.ndarray, rconf, max_depth_m: float,
-             where: str = "RGB-D odometry") -> tuple[np.ndarray, float]:
-    """Multi-scale hybrid RGB-D odometry; ``(cam_t_from_cam_s, fitness)`` or PredictorFailure."""
+             where: str = "RGB-D odometry", method: str = "hybrid") -> tuple[np.ndarray, float]:
+    """Multi-scale RGB-D odometry (``method`` hybrid or point_to_plane); ``(cam_t_from_cam_s, fitness)`` or
+    PredictorFailure."""
     import open3d as o3d
     odo = o3d.t.pipelines.odometry
+    meth = odo.Method.Hybrid if method == "hybrid" else odo.Method.PointToPlane
     criteria = [odo.OdometryConvergenceCriteria(int(n)) for n in rconf.iterations]
     params = odo.OdometryLossParams(rconf.depth_outlier_trunc_m, rconf.depth_huber_delta_m,
                                     rconf.intensity_huber_delta)
     try:
         res = odo.rgbd_odometry_multi_scale(img_s, img_t, o3d.core.Tensor(np.asarray(K_scaled, np.float64)),
                                             o3d.core.Tensor(np.asarray(init, np.float64)), 1.0, float(max_depth_m),
-                                            criteria, odo.Method.Hybrid, params)
+                                            criteria, meth, params)
     except RuntimeError as exc:  # Open3D raises when the system is singular (no texture/geometry)
         raise PredictorFailure(f"{where} failed: {exc}") from None
     T = res.transformation.numpy().astype(np.float64)
@@ -105,6 +112,28 @@ def odometry_information(img_s, img_t, K_scaled: np.ndarray, T: np.ndarray, dist
         img_s.depth, img_t.depth, o3d.core.Tensor(np.asarray(K_scaled, np.float64)),
         o3d.core.Tensor(np.asarray(T, np.float64)), float(dist_m), 1.0, float(max_depth_m))
     return info.numpy().astype(np.float64)
+
+
+def depth_residual(depth_s: np.ndarray, depth_t: np.ndarray, K: np.ndarray, T: np.ndarray, stride: int = 2) -> float:
+    """Median |z_t(projected) - z_projected| (m) of source pixels moved into the target by ``T``
+    (``cam_t_from_cam_s``); inf when under 10% of the pixels land on valid target depth."""
+    from gasmap.core.camera import backproject, project
+    from gasmap.core.transforms import transform_points
+    pts, _ = backproject(depth_s, K, stride=stride)
+    if len(pts) == 0:
+        return float("inf")
+    pt = transform_points(T, pts.astype(np.float64))
+    uv, z = project(pt, K)
+    H, W = depth_t.shape
+    ok = z > 0
+    u = np.round(uv[:, 0]).astype(np.int64)
+    v = np.round(uv[:, 1]).astype(np.int64)
+    ok &= (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    d = depth_t[v[ok], u[ok]]
+    good = d > 0
+    if good.sum() < 0.1 * len(pts):
+        return float("inf")
+    return float(np.median(np.abs(d[good] - z[ok][good])))
 
 
 def scaled_K(K: np.ndarray, width: int, height: int, scale: float) -> np.ndarray:
@@ -132,6 +161,7 @@ class RGBDPredictor(Predictor):
         self._max_pairs = 4 * max(conf.window, 2) + 8
         self._max_images = max(conf.window, 2) + 2
         self.stats = {"pairs_computed": 0, "pairs_cached": 0}
+        self._last_motion: np.ndarray | None = None
 
     # --- helpers ------------------------------------------------------------------------------
     def _depth(self, frame: Frame) -> np.ndarray:
@@ -175,11 +205,46 @@ class RGBDPredictor(Predictor):
         img_s = self._image(src, self._depth(src))
         img_d = self._image(dst, self._depth(dst))
         Ko = self._odometry_K(K, src)
-        init = np.eye(4) if init is None else np.asarray(init, dtype=np.float64)
         where = f"RGB-D odometry {src.frame_id} -> {dst.frame_id}"
         self.stats["pairs_computed"] += 1
+        if init is None:
+            # two starts: rest and constant velocity (the previous consecutive motion); the hybrid term can
+            # lock onto a wrong minimum from one of them (repeated texture), the higher fitness wins
+            inits = [np.eye(4)] + ([self._last_motion] if self._last_motion is not None else [])
+        else:
+            inits = [np.asarray(init, dtype=np.float64)]
         try:
-            T, fitness = odometry(img_s, img_d, Ko, init, self.rconf, self.conf.max_depth_m, where)
+            best, first_exc = None, None
+            ds = img_s.depth.as_tensor().numpy()[..., 0] if init is None else None
+            dd = img_d.depth.as_tensor().numpy()[..., 0] if init is None else None
+
+            def score(T_):   # lower is better: median depth disagreement after the move
+                return depth_residual(ds, dd, Ko, T_) if ds is not None else 0.0
+
+            for start in inits:
+                try:
+                    T_, f_ = odometry(img_s, img_d, Ko, start, self.rconf, self.conf.max_depth_m, where)
+                except PredictorFailure as exc:
+                    first_exc = first_exc or exc
+                    continue
+                sc = score(T_)
+                if best is None or sc < best[2]:
+                    best = (T_, f_, sc)
+            if init is None:
+                # third start: geometric (point-to-plane) odometry, which has no photometric local minima,
+                # refined by the hybrid term
+                try:
+                    T_g, _ = odometry(img_s, img_d, Ko, np.eye(4), self.rconf, self.conf.max_depth_m, where,
+                                      method="point_to_plane")
+                    T_, f_ = odometry(img_s, img_d, Ko, T_g, self.rconf, self.conf.max_depth_m, where)
+                    sc = score(T_)
+                    if best is None or sc < best[2]:
+                        best = (T_, f_, sc)
+                except PredictorFailure as exc:
+                    first_exc = first_exc or exc
+            if best is None:
+                raise first_exc
+            T, fitness, _ = best
         except PredictorFailure as first:
             if not self.rconf.feature_init:
                 raise
@@ -195,6 +260,8 @@ class RGBDPredictor(Predictor):
             raise PredictorFailure(f"{where}: implausible motion {dt:.2f} m / {dr:.1f} deg "
                                    f"(limits {self.rconf.max_translation_m} m / {self.rconf.max_rotation_deg} deg)")
         self._pairs[key] = (T, fitness)
+        if init is None:
+            self._last_motion = T
         while len(self._pairs) > self._max_pairs:
             self._pairs.popitem(last=False)
         return T, fitness
