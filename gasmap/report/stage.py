@@ -37,7 +37,7 @@ import numpy as np
 
 from gasmap.cli import add_conf_argument, conf_from_args
 from gasmap.core.transforms import invert, transform_points
-from gasmap.errors import GasmapError
+from gasmap.errors import GasmapError, InputError
 from gasmap.io import atomic_path, read_json, read_tum, staged_dir, write_json
 from gasmap.report import html
 from gasmap.report.config import ReportConfig
@@ -56,9 +56,10 @@ COLMAP_KEYS = ("colmap_registered_ratio", "colmap_agreement_ate_m", "colmap_ate_
                "colmap_num_registered", "colmap_mean_reprojection_error_px", "recon_accuracy_m",
                "recon_completion_m", "recon_completion_ratio_5cm", "points", "map_density_pts_per_m2",
                "colmap_runtime_s")
-SYNTHETIC_NOTE = ("The synthetic demo scene uses oracle (gt) detections: its furniture is textured boxes, "
-                  "not photographic, so a COCO detector has nothing to recognise. Semantic numbers on it "
-                  "measure fusion, lifting and the floorplan, not detection.")
+SYNTHETIC_NOTE = ("The synthetic demo scene uses oracle (gt) detections because its furniture is not "
+                  "photographic (procedural boxes and cylinders with synthetic textures), so a COCO detector "
+                  "has little to recognise. Semantic numbers on it measure segmentation, lifting, fusion and "
+                  "the floorplan, not detection.")
 
 
 @dataclass
@@ -257,6 +258,9 @@ def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfi
 
     t0 = time.perf_counter()
     results = Path(results)
+    if not results.is_dir():
+        raise InputError("results folder not found", results,
+                         fix="pass results/{scene} (the folder holding frames.csv, geometry/, baseline/ ...)")
     na: dict[str, dict[str, str]] = {m: {} for m in METHODS}
     notes: list[str] = []
 

@@ -161,3 +161,11 @@ def test_summary_across_two_scenes(tmp_path):
     with pytest.raises(InputError, match="twice"):
         summary([paths[0], paths[0]], tmp_path / "s3")
     assert main([str(p) for p in paths] + ["-o", str(tmp_path / "s4")]) == 0
+
+
+def test_report_refuses_a_missing_results_folder(tmp_path):
+    from gasmap.errors import InputError
+    spec = SceneSpec("x", str(tmp_path), "replica", "rgbd")
+    with pytest.raises(InputError, match="results folder not found"):
+        run(spec, tmp_path / "nope", tmp_path / "report", ReportConfig())
+    assert not (tmp_path / "report").exists()
