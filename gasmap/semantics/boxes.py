@@ -132,3 +132,22 @@ def upright_iou(foot_a: np.ndarray, hr_a, foot_b: np.ndarray, hr_b) -> tuple[flo
     inter = pa.intersection(pb).area * dh if dh > 0 else 0.0
     union = va + vb - inter
     return (inter / union if union > 0 else 0.0), inter, va, vb
+
+
+def extend_to_floor(box: dict, floor_height_m: float, up: np.ndarray) -> dict:
+    """Copy of a :func:`gravity_box` result whose height range starts at the floor.
+
+    For furniture that stands on the floor (``semantics.floor_supported_classes``): its legs, base or
+    pot are thin or hidden and rarely survive segmentation and depth-edge erosion, but the object
+    still reaches down to the floor.
+    """
+    up = np.asarray(up, np.float64) / np.linalg.norm(up)
+    out = dict(box)
+    h0, h1 = float(floor_height_m), float(box["height_range"][1])
+    if h1 <= h0:
+        return out
+    hc_old = 0.5 * (box["height_range"][0] + box["height_range"][1])
+    out["height_range"] = np.array([h0, h1])
+    out["center"] = np.asarray(box["center"]) + (0.5 * (h0 + h1) - hc_old) * up
+    out["extent"] = np.array([box["extent"][0], box["extent"][1], h1 - h0])
+    return out

@@ -66,6 +66,13 @@ class SemanticsConfig:
     cluster_keep_ratio: float = field(
         default=0.2, metadata={"help": "keep_largest_cluster also keeps clusters at least this fraction of "
                                        "the largest (a pot under a plant, the legs under a seat)"})
+    floor_supported_classes: tuple[str, ...] = field(
+        default=("chair", "sofa", "bed", "dining table", "toilet", "refrigerator", "oven", "potted plant",
+                 "bench"),
+        metadata={"help": "classes that stand on the floor: their boxes/height ranges are extended down to "
+                          "the floor (legs and pots are thin or hidden); needs a floor plane"})
+    floor_support_gap_m: float = field(
+        default=0.6, metadata={"help": "extend only when the object's lowest point is this close to the floor"})
     max_depth_m: float = field(default=8.0, metadata={"help": "ignore depth beyond this"})
     grabcut_iters: int = field(
         default=3, metadata={"help": "depth_grabcut: GrabCut iterations (0 = the depth band alone)"})

@@ -87,12 +87,20 @@ def match(pred: list[dict], gt: list[dict], thr: float, iou: np.ndarray) -> list
 
 
 def evaluate(instances_points: list[np.ndarray], instance_classes: list[str], gt: list[dict],
-             gt_from_world: np.ndarray, up_gt: np.ndarray = np.array([0.0, 0.0, 1.0])) -> dict:
-    """Metrics of predicted instances (world points + class) against GT objects (see module doc)."""
+             gt_from_world: np.ndarray, up_gt: np.ndarray = np.array([0.0, 0.0, 1.0]),
+             supported: list[bool] | None = None, floor_height_gt: float = 0.0) -> dict:
+    """Metrics of predicted instances (world points + class) against GT objects (see module doc).
+
+    ``supported``: per instance, whether its box reaches down to the floor (at ``floor_height_gt`` along
+    ``up_gt``), as the stage writes it (:func:`gasmap.semantics.boxes.extend_to_floor`).
+    """
+    from gasmap.semantics.boxes import extend_to_floor
     up_gt = np.asarray(up_gt, dtype=np.float64)
     pred = []
-    for pts, cls in zip(instances_points, instance_classes):
+    for k, (pts, cls) in enumerate(zip(instances_points, instance_classes)):
         b = gravity_box(transform_points(gt_from_world, np.asarray(pts, np.float64)), up_gt)
+        if supported is not None and supported[k]:
+            b = extend_to_floor(b, floor_height_gt, up_gt)
         pred.append({"class": canonical(cls), "footprint": b["footprint"], "height_range": b["height_range"]})
     for g in gt:
         g["footprint"] = box_footprint(g["center"], g["extent"], g["R"], up_gt)

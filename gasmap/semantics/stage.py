@@ -28,11 +28,12 @@ from gasmap.errors import ConfigError, InputError
 from gasmap.io import atomic_path, list_keyframes, read_json, read_keyframe, staged_dir, write_json
 from gasmap.progress import progress
 from gasmap.scenes import SceneSpec
-from gasmap.semantics.boxes import estimate_up, gravity_box, plane_basis
+from gasmap.semantics.boxes import estimate_up, extend_to_floor, gravity_box, plane_basis
 from gasmap.semantics.config import SemanticsConfig
 from gasmap.semantics.detectors import get_detector, resolve_detector_name
 from gasmap.semantics.floor import estimate_floor, sample_points
 from gasmap.semantics.fusion import InstanceMap, Observation
+from gasmap.semantics.labels import keep_class
 from gasmap.semantics.lift import lift_mask
 from gasmap.semantics.overlays import instance_color, write_overlay
 from gasmap.semantics.segmenters import box_pixels, depth_edges, get_segmenter
@@ -217,7 +218,14 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
         final_merges = imap.merge_oversplit() if conf.final_merge else 0
         pruned = imap.prune(conf.min_observations)
         t_fuse += time.perf_counter() - t5
-        objects = _write_objects(tmp, imap, up, det_name, conf)
+        floor_h = None
+        if floor is not None and float(floor.up @ up) > np.cos(np.radians(5)):
+            floor_h = floor.height_m * float(floor.up @ up)
+        supported = [floor_h is not None and keep_class(i.class_name, conf.floor_supported_classes)
+                     and conf.floor_supported_classes != ()
+                     and float(np.min(i.points @ up)) - floor_h < conf.floor_support_gap_m
+                     for i in imap.instances]
+        objects = _write_objects(tmp, imap, up, det_name, conf, supported, floor_h)
 
         metrics = {
             "detector": det_name, "segmenter": conf.segmenter, "merge_criterion": conf.merge_criterion,
@@ -241,8 +249,13 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
             gt = read_gt_objects(gt_objects_path)
             up_gt = np.asarray(read_json(gt_plan_path).get("up", [0, 0, 1]), np.float64) if gt_plan_path \
                 else np.array([0.0, 0.0, 1.0])
-            ev = evaluate([i.points for i in imap.instances], [i.class_name for i in imap.instances], gt,
-                          gt_from_world, up_gt)
+            plan = read_json(gt_plan_path) if gt_plan_path else {}
+            floor_gt = float(plan.get("floor_height", 0.0))
+            pts_list, cls_list = [i.points for i in imap.instances], [i.class_name for i in imap.instances]
+            ev = evaluate(pts_list, cls_list, gt, gt_from_world, up_gt, supported, floor_gt)
+            raw_ev = evaluate(pts_list, cls_list, read_gt_objects(gt_objects_path), gt_from_world, up_gt)
+            ev["points_only"] = {k: raw_ev[k] for k in ("precision_iou25", "recall_iou25", "precision_iou50",
+                                                          "recall_iou50", "duplicates", "merges")}
             ev["gt_objects"] = str(gt_objects_path)
             ev["alignment"] = alignment_note
             metrics["eval"] = ev
@@ -258,11 +271,13 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
     return out
 
 
-def _write_objects(tmp: Path, imap: InstanceMap, up: np.ndarray, det_name: str, conf: SemanticsConfig) -> list:
+def _write_objects(tmp: Path, imap: InstanceMap, up: np.ndarray, det_name: str, conf: SemanticsConfig,
+                   supported: list[bool], floor_h: float | None) -> list:
     e1, e2 = plane_basis(up)
     objects, all_pts, all_col = [], [], []
     for k, inst in enumerate(imap.instances):
-        b = gravity_box(inst.points, up)
+        raw = gravity_box(inst.points, up)
+        b = extend_to_floor(raw, floor_h, up) if supported[k] else raw
         rel = f"objects/obj_{k:04d}.ply"
         col = np.tile(instance_color(k), (len(inst.points), 1))
         write_ply(tmp / rel, inst.points, col)
@@ -274,6 +289,7 @@ def _write_objects(tmp: Path, imap: InstanceMap, up: np.ndarray, det_name: str, 
             "aabb": {"min": b["aabb_min"], "max": b["aabb_max"]},
             "obb": {"center": b["center"], "extent": b["extent"], "R": b["R"]},
             "footprint": b["footprint"], "height_range": b["height_range"], "points_file": rel,
+            "floor_supported": bool(supported[k]), "points_height_range": raw["height_range"],
             "class_votes": {c: round(s, 4) for c, s in sorted(inst.class_scores.items(), key=lambda t: -t[1])},
         })
     if all_pts:
