@@ -13,7 +13,8 @@ class ReportConfig:
     coverage_threshold_m: float = field(
         default=0.05, metadata={"help": "a reference point counts as covered within this distance (coverage map)"})
     coverage_max_points: int = field(
-        default=200000, metadata={"help": "reference points drawn in the coverage maps (random subset; metrics use all)"})
+        default=200000,
+        metadata={"help": "reference points drawn in the coverage maps (random subset; metrics use all)"})
     floor_cell_m: float = field(
         default=0.10, metadata={"help": "top-down cell size for the floor area of the map-density metric"})
     figure_dpi: int = field(default=110, metadata={"help": "resolution of the embedded figures"})

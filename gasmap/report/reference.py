@@ -85,27 +85,3 @@ def build_reference(seq: Sequence, indices: Seq[int], max_depth_m: float = DEFAU
                      f"GT depth of the {len(indices)} keyframes fused with the GT poses "
                      f"({FUSED_VOXEL_M * 100:.0f} cm voxels, depth <= {max_depth_m:g} m)")
 
-
-def save_reference(path: str | Path, ref: Reference) -> Path:
-    """Cache a reference as ``.npz`` (points, kind, description, reason)."""
-    from gasmap.io import atomic_path
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, points=ref.points if ref.points is not None else np.zeros((0, 3)),
-                                kind=np.array(ref.kind), description=np.array(ref.description),
-                                reason=np.array(ref.reason))
-    return Path(path)
-
-
-def load_reference(path: str | Path) -> Reference:
-    from gasmap.errors import InputError
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("reference file not found", path, fix="re-run the baseline stage")
-    try:
-        with np.load(path) as z:
-            pts = z["points"]
-            return Reference(pts if len(pts) else None, str(z["kind"]), str(z["description"]), str(z["reason"]))
-    except (KeyError, ValueError, OSError) as exc:
-        raise InputError(f"not a reference cache ({exc})", path, fix="delete it and re-run the baseline stage") from None
-

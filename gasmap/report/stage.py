@@ -425,7 +425,8 @@ def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfi
                              if k in ("colmap_extract_s", "colmap_match_s", "colmap_map_s")
                              and isinstance(v, (int, float)) and np.isfinite(v)}
     if sem:
-        runtime["semantics"] = {"runtime_s": float(sem["runtime_s"])} if isinstance(sem.get("runtime_s"), (int, float)) else {}
+        runtime["semantics"] = ({"runtime_s": float(sem["runtime_s"])}
+                                if isinstance(sem.get("runtime_s"), (int, float)) else {})
     if fp_metrics:
         runtime["floorplan"] = ({"runtime_s": float(fp_metrics["runtime_s"])}
                                 if isinstance(fp_metrics.get("runtime_s"), (int, float)) else {})

@@ -169,3 +169,22 @@ def test_report_refuses_a_missing_results_folder(tmp_path):
     with pytest.raises(InputError, match="results folder not found"):
         run(spec, tmp_path / "nope", tmp_path / "report", ReportConfig())
     assert not (tmp_path / "report").exists()
+
+
+def test_floor_area_coverage_and_grid_by_hand():
+    from gasmap.report.figures import coverage_grid, top_down
+    from gasmap.report.stage import coverage, floor_area_m2
+
+    xs, ys = np.meshgrid(np.arange(0.025, 1.0, 0.05), np.arange(0.025, 1.0, 0.05))
+    floor = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], 1)          # 1 m × 1 m, z up
+    assert floor_area_m2(floor, np.array([0, 0, 1.0]), 0.1) == pytest.approx(1.0)
+    wall = floor[:, [0, 2, 1]]                                               # the same square, standing up
+    assert floor_area_m2(wall, np.array([0, 0, 1.0]), 0.1) == pytest.approx(0.1)   # one row of cells
+    ref = np.array([[0.0, 0, 0], [1.0, 0, 0], [0.0, 0.03, 0]])      # 3, 97 and 4.2 cm from the map point
+    np.testing.assert_array_equal(coverage(ref, np.array([[0.03, 0, 0]]), 0.05), [True, False, True])
+    xy = top_down(ref, np.array([0, 0, 1.0]))
+    np.testing.assert_allclose(xy, ref[:, :2])                               # up = +z: floor (x, y) = world
+    grid, extent = coverage_grid(np.array([[0.01, 0.01], [0.02, 0.02], [0.12, 0.01]]),
+                                 np.array([True, False, True]), 0.1)
+    assert grid.shape == (1, 2) and extent[:2] == pytest.approx((0.01, 0.21))
+    np.testing.assert_allclose(grid, [[0.5, 1.0]])
