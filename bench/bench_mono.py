@@ -68,6 +68,31 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, scale: float | None) -> dict
             "delta125": float(np.mean(np.maximum(d / g, g / d) < 1.25)), "valid": float(m.mean())}
 
 
+def predictor_chain(windows: list[dict], order: list[int]) -> tuple[list[int], np.ndarray] | None:
+    """Chain consecutive 3-frame windows by the predictor alone (no ICP, no loop closure): each new
+    frame's pose relative to the window's middle frame, scaled so that the window's first baseline
+    equals the already-chained one.  Shows what the predictor's poses support before the engine."""
+    wins = {tuple(w["frames"]): np.array(w["cam_from_first"]) for w in windows
+            if "cam_from_first" in w and len(w["frames"]) == 3}
+    if not wins or tuple(order[:3]) not in wins:
+        return None
+    c = wins[tuple(order[:3])]
+    poses = [np.eye(4), invert(c[1]), invert(c[2])]
+    ids = list(order[:3])
+    for k in range(1, len(order) - 2):
+        key = tuple(order[k:k + 3])
+        if key not in wins:
+            break
+        c = wins[key]
+        prev = invert(poses[-1]) @ poses[-2]                   # cam_{k+1} from cam_k, chained scale
+        s = np.linalg.norm(prev[:3, 3]) / max(np.linalg.norm(c[1][:3, 3]), 1e-12)
+        rel = c[2] @ invert(c[1])                              # cam_{k+2} from cam_{k+1}
+        rel[:3, 3] *= s
+        poses.append(poses[-1] @ invert(rel))
+        ids.append(order[k + 2])
+    return ids, np.stack(poses)
+
+
 def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
     seq = open_sequence(path, args.layout)
     if not seq.has_gt_poses:
@@ -112,6 +137,7 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
             rec["window_scale"] = s_win
         rec["info"] = {k: out.info[k] for k in ("pairs", "ba_rms_px", "points", "features", "K_source")
                        if k in out.info}
+        rec["cam_from_first"] = out.cam_from_first.tolist()
         windows.append(rec)
         log.info("window %s: %.2f s, rot %s deg, tdir %s deg", rec["frames"], seconds,
                  np.round(rot, 2).tolist(), np.round(tdir, 1).tolist())
@@ -161,6 +187,7 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
             except GasmapError as exc:
                 engine = {"error": str(exc)}
     total = time.perf_counter() - t_all
+    chain = predictor_chain(windows, [f.index for f in frames])
     cpu_total = time.process_time() - cpu_all
     ok = [w for w in windows if "failure" not in w]
 
@@ -188,6 +215,9 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
         "delta125_window_scaled": mean_of("depth_window_scaled", "delta125"),
         "valid_depth_ratio": mean_of("depth_median_scaled", "valid"),
     }
+    if chain is not None:
+        ids, T = chain
+        summary["predictor_chain"] = sim3_ate(T, gt_T[[pos[i] for i in ids]])
     result = {"summary": summary, "windows": windows}
 
     if not args.no_engine:

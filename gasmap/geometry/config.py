@@ -78,6 +78,11 @@ class MonoConfig:
     fallback: Literal["sift", "orb", "none"] = field(
         default="sift", metadata={"help": "OpenCV features used when the learned matcher cannot load (none = error)"})
     max_keypoints: int = field(default=2048, metadata={"help": "keypoints per image"})
+    retry_features: Literal["disk_lightglue", "aliked_lightglue", "sift", "orb", "none"] = field(
+        default="disk_lightglue", metadata={"help": "second matcher tried on a window where `features` finds too few "
+                                                    "matches/inliers (none = fail the window)"})
+    retry_max_keypoints: int = field(default=1024, metadata={"help": "keypoints per image of the retry matcher"})
+    retry_long_side: int = field(default=480, metadata={"help": "long image side (px) of the retry matcher"})
     feature_long_side: int = field(default=640, metadata={"help": "long image side (px) the detector runs at "
                                                                   "(never upscales)"})
     match_threshold: float = field(default=0.1, metadata={"help": "LightGlue match filter threshold"})
@@ -89,6 +94,7 @@ class MonoConfig:
     min_texture: float = field(
         default=4.0, metadata={"help": "grey std (0..255) of a frame's gradients below this = textureless -> failure"})
     bundle_adjust: bool = field(default=True, metadata={"help": "bundle-adjust poses and points over the window"})
+    ba_max_points: int = field(default=400, metadata={"help": "tracks kept for the window BA (most-observed first)"})
     scale_norm: Literal["median_depth", "first_baseline"] = field(
         default="median_depth", metadata={"help": "window scale: median sparse depth of the first frame = 1, "
                                                   "or |t(first->second)| = 1"})

@@ -42,7 +42,7 @@ from gasmap.datasets.base import Frame
 from gasmap.errors import ConfigError, PredictorFailure
 from gasmap.geometry.mono.bundle import build_tracks, bundle_adjust
 from gasmap.geometry.mono.features import Features, get_matcher
-from gasmap.geometry.mono.relpose import pnp_pose, relative_pose, triangulate
+from gasmap.geometry.mono.relpose import TooFewMatches, pnp_pose, relative_pose, triangulate
 from gasmap.geometry.mono.stereo import consistency_count, plane_sweep
 from gasmap.geometry.predictor import Predictor, WindowPrediction
 
@@ -78,6 +78,7 @@ class MonoMVSPredictor(Predictor):
         if m.stereo_width < 32 or m.num_planes < 8:
             raise ConfigError("geometry.mono: stereo_width >= 32 and num_planes >= 8 required")
         self._matcher = None
+        self._retry_matcher = None      # False once it failed to load
         self._features: OrderedDict = OrderedDict()
         self._matches: OrderedDict = OrderedDict()
         self._K_est: np.ndarray | None = None
@@ -97,28 +98,46 @@ class MonoMVSPredictor(Predictor):
                                         m.fallback)
         return self._matcher
 
-    @staticmethod
-    def _key(frame: Frame) -> tuple:
-        return (frame.index, frame.frame_id, frame.color.shape)
+    def matchers(self):
+        """The configured matcher, then (lazily) ``mono.retry_features`` for windows where the first
+        finds too few matches (e.g. SIFT on low-texture SUN3D fragment-1)."""
+        yield self.matcher
+        m = self.mono
+        if m.retry_features == "none" or m.retry_features == self.matcher.name:
+            return
+        if self._retry_matcher is None:
+            from gasmap.errors import DependencyError
+            try:
+                self._retry_matcher = get_matcher(m.retry_features, m.retry_max_keypoints, m.retry_long_side,
+                                                  m.match_threshold, "none")
+            except DependencyError as exc:
+                log.warning("mono_mvs: retry matcher %s unavailable (%s)", m.retry_features, exc)
+                self._retry_matcher = False
+        if self._retry_matcher:
+            yield self._retry_matcher
 
-    def _feat(self, frame: Frame) -> Features:
-        key = self._key(frame)
+    @staticmethod
+    def _key(frame: Frame, matcher) -> tuple:
+        return (matcher.name, frame.index, frame.frame_id, frame.color.shape)
+
+    def _feat(self, frame: Frame, matcher) -> Features:
+        key = self._key(frame, matcher)
         if key not in self._features:
             t = time.perf_counter()
-            self._features[key] = self.matcher.extract(frame.color)
+            self._features[key] = matcher.extract(frame.color)
             self.seconds["features"] += time.perf_counter() - t
-            while len(self._features) > _CACHE:
+            while len(self._features) > 2 * _CACHE:
                 self._features.popitem(last=False)
         return self._features[key]
 
-    def _match(self, a: Frame, b: Frame) -> np.ndarray:
-        key = (self._key(a), self._key(b))
+    def _match(self, a: Frame, b: Frame, matcher) -> np.ndarray:
+        key = (self._key(a, matcher), self._key(b, matcher))
         if key not in self._matches:
-            fa, fb = self._feat(a), self._feat(b)
+            fa, fb = self._feat(a, matcher), self._feat(b, matcher)
             t = time.perf_counter()
-            self._matches[key] = self.matcher.match(fa, fb).idx
+            self._matches[key] = matcher.match(fa, fb).idx
             self.seconds["matching"] += time.perf_counter() - t
-            while len(self._matches) > _CACHE:
+            while len(self._matches) > 2 * _CACHE:
                 self._matches.popitem(last=False)
         return self._matches[key]
 
@@ -139,26 +158,42 @@ class MonoMVSPredictor(Predictor):
                 raise PredictorFailure(f"frame {f.frame_id}: textureless image (gradient level {tex:.2f} "
                                        f"< geometry.mono.min_texture={m.min_texture})")
         t0 = time.perf_counter()
-        feats = [self._feat(f) for f in frames]
-        pairs = {(i, j): self._match(frames[i], frames[j]) for i in range(n) for j in range(i + 1, n)}
-        t_pose = time.perf_counter()
-
         K_source = "given"
         if K is None and frames[0].intrinsics is not None:
             K, K_source = frames[0].intrinsics.K, "dataset"
         if K is None and self._K_est is not None:
             K, K_source = self._K_est, self._K_est_source
-        if K is None:
-            if not m.self_calibrate:
-                raise ConfigError("mono_mvs: intrinsics unknown and geometry.mono.self_calibrate is false "
-                                  "(fix: give intrinsics in the scene sheet)")
-            K, K_source = self._self_calibrate(frames, feats, pairs)
-        K = np.asarray(K, dtype=np.float64)
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise ConfigError(f"mono_mvs: invalid intrinsics {K.tolist()}")
-
-        poses, points, obs, info = self._poses(frames, feats, pairs, K, refine_focal=False)
-        self.seconds["pose"] += time.perf_counter() - t_pose
+        t_feat = t_pose_total = 0.0
+        retried = []
+        for matcher in self.matchers():
+            ta = time.perf_counter()
+            feats = [self._feat(f, matcher) for f in frames]
+            pairs = {(i, j): self._match(frames[i], frames[j], matcher) for i in range(n) for j in range(i + 1, n)}
+            tb = time.perf_counter()
+            t_feat += tb - ta
+            try:
+                if K is None:
+                    if not m.self_calibrate:
+                        raise ConfigError("mono_mvs: intrinsics unknown and geometry.mono.self_calibrate is false "
+                                          "(fix: give intrinsics in the scene sheet)")
+                    K, K_source = self._self_calibrate(frames, feats, pairs)
+                K = np.asarray(K, dtype=np.float64)
+                if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+                    raise ConfigError(f"mono_mvs: invalid intrinsics {K.tolist()}")
+                poses, points, obs, info = self._poses(frames, feats, pairs, K, refine_focal=False)
+            except TooFewMatches as exc:
+                retried.append(f"{matcher.name}: {exc}")
+                log.info("mono_mvs: %s; trying the next matcher", exc)
+                continue
+            finally:
+                t_pose_total += time.perf_counter() - tb
+                self.seconds["pose"] += time.perf_counter() - tb
+            break
+        else:
+            raise PredictorFailure("; ".join(retried))
+        info["features"] = matcher.name
+        if retried:
+            info["retried"] = retried
 
         # scale normalisation (see module docstring)
         in0 = obs["view"] == 0
@@ -176,10 +211,9 @@ class MonoMVSPredictor(Predictor):
         self.seconds["stereo"] += time.perf_counter() - t_st
         info.update({
             "K_source": K_source, "K": K.tolist(), "depth_range": ranges,
-            "features": self.matcher.name,
             "valid_depth_ratio": [float((d > 0).mean()) for d in depth],
-            "seconds": {"pose": t_st - t_pose, "stereo": time.perf_counter() - t_st,
-                        "features_and_matching": t_pose - t0},
+            "seconds": {"pose": t_pose_total, "stereo": time.perf_counter() - t_st,
+                        "features_and_matching": t_feat},
         })
         return WindowPrediction(cam_from_first=poses, K=np.repeat(K[None], n, 0), depth_m=depth, conf=conf,
                                 metric=False, info=info)
@@ -213,7 +247,7 @@ class MonoMVSPredictor(Predictor):
         inlier_pairs, rel, stats = self._pair_geometry(frames, feats, pairs, K)
         tracks = build_tracks(n, [len(f.xy) for f in feats], inlier_pairs)
         if tracks.n_tracks < m.min_inliers:
-            raise PredictorFailure(f"window at {frames[0].frame_id}: only {tracks.n_tracks} feature tracks")
+            raise TooFewMatches(f"window at {frames[0].frame_id}: only {tracks.n_tracks} feature tracks")
         tid, view, kp = tracks.obs[:, 0], tracks.obs[:, 1], tracks.obs[:, 2]
         xy = np.stack([feats[v].xy[k] for v, k in zip(view, kp)]) if len(view) else np.zeros((0, 2))
         P = tracks.n_tracks
@@ -259,6 +293,17 @@ class MonoMVSPredictor(Predictor):
         o_pt = remap[o_pt]
         X = X[used]
         info = {"pairs": stats, "tracks": int(len(used))}
+        if len(X) > m.ba_max_points:
+            # keep the best-constrained tracks (most views), evenly spread over the rest: BA time
+            # grows with the points, the pose accuracy hardly does beyond a few hundred
+            n_obs = np.bincount(o_pt, minlength=len(X))
+            order = np.lexsort((np.arange(len(X)) % 7, -n_obs))
+            keep_pts = np.zeros(len(X), bool)
+            keep_pts[order[:m.ba_max_points]] = True
+            sel = keep_pts[o_pt]
+            remap = np.full(len(X), -1, np.int64)
+            remap[keep_pts] = np.arange(int(keep_pts.sum()))
+            o_view, o_pt, o_xy, X = o_view[sel], remap[o_pt[sel]], o_xy[sel], X[keep_pts]
         f_est = K[0, 0]
         if m.bundle_adjust or refine_focal:
             res = bundle_adjust(poses, X, o_view, o_pt, o_xy, K, refine_focal=refine_focal, huber_px=m.ransac_px)

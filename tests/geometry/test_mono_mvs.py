@@ -271,3 +271,17 @@ def test_self_calibration_recovers_sun3d_focal(sun3d_fragment):
     # kept for the next window
     out2 = pred.predict(frames, None)
     assert out2.info["K_source"] == "self_calibrated_ba" and out2.K[0][0, 0] == out.K[0][0, 0]
+
+
+def test_too_few_matches_retries_with_the_second_matcher(sun3d_fragment):
+    """ORB limited to 40 keypoints cannot reach min_matches; the window is redone with SIFT."""
+    frames, poses, _, K = _sun3d(sun3d_fragment, [3160, 3170], size=(640, 480))
+    pred = _predictor(features="orb", max_keypoints=40, retry_features="sift", retry_max_keypoints=2048,
+                      retry_long_side=640, stereo_width=160, min_matches=30, min_inliers=20)
+    out = pred.predict(frames, K)
+    assert out.info["features"] == "sift"
+    assert len(out.info["retried"]) == 1 and out.info["retried"][0].startswith("orb:")
+    assert "too few matches" in out.info["retried"][0]
+    none = _predictor(features="orb", max_keypoints=40, retry_features="none", min_matches=30, min_inliers=20)
+    with pytest.raises(PredictorFailure, match="orb: .*too few matches"):
+        none.predict(frames, K)

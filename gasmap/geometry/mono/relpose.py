@@ -18,6 +18,10 @@ from gasmap.core.transforms import make_T
 from gasmap.errors import PredictorFailure
 
 
+class TooFewMatches(PredictorFailure):
+    """Not enough (inlier) correspondences: another feature backend may still succeed."""
+
+
 @dataclass
 class TwoViewResult:
     """``cam_b_from_a`` has a unit-norm translation.  ``inliers``: boolean mask over the input matches.
@@ -72,7 +76,7 @@ def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: f
     """
     n = len(xa)
     if n < min_matches:
-        raise PredictorFailure(f"{what}: too few matches ({n} < {min_matches}; textureless or no overlap)")
+        raise TooFewMatches(f"{what}: too few matches ({n} < {min_matches}; textureless or no overlap)")
     flow = np.linalg.norm(xb - xa, axis=1)
     if np.median(flow) < 0.25 * min_parallax_px:
         raise PredictorFailure(f"{what}: zero baseline (median flow {np.median(flow):.2f} px; identical frames?)")
@@ -84,7 +88,7 @@ def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: f
     n_good, R, t, mask_pose = cv2.recoverPose(E, xa, xb, K, mask=mask.astype(np.uint8).copy())
     inl = mask_pose.ravel().astype(bool)
     if int(inl.sum()) < min_inliers:
-        raise PredictorFailure(f"{what}: too few essential-matrix inliers ({int(inl.sum())} of {n} < {min_inliers})")
+        raise TooFewMatches(f"{what}: too few essential-matrix inliers ({int(inl.sum())} of {n} < {min_inliers})")
     par = float(np.median(rotation_compensated_flow(xa[inl], xb[inl], K, K, R)))
     if par < min_parallax_px:
         raise PredictorFailure(f"{what}: pure rotation or too small baseline (median parallax {par:.2f} px "
@@ -126,12 +130,12 @@ def pnp_pose(X: np.ndarray, x: np.ndarray, K: np.ndarray, *, ransac_px: float = 
     Returns ``(cam_from_first 4×4, inlier mask)``; raises PredictorFailure when it cannot register.
     """
     if len(X) < max(6, min_inliers):
-        raise PredictorFailure(f"{what}: too few 2D-3D correspondences for PnP ({len(X)} < {max(6, min_inliers)})")
+        raise TooFewMatches(f"{what}: too few 2D-3D correspondences for PnP ({len(X)} < {max(6, min_inliers)})")
     ok, rvec, tvec, inl = cv2.solvePnPRansac(X.astype(np.float64), x.astype(np.float64), K, None,
                                              reprojectionError=ransac_px, iterationsCount=2000,
                                              confidence=0.9999, flags=cv2.SOLVEPNP_EPNP)
     if not ok or inl is None or len(inl) < min_inliers:
-        raise PredictorFailure(f"{what}: PnP failed ({0 if inl is None else len(inl)} inliers of {len(X)} "
+        raise TooFewMatches(f"{what}: PnP failed ({0 if inl is None else len(inl)} inliers of {len(X)} "
                                f"< {min_inliers})")
     idx = inl.ravel()
     rvec, tvec = cv2.solvePnPRefineLM(X[idx].astype(np.float64), x[idx].astype(np.float64), K, None, rvec, tvec)
