@@ -108,13 +108,15 @@ def bench_fusion(args):
             frames.append(obs)
         for o in frames[0]:
             imap.add(o)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for obs in frames[1:]:
             for o in obs:
                 imap.add(o)
         ms = 1000 * (time.perf_counter() - t) / args.iters
-        print(f"fusion ({args.criterion}): {n_obj:3d} instances -> {ms:.2f} ms/frame "
-              f"({ms / n_obj:.3f} ms/observation, {len(imap.instances)} instances after {args.iters} frames)")
+        cpu = 1000 * (time.process_time() - c) / args.iters
+        print(f"fusion ({args.criterion}): {n_obj:3d} instances, {len(frames[1][0].points)} points/observation "
+              f"-> {ms:.2f} ms/frame wall, {cpu:.2f} ms/frame CPU ({cpu / n_obj:.3f} ms CPU/observation, "
+              f"{len(imap.instances)} instances after {args.iters} frames)")
 
 
 def write_gt_keyframes(seq, geometry_dir: Path, step: int = 1) -> int:

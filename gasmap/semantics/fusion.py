@@ -81,6 +81,22 @@ def contact_count(a: np.ndarray, b: np.ndarray) -> int:
     return intersection_count(dilate_keys(a), b)
 
 
+def in_sorted(values: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
+    """Boolean mask: which of ``values`` occur in the sorted array ``sorted_keys``."""
+    if len(sorted_keys) == 0:
+        return np.zeros(len(values), dtype=bool)
+    idx = np.searchsorted(sorted_keys, values)
+    idx[idx == len(sorted_keys)] = len(sorted_keys) - 1
+    return sorted_keys[idx] == values
+
+
+def merge_sorted(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Sorted union of two sorted arrays with no common element (linear insert, no re-sort of ``a``)."""
+    if len(b) == 0:
+        return a
+    return np.insert(a, np.searchsorted(a, b), b)
+
+
 def voxel_iou(a: np.ndarray, b: np.ndarray) -> float:
     """|A∩B| / |A∪B| of two sorted unique key arrays (0 when both are empty)."""
     inter = intersection_count(a, b)
@@ -110,15 +126,27 @@ class Instance:
     """A fused 3D object.  ``keys``: sorted unique voxel keys; ``points``: world points (deduplicated on
     a grid of voxel_size/4); ``class_scores``: class -> summed detection score (weighted vote)."""
 
+
     id: int
     keys: np.ndarray
-    points: np.ndarray
+    chunks: list  # list of N_i×3 float32 point arrays, deduplicated lazily by :attr:`points`
     class_scores: dict[str, float]
     class_ids: dict[str, int]
     scores: list[float] = field(default_factory=list)
     keyframes: list[int] = field(default_factory=list)
     lo: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))
     hi: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))
+    #: grid (m) on which :attr:`points` keeps one point per cell
+    point_cell_m: float = 0.0125
+
+    @property
+    def points(self) -> np.ndarray:
+        """World points (N×3 float32), one per ``point_cell_m`` cell.  Deduplicated on first access
+        after a merge, not per observation, so fusing stays cheap."""
+        if len(self.chunks) != 1:
+            pts = np.concatenate(self.chunks) if self.chunks else np.zeros((0, 3), np.float32)
+            self.chunks = [_dedupe_points(pts, self.point_cell_m)[0]]
+        return self.chunks[0]
 
     @property
     def class_name(self) -> str:
@@ -143,12 +171,12 @@ class Instance:
         self.lo, self.hi = ijk.min(0), ijk.max(0)
 
 
-def _dedupe_points(points: np.ndarray, cell_m: float) -> np.ndarray:
-    """Keep one point per ``cell_m`` grid cell (the first), vectorised."""
+def _dedupe_points(points: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """One point per ``cell_m`` grid cell (the first), and the sorted cell keys, vectorised."""
     if len(points) == 0:
-        return points
-    _, first = np.unique(pack_keys(voxel_indices(points, cell_m)), return_index=True)
-    return points[np.sort(first)]
+        return points, np.zeros(0, np.int64)
+    keys, first = np.unique(pack_keys(voxel_indices(points, cell_m)), return_index=True)
+    return points[first], keys
 
 
 class InstanceMap:
@@ -195,25 +223,28 @@ class InstanceMap:
             self._absorb(best, keys, obs.points, {obs.class_name: obs.score}, {obs.class_name: obs.coco_id},
                          [obs.score], [obs.kf])
             return best.id, best_s
-        inst = Instance(self._next_id, keys, _dedupe_points(np.asarray(obs.points, np.float32),
-                                                            self.voxel_size_m / 4),
-                        {obs.class_name: obs.score}, {obs.class_name: obs.coco_id}, [obs.score], [obs.kf])
-        inst.lo, inst.hi = lo, hi
+        inst = Instance(self._next_id, keys, [np.asarray(obs.points, np.float32)], {obs.class_name: obs.score},
+                        {obs.class_name: obs.coco_id}, [obs.score], [obs.kf], lo, hi, self.voxel_size_m / 4)
         self._next_id += 1
         self.instances.append(inst)
         return inst.id, 0.0
 
     def _absorb(self, inst: Instance, keys, points, class_scores, class_ids, scores, kfs) -> None:
-        inst.keys = np.union1d(inst.keys, keys)
-        inst.points = _dedupe_points(np.concatenate([inst.points, np.asarray(points, np.float32)]),
-                                     self.voxel_size_m / 4)
+        # incremental unions: search the new keys in the instance's sorted keys and insert the missing
+        # ones (no re-sort of the instance, which only grows)
+        inst.keys = merge_sorted(inst.keys, keys[~in_sorted(keys, inst.keys)])
+        inst.chunks.append(np.asarray(points, np.float32))
+        if len(inst.chunks) > 32:  # bound memory: compact every so often (amortised)
+            _ = inst.points
         for c, s in class_scores.items():
             inst.class_scores[c] = inst.class_scores.get(c, 0.0) + s
         for c, cid in class_ids.items():
             inst.class_ids.setdefault(c, cid)
         inst.scores.extend(scores)
         inst.keyframes.extend(kfs)
-        inst.update_bounds()
+        if len(keys):
+            ijk = unpack_keys(keys)
+            inst.lo, inst.hi = np.minimum(inst.lo, ijk.min(0)), np.maximum(inst.hi, ijk.max(0))
 
     def _should_merge(self, a: Instance, b: Instance) -> bool:
         if self.score(a.keys, b.keys) > self.threshold:
