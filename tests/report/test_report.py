@@ -188,3 +188,26 @@ def test_floor_area_coverage_and_grid_by_hand():
                                  np.array([True, False, True]), 0.1)
     assert grid.shape == (1, 2) and extent[:2] == pytest.approx((0.01, 0.21))
     np.testing.assert_allclose(grid, [[0.5, 1.0]])
+
+
+@pytest.mark.slow
+def test_report_on_sun3d_with_the_real_baseline(sun3d_fragment, tmp_path):
+    """Real data end to end for this area: subsample -> ORB baseline -> report (geometry not run)."""
+    from gasmap.baselines.stage import run as baseline
+    from gasmap.report.config import BaselineConfig
+    from gasmap.subsample import run as subsample
+    from gasmap.subsample_config import SubsampleConfig
+
+    spec = SceneSpec("sun3d_f2", str(sun3d_fragment), "sun3d", "rgbd")
+    res = tmp_path / "results" / "sun3d_f2"
+    subsample(spec.open(), res / "frames.csv", SubsampleConfig(stride=10))
+    baseline(spec, res / "frames.csv", res / "baseline", BaselineConfig())
+    out = run(spec, res, res / "report", ReportConfig())
+    m = json.loads((out / "metrics.json").read_text())
+    b = json.loads((res / "baseline" / "metrics.json").read_text())
+    # the report recomputes the baseline's recon with the same reference and alignment: same numbers
+    assert m["orb_baseline"]["recon_completion_ratio_5cm"] == pytest.approx(
+        b["recon_completion_ratio_5cm"], abs=1e-6)
+    assert m["reference"]["kind"] == b["recon_reference"] == "gt_depth_fused_with_gt_poses"
+    assert m["gasmap"]["ate_rmse_m"] is None and "not found" in m["na_reasons"]["gasmap"]["ate_rmse_m"]
+    assert (out / "trajectory.png").is_file() and (out / "completion.png").is_file()
