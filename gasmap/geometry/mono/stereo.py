@@ -1,8 +1,9 @@
-"""Multi-view plane-sweep stereo (CPU, vectorised with torch) and a multi-view consistency check.
+"""Multi-view plane-sweep stereo (CPU: OpenCV remap/box filters, fused numexpr algebra, torch grid_sample
+for the check) and a multi-view consistency check.
 
 For a reference view and its window neighbours, fronto-parallel planes are swept at depths sampled
 uniformly in inverse depth; every source image is warped onto each plane by the plane-induced
-homography (bilinear ``grid_sample``), the photometric cost is ``1 - ZNCC`` over a square window,
+homography (bilinear ``cv2.remap``, one call per plane), the photometric cost is ``1 - ZNCC`` over a square window,
 costs of the sources are averaged where valid, aggregated with a box filter, and the depth is the
 winner-take-all plane refined by a parabola through the cost of its neighbours.  Depth maps of all
 views are then checked against each other (reprojection of depth into the neighbours); the number of
