@@ -76,6 +76,9 @@ class SemanticsConfig:
     max_depth_m: float = field(default=8.0, metadata={"help": "ignore depth beyond this"})
     grabcut_iters: int = field(
         default=3, metadata={"help": "depth_grabcut: GrabCut iterations (0 = the depth band alone)"})
+    grabcut_max_px: int = field(
+        default=160, metadata={"help": "depth_grabcut: run GrabCut on the box ROI resized to at most this many "
+                                       "pixels on a side (speed)"})
     overlays: int = field(default=6, metadata={"help": "write overlay PNGs for this many keyframes"})
     frcnn_weights: str | None = field(default=None, metadata={"help": "local torchvision Faster R-CNN weights"})
     sam_checkpoint: str | None = field(default=None, metadata={"help": "local Segment Anything checkpoint"})

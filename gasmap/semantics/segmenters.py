@@ -232,9 +232,19 @@ class DepthGrabCutSegmenter(Segmenter):
         if self.conf.grabcut_iters > 0 and fg_init.sum() >= 10 and bg_init.sum() >= 10:
             bgd_model = np.zeros((1, 65), np.float64)
             fgd_model = np.zeros((1, 65), np.float64)
+            # GrabCut's cost grows with the ROI area: run it on a copy at most grabcut_max_px on a side
+            # and bring the labels back with nearest-neighbour (the depth cut below is at full size)
+            h, w = gc.shape
+            f = min(1.0, self.conf.grabcut_max_px / max(h, w))
+            small_roi = cv2.resize(roi, (max(1, round(w * f)), max(1, round(h * f))),
+                                   interpolation=cv2.INTER_AREA) if f < 1 else roi
+            small_gc = cv2.resize(gc, (small_roi.shape[1], small_roi.shape[0]),
+                                  interpolation=cv2.INTER_NEAREST) if f < 1 else gc
             try:
-                cv2.grabCut(roi, gc, None, bgd_model, fgd_model, self.conf.grabcut_iters,
+                cv2.grabCut(small_roi, small_gc, None, bgd_model, fgd_model, self.conf.grabcut_iters,
                             cv2.GC_INIT_WITH_MASK)
+                if f < 1:
+                    gc = cv2.resize(small_gc, (w, h), interpolation=cv2.INTER_NEAREST)
             except cv2.error as exc:  # degenerate colour models (e.g. a flat image)
                 log.debug("grabCut failed (%s); using the depth seed", exc)
         fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
