@@ -130,7 +130,8 @@ def _read_poses(folder: Path, frames: list[dict]) -> tuple[np.ndarray | None, np
     return np.array([idx[i] for i in keep]), poses[keep], ""
 
 
-def load_method(name: str, results: Path, frames: list[dict], modality: str) -> MethodData:
+def load_method(name: str, results: Path, frames: list[dict]) -> MethodData:
+    """Metrics, poses and map of gasmap (``geometry/``) or the ORB baseline (``baseline/``)."""
     folder = results / {"gasmap": "geometry", "orb_baseline": "baseline"}[name]
     md = MethodData(name)
     md.metrics, md.reason = _try_json(folder / "metrics.json")
@@ -144,8 +145,8 @@ def load_method(name: str, results: Path, frames: list[dict], modality: str) -> 
     return md
 
 
-def load_colmap(results: Path, seq, frames: list[dict]) -> MethodData:
-    """COLMAP's metrics, and its sparse model aligned to GT by Sim(3) on the registered cameras."""
+def load_colmap(results: Path) -> MethodData:
+    """COLMAP's metrics, and its sparse model (``colmap/sfm``) with the registered cameras' poses."""
     md = MethodData("colmap")
     md.metrics, md.reason = _try_json(results / "colmap" / "metrics.json")
     if md.metrics is None:
@@ -283,9 +284,9 @@ def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfi
         gt_all = {i: seq.infos[i].world_from_cam for i in indices}
     gt_reason = (seq_reason or frames_reason or ("the sequence has no ground-truth poses" if gt_all is None else ""))
 
-    methods = {"gasmap": load_method("gasmap", results, frames, spec.modality),
-               "orb_baseline": load_method("orb_baseline", results, frames, spec.modality)}
-    methods["colmap"] = load_colmap(results, seq, frames)
+    methods = {"gasmap": load_method("gasmap", results, frames),
+               "orb_baseline": load_method("orb_baseline", results, frames)}
+    methods["colmap"] = load_colmap(results)
     if not conf.baseline and methods["orb_baseline"].metrics is None:
         methods["orb_baseline"].reason = "the baseline is switched off (report.baseline: false)"
 

@@ -211,3 +211,39 @@ def test_report_on_sun3d_with_the_real_baseline(sun3d_fragment, tmp_path):
     assert m["reference"]["kind"] == b["recon_reference"] == "gt_depth_fused_with_gt_poses"
     assert m["gasmap"]["ate_rmse_m"] is None and "not found" in m["na_reasons"]["gasmap"]["ate_rmse_m"]
     assert (out / "trajectory.png").is_file() and (out / "completion.png").is_file()
+
+
+def test_colmap_model_is_aligned_by_sim3_and_scored(fixture_results):
+    """A COLMAP model in its own frame (scale 0.5, rotated, shifted) with 4 of 6 images registered."""
+    import cv2
+
+    from gasmap.core.camera import backproject
+    from gasmap.core.transforms import invert, make_T, transform_points
+    from gasmap.geometry.colmap import write_text_model
+
+    folder, spec = fixture_results
+    seq = SceneSpec.from_dict(spec).open()
+    sfm_from_gt = make_T(cv2.Rodrigues(np.array([0.1, -0.4, 0.2]))[0], [1.0, 2.0, -0.5])
+    sfm_from_gt[:3, :3] *= 0.5
+    reg = [0, 1, 3, 5]
+    poses, pts = [], []
+    for i in reg:
+        f = seq[i]
+        world_from_cam = sfm_from_gt @ f.world_from_cam        # a similarity: take the scale off the rotation
+        world_from_cam[:3, :3] /= 0.5
+        poses.append(invert(world_from_cam))
+        p, _ = backproject(f.depth_m, seq.intrinsics.K, stride=6)
+        pts.append(transform_points(sfm_from_gt @ f.world_from_cam, p.astype(np.float64)))
+    sfm = folder / "colmap" / "sfm"
+    names = [f"img{i}.jpg" for i in reg]
+    write_text_model(sfm, seq.intrinsics.K, np.stack(poses), names, seq.intrinsics.width,
+                     seq.intrinsics.height, np.concatenate(pts))
+    (sfm / "image_names.csv").write_text("sfm_name,frame_index,frame_id,registered\n" + "".join(
+        f"{n},{i},{seq.infos[i].frame_id},1\n" for n, i in zip(names, reg)))
+    out = run(SceneSpec.from_dict(spec), folder, folder / "report", ReportConfig())
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["alignment"]["colmap"].startswith("sim3")
+    assert m["colmap"]["points"] == sum(len(p) for p in pts)
+    assert m["colmap"]["recon_accuracy_m"] < 0.035                 # the Sim(3) undid scale 0.5 + rotation
+    assert 0.05 < m["colmap"]["recon_completion_ratio_5cm"] < 1.0
+    assert "colmap" not in m["na_reasons"] or "recon_completion_ratio_5cm" not in m["na_reasons"]["colmap"]
