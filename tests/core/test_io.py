@@ -85,6 +85,7 @@ def test_atomic_path_leaves_nothing_on_failure(tmp_path):
     with atomic_path(target) as tmp:
         tmp.write_text("whole")
     assert target.read_text() == "whole"
+    assert target.stat().st_mode & 0o044 == 0o044, "results must be readable by the group and others"
 
 
 def test_staged_dir_replaces_on_success_and_keeps_old_on_failure(tmp_path):
