@@ -53,6 +53,8 @@ class FloorplanConfig:
     # --- occupancy and rooms
     obstacle_max_z_m: float = field(default=2.0, metadata={"help": "points up to this height mark occupied cells"})
     floor_band_m: float = field(default=0.05, metadata={"help": "points within this height of z = 0 mark floor cells"})
+    door_min_wall_m: float = field(
+        default=0.5, metadata={"help": "only walls at least this long take part in closing door gaps"})
     local_floor_window_m: float = field(
         default=1.0, metadata={"help": "heights above a local ground (median over this window) absorb a map bent by "
                                        "drift; 0 = above the floor plane"})

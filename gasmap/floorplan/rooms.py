@@ -37,17 +37,20 @@ def closest_point_on_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.
     return a + t * ab
 
 
-def door_closures(walls: list[WallSegment], max_width_m: float, max_angle_deg: float = 20.0
-                  ) -> list[tuple[np.ndarray, np.ndarray]]:
+def door_closures(walls: list[WallSegment], max_width_m: float, max_angle_deg: float = 20.0,
+                  min_wall_m: float = 0.0) -> list[tuple[np.ndarray, np.ndarray]]:
     """Line pieces that close gaps between walls: from each end point, straight on along its wall, to the
     nearest point of another wall within ``max_width_m``.  "Straight on" (within ``max_angle_deg``) is
-    what a door gap in a wall line or a missed corner looks like; a closure across the room is not."""
+    what a door gap in a wall line or a missed corner looks like; a closure across the room is not.
+    Walls shorter than ``min_wall_m`` (furniture faces, fragments) neither start nor end a closure."""
     out = []
     cos_tol = np.cos(np.radians(max_angle_deg))
     for i, w in enumerate(walls):
+        if w.length < min_wall_m:
+            continue
         for p, outward in ((w.start, -w.direction), (w.end, w.direction)):
             for j, v in enumerate(walls):
-                if i == j:
+                if i == j or v.length < min_wall_m:
                     continue
                 q = closest_point_on_segment(p, v.start, v.end)
                 gap = q - p
@@ -61,7 +64,8 @@ def door_closures(walls: list[WallSegment], max_width_m: float, max_angle_deg: f
     return out
 
 
-def rasterize_walls(walls: list[WallSegment], grid: Grid, close_width_m: float = 0.0) -> np.ndarray:
+def rasterize_walls(walls: list[WallSegment], grid: Grid, close_width_m: float = 0.0,
+                    min_closure_wall_m: float = 0.0) -> np.ndarray:
     """rows×cols bool mask of the wall lines (each extended by one cell at both ends) and door closures."""
     import cv2
     img = np.zeros(grid.shape, dtype=np.uint8)
@@ -70,7 +74,7 @@ def rasterize_walls(walls: list[WallSegment], grid: Grid, close_width_m: float =
         ext = w.direction * grid.res
         pieces.append((w.start - ext, w.end + ext))
     if close_width_m > 0:
-        pieces.extend(door_closures(walls, close_width_m))
+        pieces.extend(door_closures(walls, close_width_m, min_wall_m=min_closure_wall_m))
     for a, b in pieces:
         (ca, ra), (cb, rb) = np.rint(grid.to_pixel(np.stack([a, b]))).astype(int)
         cv2.line(img, (int(ca), int(ra)), (int(cb), int(rb)), 1, thickness=1, lineType=cv2.LINE_8)
@@ -87,7 +91,7 @@ def room_masks(occ: Occupancy, walls: list[WallSegment], conf, visible: np.ndarr
     """Boolean masks (rows×cols) of the rooms, largest first.  ``visible``: cells the cameras saw
     through (:mod:`gasmap.floorplan.visibility`), counted as interior with the observed cells."""
     grid = occ.grid
-    wall_mask = rasterize_walls(walls, grid, conf.door_close_width_m)
+    wall_mask = rasterize_walls(walls, grid, conf.door_close_width_m, conf.door_min_wall_m)
     observed = occ.observed if visible is None else occ.observed | visible
     closed = ndimage.binary_closing(observed | wall_mask, structure=_disk(2), iterations=1, border_value=0)
     interior = ndimage.binary_fill_holes(closed) & ~wall_mask

@@ -112,3 +112,12 @@ def test_local_ground_follows_a_bent_floor():
 
     assert state(bent, 5.5, 1.0) == FREE and state(plane, 5.5, 1.0) == OCCUPIED
     assert state(bent, 3.25, 1.0) == OCCUPIED and state(bent, 1.0, 1.0) == FREE
+
+
+def test_short_fragments_do_not_close_doors():
+    """A 0.3 m fragment (a furniture face) in line with a wall does not start or end a closure."""
+    n = np.array([1.0, 0.0])
+    wall = WallSegment(np.array([4.0, 0.0]), np.array([4.0, 1.0]), n, 2.5, 1)
+    frag = WallSegment(np.array([4.0, 1.6]), np.array([4.0, 1.9]), n, 2.5, 1)
+    assert door_closures([wall, frag], 1.5, min_wall_m=0.5) == []
+    assert len(door_closures([wall, frag], 1.5)) >= 2
