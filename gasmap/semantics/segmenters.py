@@ -148,6 +148,9 @@ class DepthGrabCutSegmenter(Segmenter):
     behind_m = 0.4
     behind_rel = 0.1
     margin_px = 8
+    #: GrabCut keeping less than this share of the (floor-free) depth seed has collapsed onto a colour
+    #: mode; the depth seed is used instead
+    collapse_ratio = 0.3
 
     def __init__(self, conf: SemanticsConfig):
         super().__init__(conf)
@@ -240,6 +243,7 @@ class DepthGrabCutSegmenter(Segmenter):
                                    interpolation=cv2.INTER_AREA) if f < 1 else roi
             small_gc = cv2.resize(gc, (small_roi.shape[1], small_roi.shape[0]),
                                   interpolation=cv2.INTER_NEAREST) if f < 1 else gc
+            cv2.setRNGSeed(0)  # GrabCut's k-means init draws from OpenCV's global RNG: keep runs reproducible
             try:
                 cv2.grabCut(small_roi, small_gc, None, bgd_model, fgd_model, self.conf.grabcut_iters,
                             cv2.GC_INIT_WITH_MASK)
@@ -254,7 +258,7 @@ class DepthGrabCutSegmenter(Segmenter):
         fg[:, bx1:] = False
         if seed is not None:
             box_fg = fg[by0:by1, bx0:bx1]
-            if self.conf.grabcut_iters == 0 or box_fg.sum() < 0.1 * seed.sum():
+            if self.conf.grabcut_iters == 0 or box_fg.sum() < self.collapse_ratio * seed.sum():
                 box_fg = seed.copy()  # depth band only (or GrabCut collapsed: trust the depth band)
             if bg_box is not None:
                 box_fg &= ~bg_box
