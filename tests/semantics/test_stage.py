@@ -98,3 +98,30 @@ def test_cli_on_a_frame_without_objects(tmp_path):
     objs = json.loads((tmp_path / "out" / "objects.json").read_text())
     m = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert objs["objects"] == [] and m["keyframes_without_detections"] == 1 and m["detector"] == "ssd_coco"
+
+
+def test_sun3d_fragment_with_ssd(sun3d_fragment, tmp_path):
+    """SUN3D fragment 2, keyframes from GT poses + depth, ssd_coco: the foreground office chair is one
+    chair instance, seen in every processed keyframe, with a chair-sized box standing on the floor."""
+    import cv2
+
+    from gasmap.core.transforms import invert
+    from gasmap.io import read_matrix
+    Ks = read_matrix(sun3d_fragment.parent / "camera-intrinsics.txt", (3, 3))
+    for i, c in enumerate(sorted(sun3d_fragment.glob("frame-*.color.png"))[:41:10]):
+        stem = c.name[: -len(".color.png")]
+        rgb = cv2.imread(str(c))[:, :, ::-1].copy()
+        depth = cv2.imread(str(sun3d_fragment / f"{stem}.depth.png"), cv2.IMREAD_UNCHANGED) / 1000.0
+        pose = read_matrix(sun3d_fragment / f"{stem}.pose.txt", (4, 4), rigid=True)
+        write_keyframe(tmp_path / "geo" / "keyframes", Keyframe(i, 10 * i, stem, float(i), rgb,
+                                                                depth.astype(np.float32),
+                                                                np.ones_like(depth, np.float32), Ks, invert(pose)))
+    out = tmp_path / "sem"
+    run(SceneSpec("sun3d", str(sun3d_fragment), "sun3d"), tmp_path / "geo", out, SemanticsConfig(detector="ssd_coco"))
+    objs = json.loads((out / "objects.json").read_text())["objects"]
+    chairs = [o for o in objs if o["class"] == "chair"]
+    assert len(chairs) >= 1
+    main_chair = max(chairs, key=lambda o: o["observations"])
+    assert main_chair["observations"] == 5
+    ext = sorted(main_chair["obb"]["extent"][:2])
+    assert 0.3 < ext[0] and ext[1] < 0.9 and 0.6 < main_chair["obb"]["extent"][2] < 1.3
