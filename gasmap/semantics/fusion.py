@@ -11,6 +11,12 @@ Two criteria (``semantics.merge_criterion``):
 - ``iou``: |A∩B| / |A∪B| > ``merge_iou`` (GAS's rule, 0.3).  A partial view of a large object (a third
   of a table) has a small IoU with the whole table even when it lies entirely inside it.
 - ``overlap``: |A∩B| / min(|A|, |B|) > ``merge_overlap``: a partial view inside an instance scores 1.
+
+``overlap`` (0.5) is the default: on rendered rooms with the oracle detector and no final pass, ``iou``
+left 20–26 online instances for 4 objects (precision@0.25 0.15–0.17) against 9–13 for ``overlap``
+(0.31–0.44); on a synthetic scene at 640×480, 17 vs 12 online instances for 10 objects.  Surface
+voxels of views from different sides barely overlap, so the final pass (:meth:`InstanceMap.merge_oversplit`)
+also merges same-class instances that touch along ``contact_voxels`` voxels.
 """
 
 from __future__ import annotations
@@ -165,10 +171,6 @@ class Instance:
     def observations(self) -> int:
         """Number of distinct keyframes that saw this instance."""
         return len(set(self.keyframes))
-
-    def update_bounds(self) -> None:
-        ijk = unpack_keys(self.keys)
-        self.lo, self.hi = ijk.min(0), ijk.max(0)
 
 
 def _dedupe_points(points: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
