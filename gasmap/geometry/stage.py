@@ -11,7 +11,13 @@ Outputs in OUT (written through :func:`gasmap.io.staged_dir`: all or nothing): `
 (world_from_cam per keyframe), ``cam_from_world.npz`` (``cam_from_world`` K×4×4, ``timestamps``,
 ``frame_index``), ``keyframes/kf_NNNNNN.npz``, ``mesh.ply``, ``map.ply``, ``map.glb``, ``colmap/`` (text
 model), ``windows.csv`` (per-window diagnostics), ``alignment.json`` (with GT: ``gt_from_world`` SE(3)
-and Sim(3)), ``metrics.json`` and ``config.json`` (the resolved geometry config).
+and Sim(3)), ``metrics.json``, ``config.json`` (the resolved geometry config), and for diagnosis
+``trajectory_before_loop.tum`` and ``loops.json`` (verified loop edges).
+
+Sequence rate: the RGB-D front end expects neighbouring keyframes to overlap strongly (SUN3D at 30 Hz:
+every frame; the synthetic scenes, 2.9 cm / 1.2° per frame: every frame).  With the GAS default
+``subsample.stride: 10`` the odometry fails its checks on both and the run ends in dropped frames and
+segments (reported, never silently wrong); use ``subsample.stride: 1``–``2`` for geometry.
 
 Evaluation (metrics.json): ATE/RPE after and before loop closure (:mod:`gasmap.eval.trajectory`); the map
 (``map.ply``) brought into the GT frame with ``gt_from_world`` (SE(3) for metric predictors, Sim(3)
