@@ -61,13 +61,16 @@ def table(rows: list[dict]) -> None:
     cols = [("name", "{}"), ("keyframes", "{}"), ("keyframes_per_s", "{:.2f}"), ("frontend_keyframes_per_s", "{:.2f}"),
             ("s/kf frontend", "{:.3f}"), ("s/kf loop", "{:.3f}"), ("s/kf fusion", "{:.3f}"),
             ("ate_rmse_before_loop_m", "{:.4f}"), ("ate_rmse_m", "{:.4f}"), ("recon_completion_ratio_5cm", "{:.3f}"),
-            ("peak_rss_mb", "{:.0f}")]
+            ("rss frontend", "{:.0f}"), ("rss loop", "{:.0f}"), ("rss fusion", "{:.0f}"), ("peak_rss_mb", "{:.0f}")]
     for r in rows:
         s = r.get("seconds", {})
         k = max(r.get("keyframes", 0), 1)
         r["s/kf frontend"] = s.get("frontend", float("nan")) / k
         r["s/kf loop"] = s.get("loop_closure", float("nan")) / k
         r["s/kf fusion"] = s.get("fusion", float("nan")) / k
+        rss = r.get("peak_rss_mb_after", {})
+        r["rss frontend"], r["rss loop"], r["rss fusion"] = (rss.get("frontend"), rss.get("loop_closure"),
+                                                              rss.get("fusion"))
     print(" | ".join(c for c, _ in cols))
     print(" | ".join("---" for _ in cols))
     for r in rows:

@@ -54,6 +54,11 @@ def set_threads(n: int) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", str(max(1, int(n))))
 
 
+def _peak_rss_mb() -> float:
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def resolve_predictor(conf, modality: str, has_depth: bool) -> str:
     """``auto`` -> ``rgbd`` for RGB-D scenes; for monocular ones ``vggt`` when its package imports and
     weights are configured, else ``mono_mvs``."""
@@ -206,6 +211,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
         t0 = time.perf_counter()
         res = engine.run((seq.load(i) for i in infos), total=len(infos))
         seconds["frontend"] = time.perf_counter() - t0
+        rss = {"frontend": _peak_rss_mb()}
         seconds.update({f"frontend_{k}": v for k, v in res.seconds.items()})
         before = np.stack([k.world_from_cam for k in res.keyframes])
 
@@ -216,10 +222,12 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
             after, li = close_loops(res.keyframes, res.edges, np.stack(descriptors), conf)
             loop_info.update(li)
         seconds["loop_closure"] = time.perf_counter() - t0
+        rss["loop_closure"] = _peak_rss_mb()
 
         t0 = time.perf_counter()
         fused = fuse([k.path for k in res.keyframes], after, tmp, conf)
         seconds["fusion"] = time.perf_counter() - t0
+        rss["fusion"] = _peak_rss_mb()
         shutil.rmtree(work, ignore_errors=True)
 
         cam_from_world = np.stack([invert(T) for T in after])
@@ -241,6 +249,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
         evaluation, alignment = evaluate(seq, scene, kf_infos, before, after, res.metric, fused.map_xyz, conf,
                                          [k.segment for k in res.keyframes])
         seconds["evaluation"] = time.perf_counter() - t0
+        rss["evaluation"] = _peak_rss_mb()
         if alignment:
             write_json(tmp / "alignment.json", alignment)
 
@@ -260,6 +269,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
             **{k: v for k, v in loop_info.items() if k != "loops"},
             **evaluation,
             "seconds": seconds,
+            "peak_rss_mb_after": rss,
         }
         if hasattr(predictor, "stats"):
             metrics["predictor_stats"] = dict(predictor.stats)
