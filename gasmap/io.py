@@ -247,3 +247,31 @@ def list_keyframes(folder: str | Path) -> list[Path]:
     if not folder.is_dir():
         raise InputError("keyframe folder not found", folder, fix="re-run the geometry stage")
     return sorted(folder.glob("kf_*.npz"))
+
+
+# ----------------------------------------------------------------------------------------------
+# alignment.json: the geometry stage's alignment of its world frame to the ground truth
+
+def read_alignment(path: str | Path) -> tuple[np.ndarray, str]:
+    """``(gt_from_world 4×4, kind)`` from ``geometry/alignment.json`` (``p_gt = gt_from_world · p_world``).
+
+    The geometry stage writes ``gt_from_world_se3`` and ``gt_from_world_sim3`` with ``metric``: SE(3) is
+    the one for metric maps, Sim(3) for up-to-scale ones (without ``metric``, Sim(3), which carries the
+    scale).  Every stage that evaluates in the GT frame reads the file through this one function.
+    """
+    path = Path(path)
+    data = read_json(path)
+    if not isinstance(data, dict):
+        raise InputError("expected a JSON object", path, fix="re-run the geometry stage")
+    order = ("se3", "sim3") if data.get("metric") is True else ("sim3", "se3")
+    candidates = [(k, data[f"gt_from_world_{k}"]) for k in order if f"gt_from_world_{k}" in data]
+    if not candidates:
+        raise InputError("no gt_from_world_se3 / gt_from_world_sim3 matrix", path, fix="re-run the geometry stage")
+    kind, value = candidates[0]
+    try:
+        T = np.asarray(value, dtype=np.float64).reshape(4, 4)
+    except (ValueError, TypeError):
+        raise InputError(f"gt_from_world_{kind}: not a 4×4 matrix", path, fix="re-run the geometry stage") from None
+    if not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
+        raise InputError(f"gt_from_world_{kind}: not a finite 4×4 transform with last row 0 0 0 1", path)
+    return T, kind

@@ -39,40 +39,6 @@ log = logging.getLogger(__name__)
 # ----------------------------------------------------------------------------------------------
 # readers
 
-def read_alignment(path: str | Path) -> tuple[np.ndarray, str]:
-    """``(gt_from_world 4×4, kind)`` from ``geometry/alignment.json``.
-
-    The geometry stage writes ``gt_from_world_se3`` and ``gt_from_world_sim3`` with ``metric``: SE(3) is the
-    one for metric maps, Sim(3) for up-to-scale ones.  Without ``metric``, Sim(3) is preferred (it carries
-    the scale); a plain ``gt_from_world`` (a 4×4, or a mapping with ``sim3``/``se3``) is accepted too.
-    """
-    path = Path(path)
-    data = read_json(path)
-    if not isinstance(data, dict):
-        raise InputError("expected a JSON object", path, fix="re-run the geometry stage")
-    candidates = []
-    order = ("se3", "sim3") if data.get("metric") is True else ("sim3", "se3")
-    for k in order:
-        if f"gt_from_world_{k}" in data:
-            candidates.append((k, data[f"gt_from_world_{k}"]))
-    g = data.get("gt_from_world")
-    if isinstance(g, dict):
-        candidates += [(k, g[k]) for k in order if k in g]
-    elif g is not None:
-        candidates.append(("gt_from_world", g))
-    if not candidates:
-        raise InputError("no gt_from_world matrix (expected gt_from_world_se3 / gt_from_world_sim3 or gt_from_world)",
-                         path, fix="re-run the geometry stage")
-    kind, value = candidates[0]
-    try:
-        T = np.asarray(value, dtype=np.float64).reshape(4, 4)
-    except (ValueError, TypeError):
-        raise InputError(f"{kind}: not a 4×4 matrix", path, fix="re-run the geometry stage") from None
-    if not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
-        raise InputError(f"{kind}: not a finite 4×4 transform with last row 0 0 0 1", path)
-    return T, kind
-
-
 def _segment(w, where: str, path: Path) -> np.ndarray:
     if isinstance(w, dict):
         for a, b in (("start", "end"), ("p0", "p1"), ("a", "b")):

@@ -13,7 +13,6 @@ Outputs (``OUT/``, written through a staged folder): ``floorplan.json``, ``floor
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import time
 from pathlib import Path
@@ -24,7 +23,7 @@ import numpy as np
 from gasmap.cli import add_conf_argument, conf_from_args
 from gasmap.config import to_dict
 from gasmap.core.transforms import invert, transform_points
-from gasmap.errors import ConfigError, InputError
+from gasmap.errors import InputError
 from gasmap.floorplan import gravity
 from gasmap.floorplan.config import FloorplanConfig
 from gasmap.floorplan.footprints import object_footprint
@@ -204,7 +203,8 @@ def build_floorplan(points_world: np.ndarray, cam_from_world: np.ndarray, conf: 
 def run(scene: SceneSpec | None, geometry_dir: str | Path, semantics_dir: str | Path | None, out: str | Path,
         conf: FloorplanConfig = FloorplanConfig()) -> Path:
     """Run the floorplan stage; returns ``out``."""
-    from gasmap.floorplan.evaluate import evaluate, read_alignment, read_gt_floorplan, read_gt_objects
+    from gasmap.floorplan.evaluate import evaluate, read_gt_floorplan, read_gt_objects
+    from gasmap.io import read_alignment
     from gasmap.floorplan.render import render
 
     t0 = time.perf_counter()
@@ -257,17 +257,6 @@ def _fmt(v) -> str:
     return "n/a" if v is None else f"{v:.3f}"
 
 
-def _scene_arg(text: str) -> SceneSpec:
-    p = Path(text)
-    try:
-        data = json.loads(p.read_text()) if p.is_file() else json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"--scene: not valid JSON ({exc})") from None
-    if not isinstance(data, dict) or "scene" not in data or "path" not in data:
-        raise ConfigError("--scene: expected a JSON object with at least 'scene' and 'path'")
-    return SceneSpec.from_dict(data)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="gasmap floorplan", description=__doc__.split("\n\n")[0])
     parser.add_argument("--scene", help="the scene as JSON (a SceneSpec), or a file holding it")
@@ -277,6 +266,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_conf_argument(parser, "floorplan")
     args = parser.parse_args(argv)
     conf = conf_from_args(args, "floorplan")
-    scene = _scene_arg(args.scene) if args.scene else None
+    scene = SceneSpec.from_json(args.scene) if args.scene else None
     run(scene, args.geometry, args.semantics, args.out, conf)
     return 0

@@ -59,19 +59,6 @@ def read_gt_objects(path: str | Path) -> list[dict]:
     return out
 
 
-def read_alignment(path: str | Path) -> np.ndarray:
-    """``gt_from_world`` (4×4) from ``geometry/alignment.json``."""
-    data = read_json(path)
-    try:
-        T = np.asarray(data["gt_from_world"], dtype=np.float64).reshape(4, 4)
-    except (KeyError, ValueError, TypeError):
-        raise InputError("expected key gt_from_world with a 4×4 matrix", path,
-                         fix="re-run the geometry stage") from None
-    if not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1]):
-        raise InputError("gt_from_world is not a finite 4×4 transform with last row 0 0 0 1", path)
-    return T
-
-
 def match(pred: list[dict], gt: list[dict], thr: float, iou: np.ndarray) -> list[tuple[int, int]]:
     """Greedy one-to-one same-class matching with IoU ≥ ``thr``; ``iou``: P×G (0 across classes)."""
     pairs = [(iou[i, j], i, j) for i, j in zip(*np.nonzero(iou >= thr))]

@@ -14,7 +14,6 @@ The "up" direction: the GT floorplan's ``up`` (brought into the map frame with
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import time
 from collections import Counter
@@ -23,7 +22,7 @@ from typing import Sequence
 
 import numpy as np
 
-from gasmap.core.transforms import invert, invert_sim3
+from gasmap.core.transforms import invert_sim3
 from gasmap.errors import ConfigError, InputError
 from gasmap.io import atomic_path, list_keyframes, read_json, read_keyframe, staged_dir, write_json
 from gasmap.progress import progress
@@ -132,9 +131,9 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
     gt_from_world = None
     alignment_note = "none"
     if align_path.is_file():
-        from gasmap.semantics.evaluate import read_alignment
-        gt_from_world = read_alignment(align_path)
-        alignment_note = str(align_path)
+        from gasmap.io import read_alignment
+        gt_from_world, kind = read_alignment(align_path)
+        alignment_note = f"{align_path} ({kind})"
     if gt_from_world is None and (gt_objects_path or gt_plan_path):
         gt_from_world = np.eye(4)
         alignment_note = "identity (no geometry/alignment.json: the map is assumed to be in the GT frame)"
@@ -304,17 +303,6 @@ def _write_objects(tmp: Path, imap: InstanceMap, up: np.ndarray, det_name: str, 
     return objects
 
 
-def _scene_arg(text: str) -> SceneSpec:
-    p = Path(text)
-    try:
-        data = json.loads(p.read_text()) if p.is_file() else json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"--scene: neither a JSON file nor JSON text ({exc})") from None
-    if not isinstance(data, dict) or "scene" not in data or "path" not in data:
-        raise ConfigError("--scene: expected a scene spec with at least 'scene' and 'path'")
-    return SceneSpec.from_dict(data)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     from gasmap.cli import add_conf_argument, conf_from_args
     parser = argparse.ArgumentParser(prog="gasmap semantics", description=__doc__.split("\n\n")[0])
@@ -324,5 +312,5 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_conf_argument(parser, "semantics")
     args = parser.parse_args(argv)
     conf = conf_from_args(args, "semantics")
-    run(_scene_arg(args.scene), args.geometry, args.out, conf)
+    run(SceneSpec.from_json(args.scene), args.geometry, args.out, conf)
     return 0

@@ -101,3 +101,27 @@ def test_staged_dir_replaces_on_success_and_keeps_old_on_failure(tmp_path):
             raise RuntimeError("stage failed")
     assert (out / "a.txt").read_text() == "1"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["geometry"]
+
+
+def test_read_alignment_picks_the_transform_for_the_map_kind(tmp_path):
+    import json
+
+    from gasmap.io import read_alignment
+    p = tmp_path / "alignment.json"
+    S = np.diag([2.0, 2.0, 2.0, 1.0])
+    both = {"gt_from_world_se3": np.eye(4).tolist(), "gt_from_world_sim3": S.tolist()}
+    p.write_text(json.dumps({**both, "metric": True}))
+    T, kind = read_alignment(p)
+    assert kind == "se3" and np.allclose(T, np.eye(4))
+    p.write_text(json.dumps({**both, "metric": False}))
+    T, kind = read_alignment(p)
+    assert kind == "sim3" and np.allclose(T, S)
+    p.write_text(json.dumps({"gt_from_world_sim3": (2 * np.eye(4)).tolist()}))
+    with pytest.raises(InputError, match="last row"):
+        read_alignment(p)            # 2·I has last row 0 0 0 2
+    p.write_text(json.dumps({"gt_from_world_se3": [1, 2, 3]}))
+    with pytest.raises(InputError, match="4×4"):
+        read_alignment(p)
+    p.write_text(json.dumps({"scale": 1.0}))
+    with pytest.raises(InputError, match="re-run the geometry stage"):
+        read_alignment(p)

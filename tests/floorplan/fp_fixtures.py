@@ -76,12 +76,6 @@ def level_cameras(centres, yaws_deg) -> np.ndarray:
     return np.array(out)
 
 
-@pytest.fixture(scope="session")
-def two_rooms():
-    pts = two_room_points()
-    cams = level_cameras([[2, 2, 1.5], [2.5, 1.5, 1.4], [5.5, 2, 1.5], [5, 3, 1.6]], [0, 90, 180, 270])
-    return pts, cams
-
 
 #: objects of the two-room fixture: (class, coco_id, x0, x1, y0, y1, height)
 OBJECTS = [("dining table", 67, 1.0, 2.0, 2.5, 3.2, 0.75), ("chair", 62, 2.3, 2.75, 0.5, 0.95, 0.9),
@@ -125,7 +119,7 @@ def write_scene(root, transform=None, with_objects=True, with_gt=True):
     np.savez(geo / "cam_from_world.npz", cam_from_world=cams, timestamps=np.arange(len(cams), dtype=float),
              frame_index=np.arange(len(cams)))
     if transform is not None:
-        (geo / "alignment.json").write_text(json.dumps({"gt_from_world": invert(T).tolist()}))
+        (geo / "alignment.json").write_text(json.dumps({"gt_from_world_se3": invert(T).tolist(), "metric": True}))
     records = []
     if with_objects:
         for k, ((cls, coco, *_), P) in enumerate(zip(OBJECTS, objs)):

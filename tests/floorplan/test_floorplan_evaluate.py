@@ -7,7 +7,7 @@ from shapely.geometry import box
 from gasmap.core.transforms import make_T
 from gasmap.errors import InputError
 from gasmap.floorplan.config import FloorplanConfig
-from gasmap.floorplan.evaluate import (evaluate, matched_length, read_alignment, read_gt_floorplan,
+from gasmap.floorplan.evaluate import (evaluate, matched_length, read_gt_floorplan,
                                        read_gt_objects)
 from gasmap.floorplan.footprints import ObjectFootprint
 from gasmap.floorplan.plan import Floorplan
@@ -66,25 +66,6 @@ def test_evaluate_goes_through_the_transforms():
 
 
 def test_readers(tmp_path):
-    p = tmp_path / "alignment.json"
-    p.write_text(json.dumps({"gt_from_world": np.eye(4).tolist(), "gt_from_world_sim3": (2 * np.eye(4)).tolist()}))
-    with pytest.raises(InputError, match="last row"):
-        read_alignment(p)  # 2·I has last row 0 0 0 2
-    S = np.diag([2.0, 2.0, 2.0, 1.0])
-    p.write_text(json.dumps({"gt_from_world": {"se3": np.eye(4).tolist(), "sim3": S.tolist()}}))
-    T, kind = read_alignment(p)
-    assert kind == "sim3" and np.allclose(T, S)
-    # as the geometry stage writes it: SE(3) for metric maps, Sim(3) otherwise
-    both = {"gt_from_world_se3": np.eye(4).tolist(), "gt_from_world_sim3": S.tolist()}
-    p.write_text(json.dumps({**both, "metric": True}))
-    assert read_alignment(p)[1] == "se3"
-    p.write_text(json.dumps({**both, "metric": False}))
-    T, kind = read_alignment(p)
-    assert kind == "sim3" and np.allclose(T, S)
-    p.write_text(json.dumps({"gt_from_world": [1, 2, 3]}))
-    with pytest.raises(InputError, match="4×4"):
-        read_alignment(p)
-
     f = tmp_path / "floorplan.json"
     f.write_text(json.dumps({"rooms": [[[0, 0], [1, 0], [1, 1]]], "walls": [{"start": [0, 0], "end": [1, 0]},
                                                                           [[0, 0], [0, 1]]], "up": [0, 0, 1]}))

@@ -13,7 +13,7 @@ from gasmap.floorplan.plan import read_floorplan, write_floorplan
 from gasmap.floorplan.stage import build_floorplan, main, run
 from gasmap.scenes import SceneSpec
 
-from conftest import level_cameras, two_room_points, write_scene
+from fp_fixtures import level_cameras, two_room_points, write_scene
 
 
 @pytest.fixture(scope="module")

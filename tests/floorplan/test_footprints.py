@@ -5,7 +5,7 @@ from shapely.geometry import box
 from gasmap.floorplan.config import FloorplanConfig
 from gasmap.floorplan.footprints import footprint_polygon, object_footprint
 
-from conftest import box_points
+from fp_fixtures import box_points
 
 
 def test_footprint_hull_of_known_box():

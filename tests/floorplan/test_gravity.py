@@ -6,7 +6,7 @@ from gasmap.core.transforms import invert, make_T, transform_points
 from gasmap.floorplan import gravity
 from gasmap.floorplan.config import FloorplanConfig
 
-from conftest import CEILING, level_cameras, two_room_points
+from fp_fixtures import CEILING, level_cameras, two_room_points
 
 
 def test_up_from_level_and_pitched_cameras():

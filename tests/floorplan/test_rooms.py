@@ -9,7 +9,7 @@ from gasmap.floorplan.occupancy import FREE, OCCUPIED, UNKNOWN, Grid, Occupancy,
 from gasmap.floorplan.rooms import door_closures, extract_rooms
 from gasmap.floorplan.walls import WallSegment, extract_walls
 
-from conftest import CEILING, two_room_points
+from fp_fixtures import CEILING, two_room_points
 
 
 def test_room_iou_of_two_known_polygons():

@@ -4,7 +4,7 @@ from gasmap.floorplan.config import FloorplanConfig
 from gasmap.floorplan.occupancy import Grid
 from gasmap.floorplan.visibility import visible_space
 
-from conftest import level_cameras
+from fp_fixtures import level_cameras
 
 
 def _box_room_walls(step=0.02):

@@ -5,7 +5,7 @@ from gasmap.floorplan import gravity
 from gasmap.floorplan.config import FloorplanConfig
 from gasmap.floorplan.walls import WallSegment, dominant_yaw, extract_walls, merge_collinear, runs
 
-from conftest import CEILING, DOOR, two_room_points
+from fp_fixtures import CEILING, DOOR, two_room_points
 
 
 def test_runs_bridges_small_gaps():

@@ -7,7 +7,7 @@ import pytest
 
 from gasmap.core.transforms import make_T
 from gasmap.errors import InputError
-from gasmap.semantics.evaluate import evaluate, read_alignment, read_gt_objects
+from gasmap.semantics.evaluate import evaluate, read_gt_objects
 
 
 def solid(center, extent, n=3000, seed=0):
@@ -74,9 +74,3 @@ def test_malformed_gt_and_alignment(tmp_path):
         read_gt_objects(p)
     p.write_text(json.dumps({"objects": [{"id": 7, "coco_id": 63, "center": [0, 0, 0], "extent": [1, 1, 1]}]}))
     assert read_gt_objects(p)[0]["class"] == "sofa"
-    a = tmp_path / "alignment.json"
-    a.write_text(json.dumps({"scale": 1.0}))
-    with pytest.raises(InputError, match="gt_from_world"):
-        read_alignment(a)
-    a.write_text(json.dumps({"gt_from_world": np.eye(4).tolist()}))
-    np.testing.assert_array_equal(read_alignment(a), np.eye(4))

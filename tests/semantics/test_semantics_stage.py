@@ -71,7 +71,7 @@ def test_bad_inputs(tmp_path, room):
         run(None, tmp_path / "empty", tmp_path / "o", SemanticsConfig(detector="ssd_coco"))
     with pytest.raises(ConfigError, match="needs --scene"):
         run(None, geo, tmp_path / "o", SemanticsConfig(detector="gt"))
-    write_json(geo / "alignment.json", {"gt_from_world": [[1, 0, 0]]})
+    write_json(geo / "alignment.json", {"gt_from_world_se3": [[1, 0, 0]], "metric": True})
     with pytest.raises(InputError, match="gt_from_world"):
         run(SceneSpec("room", str(scene_dir)), geo, tmp_path / "o", SemanticsConfig(detector="gt"), sequence=seq)
     assert not (tmp_path / "o" / "objects.json").exists()
