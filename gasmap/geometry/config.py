@@ -157,6 +157,9 @@ class LoopConfig:
     skip_after_loop: int = field(default=5, metadata={
         "help": "after an accepted loop, skip this many keyframes before verifying again (bounds the cost)"})
     max_loops: int = field(default=200, metadata={"help": "verified loop edges at most"})
+    max_graph_nodes: int = field(default=300, metadata={
+        "help": "optimise the pose graph on at most this many anchor keyframes (Open3D's solver is dense: "
+                "memory grows with the square of the node count); the others follow their anchor"})
     orb_features: int = field(default=1000, metadata={"help": "ORB keypoints per keyframe for verification"})
     min_inliers: int = field(default=25, metadata={"help": "3D-3D RANSAC inliers needed to accept a loop"})
     ransac_threshold_m: float = field(default=0.04, metadata={"help": "RANSAC inlier distance (3D)"})

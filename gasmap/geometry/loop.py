@@ -245,6 +245,49 @@ def optimise(pg, conf):
     return poses, kept
 
 
+def optimise_anchored(poses: np.ndarray, edges: list[dict], loops: list[LoopEdge], segments, conf):
+    """Pose-graph optimisation on at most ``loop.max_graph_nodes`` anchor keyframes.
+
+    Open3D's global optimisation is dense (a 6N×6N system: 1000 keyframes take about 1 GB), so long
+    sequences are optimised on every ``s``-th keyframe (``s = ceil(N / max_graph_nodes)``): edges between
+    consecutive anchors and loop edges moved to the anchors through the front end's relative poses; every
+    other keyframe then follows its anchor rigidly.  With N <= max_graph_nodes this is the full graph."""
+    n = len(poses)
+    step = max(1, int(np.ceil(n / max(conf.loop.max_graph_nodes, 2))))
+    if step == 1:
+        return optimise(build_pose_graph(poses, edges, loops, segments), conf)
+    anchors = np.arange(0, n, step)
+    anchor_of = np.minimum(np.arange(n) // step, len(anchors) - 1)
+    index = {int(a): i for i, a in enumerate(anchors)}
+    # information of a chain edge: the weakest front-end edge inside it (conservative)
+    info_by_target = {}
+    for e in edges:
+        info_by_target.setdefault(int(e["target"]), e["information"])
+    a_edges = []
+    for i in range(1, len(anchors)):
+        s_, t_ = int(anchors[i - 1]), int(anchors[i])
+        infos = [info_by_target[k] for k in range(s_ + 1, t_ + 1) if k in info_by_target]
+        info = min(infos, key=lambda M: float(np.trace(M))) if infos else np.eye(6)
+        a_edges.append({"source": i - 1, "target": i, "target_from_source": invert(poses[t_]) @ poses[s_],
+                        "information": info})
+    a_loops = []
+    for le in loops:
+        ja, ka = int(anchors[anchor_of[le.source]]), int(anchors[anchor_of[le.target]])
+        if ja == ka:
+            continue
+        # cam_ka_from_cam_ja = cam_ka_from_cam_k · cam_k_from_cam_j · cam_j_from_cam_ja
+        T = (invert(poses[ka]) @ poses[le.target]) @ le.target_from_source @ (invert(poses[le.source]) @ poses[ja])
+        a_loops.append(LoopEdge(index[ja], index[ka], T, le.information, le.inliers, le.fitness, le.similarity))
+    a_segs = None if segments is None else np.asarray(segments)[anchors]
+    a_refined, kept = optimise(build_pose_graph(poses[anchors], a_edges, a_loops, a_segs), conf)
+    out = np.empty_like(poses)
+    for k in range(n):
+        a = int(anchors[anchor_of[k]])
+        out[k] = a_refined[anchor_of[k]] @ (invert(poses[a]) @ poses[k])
+    log.info("pose graph optimised on %d anchor keyframes (every %d of %d)", len(anchors), step, n)
+    return out, kept
+
+
 def close_loops(keyframes, odometry_edges: list[dict], descriptors: np.ndarray, conf) -> tuple[np.ndarray, dict]:
     """Detect and verify loops among ``keyframes`` (engine KeyframeRecords with ``path`` to the store),
     then optimise the pose graph.  Returns ``(world_from_cam N×4×4 refined, info)``.
@@ -302,8 +345,7 @@ def close_loops(keyframes, odometry_edges: list[dict], descriptors: np.ndarray, 
         inf = odometry_information(img_s, img_t, Ko, e["target_from_source"], conf.rgbd.depth_outlier_trunc_m,
                                    conf.max_depth_m)
         edges.append(dict(e, information=inf))
-    pg = build_pose_graph(poses, edges, loops, segments)
-    refined, kept = optimise(pg, conf)
+    refined, kept = optimise_anchored(poses, edges, loops, segments, conf)
     info["loop_kept"] = kept
     info["loops"] = [{"source": l.source, "target": l.target, "inliers": l.inliers, "fitness": l.fitness,
                       "similarity": l.similarity} for l in loops]

@@ -108,3 +108,30 @@ def test_verify_pair_on_real_frames(sun3d_kfs):
     mirrored = dataclasses.replace(c, color=c.color[:, ::-1].copy(), depth_m=c.depth_m[:, ::-1].copy())
     edge2, reason2 = verify_pair(a, mirrored, conf)
     assert edge2 is None and reason2
+
+
+def test_anchored_optimisation_close_to_full_graph():
+    from gasmap.geometry.loop import optimise_anchored
+    gt = _circle(30)
+    n = len(gt)
+    drift = make_T(Rotation.from_euler("y", 0.5, degrees=True).as_matrix(), [0.01, 0, 0])
+    # front-end edges (drifted) and the dead-reckoned poses they give, as the engine produces them
+    edges = [{"source": i, "target": i + 1, "target_from_source": drift @ (invert(gt[i + 1]) @ gt[i]),
+              "information": np.eye(6) * 1e3} for i in range(n - 1)]
+    est = [gt[0]]
+    for e in edges:
+        est.append(est[-1] @ invert(e["target_from_source"]))
+    est = np.stack(est)
+    loops = [LoopEdge(0, n - 1, invert(gt[n - 1]) @ gt[0], np.eye(6) * 1e4, 100, 0.9, 0.9),
+             LoopEdge(5, 20, invert(gt[20]) @ gt[5], np.eye(6) * 1e4, 100, 0.9, 0.9)]
+    full, kept_full = optimise_anchored(est, edges, loops, None, GeometryConfig())
+    conf = GeometryConfig(loop=dataclasses.replace(GeometryConfig().loop, max_graph_nodes=10))
+    anch, kept = optimise_anchored(est, edges, loops, None, conf)    # every 3rd keyframe is an anchor
+    assert kept == kept_full == 2
+    from gasmap.eval.trajectory import trajectory_metrics
+
+    def err(P):
+        return trajectory_metrics(P, gt)["ate_rmse_m"]
+    assert err(full) < err(est) and err(anch) < err(est)
+    assert err(anch) < 2.0 * err(full)   # here: 5.4 cm dead reckoning, 1.6 cm full, 2.8 cm anchored
+    assert np.allclose(anch[0], est[0])
