@@ -14,7 +14,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pytest
 
 from gasmap.core.camera import backproject
 from gasmap.core.transforms import invert, make_T, transform_points
@@ -147,10 +146,3 @@ def make_results(results: Path, scene_root: Path, scene: str = "fixture") -> tup
     cv2.imwrite(str(out / "floorplan" / "floorplan.png"), np.full((50, 70, 3), 200, np.uint8))
     write_json(out / "floorplan" / "metrics.json", {"num_rooms": 1, "num_walls": 4, "runtime_s": 0.5})
     return out, spec.to_dict()
-
-
-@pytest.fixture
-def fixture_results(tmp_path):
-    scene = make_scene(tmp_path / "scene")
-    folder, spec = make_results(tmp_path / "results", scene)
-    return folder, spec

@@ -130,7 +130,7 @@ def test_report_without_dataset_keeps_stage_values(fixture_results, tmp_path):
 
 
 def test_summary_across_two_scenes(tmp_path):
-    from conftest import make_results, make_scene
+    from report_fixtures import make_results, make_scene
 
     from gasmap.report.summary import main, run as summary
 
