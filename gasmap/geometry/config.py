@@ -121,7 +121,15 @@ class RGBDConfig:
     depth_huber_delta_m: float = field(default=0.05, metadata={"help": "Huber delta of the geometric term"})
     intensity_huber_delta: float = field(default=0.1, metadata={"help": "Huber delta of the photometric term (0..1)"})
     feature_init: bool = field(default=True, metadata={
-        "help": "when odometry fails from the default start (wide baseline), retry from an ORB + 3D RANSAC pose"})
+        "help": "also estimate each pair from SIFT + PnP-RANSAC (wide baselines) and start odometry from it"})
+    feature_count: int = field(default=1500, metadata={"help": "SIFT keypoints per frame of the feature pose"})
+    feature_ratio: float = field(default=0.8, metadata={"help": "Lowe ratio test of the SIFT matches"})
+    pnp_px: float = field(default=2.0, metadata={"help": "PnP-RANSAC reprojection threshold (px, full resolution)"})
+    feature_min_inliers: int = field(default=20, metadata={"help": "PnP inliers needed for a feature pose"})
+    residual_depth_m: float = field(default=0.01, metadata={
+        "help": "pose candidates are ranked by median depth residual / this + median grey residual / "
+                "residual_intensity"})
+    residual_intensity: float = field(default=0.02, metadata={"help": "grey scale (0..1) of the candidate ranking"})
     direct_pairs: bool = field(default=True, metadata={
         "help": "also align the window's first frame directly with each later frame (initialised by the chain "
                 "of consecutive pairs); off = chain the consecutive pairs only"})

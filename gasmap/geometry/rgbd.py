@@ -6,16 +6,21 @@ photometric + geometric Jacobian with Huber losses, coarse-to-fine iteration sch
 ``geometry.rgbd.iterations``).  Open3D's result maps the *source* camera into the *target* camera,
 so odometry with source ``f0`` and target ``fj`` is exactly ``cam_j_from_cam_0``.
 
-- Consecutive pairs ``(f(j-1), fj)`` start from rest, from constant velocity (the previous consecutive
-  motion) and from a geometric point-to-plane odometry result, and keep the hybrid result whose median
-  depth disagreement (source depth moved into the target) is lowest: on textured synthetic scenes the
-  hybrid term locks onto a wrong minimum (≈4 cm off) from rest in a few percent of pairs, with the same
-  fitness as the right one, so fitness cannot choose.
+- Consecutive pairs ``(f(j-1), fj)`` get up to five candidate poses: hybrid odometry from rest, from
+  constant velocity (the previous consecutive motion) and from a geometric point-to-plane odometry
+  result; a feature pose (SIFT, Lowe ratio + mutual check, source keypoints lifted with depth,
+  PnP-RANSAC + Levenberg-Marquardt on the inliers: :func:`feature_pose`, ``rgbd.feature_init``); and
+  hybrid odometry started from the feature pose.  The candidate with the lowest alignment residual
+  (median depth disagreement / ``rgbd.residual_depth_m`` + median grey disagreement /
+  ``rgbd.residual_intensity``, :func:`alignment_residual`) wins, so dense odometry replaces the feature
+  pose only where it aligns the images better.  Why: at GAS's keyframe spacing (every 10th frame,
+  10-30 cm and up to ~12 deg apart) dense odometry from a motion prior locks onto wrong minima with good
+  fitness (SUN3D fragment 1: 41 cm off), while the feature pose is right to a few cm at any spacing
+  and dense odometry from it refines it.
 - Consecutive pairs are computed once and cached (a sliding window shares all but its
   last pair with the previous one); their composition initialises the direct pair ``(f0, fj)``, which is
-  what the window reports (a wider baseline than chaining, so less accumulated drift).
-- When odometry from the default start fails its checks (a wide baseline), it is retried from an ORB +
-  3D-RANSAC initialisation (:func:`gasmap.geometry.loop.feature_ransac`, ``rgbd.feature_init``).
+  what the window reports (a wider baseline than chaining, so less accumulated drift); the direct pair
+  keeps the chain itself when odometry from it does not lower the residual.
 - Each pair is checked: Open3D's success flag, a finite rigid result, fitness (the fraction of pixels with
   a valid correspondence) >= ``rgbd.min_fitness``, and motion within ``rgbd.max_translation_m`` /
   ``rgbd.max_rotation_deg``; a failed check raises :class:`~gasmap.errors.PredictorFailure` with the reason.
@@ -114,26 +119,85 @@ def odometry_information(img_s, img_t, K_scaled: np.ndarray, T: np.ndarray, dist
     return info.numpy().astype(np.float64)
 
 
-def depth_residual(depth_s: np.ndarray, depth_t: np.ndarray, K: np.ndarray, T: np.ndarray, stride: int = 2) -> float:
-    """Median |z_t(projected) - z_projected| (m) of source pixels moved into the target by ``T``
-    (``cam_t_from_cam_s``); inf when under 10% of the pixels land on valid target depth."""
+def alignment_residual(depth_s: np.ndarray, gray_s: np.ndarray, depth_t: np.ndarray, gray_t: np.ndarray,
+                       K: np.ndarray, T: np.ndarray, stride: int = 2) -> tuple[float, float]:
+    """``(geometric m, photometric)`` medians of source pixels moved into the target by ``T``
+    (``cam_t_from_cam_s``): |z_t(projected) - z_projected| and |I_t(projected) - I_s| (grey in [0, 1]);
+    ``(inf, inf)`` when under 10% of the sampled pixels land on valid target depth.  All images at one
+    resolution matching ``K``."""
     from gasmap.core.camera import backproject, project
     from gasmap.core.transforms import transform_points
-    pts, _ = backproject(depth_s, K, stride=stride)
+    pts, pix = backproject(depth_s, K, stride=stride)
     if len(pts) == 0:
-        return float("inf")
-    pt = transform_points(T, pts.astype(np.float64))
-    uv, z = project(pt, K)
+        return float("inf"), float("inf")
+    uv, z = project(transform_points(T, pts.astype(np.float64)), K)
     H, W = depth_t.shape
-    ok = z > 0
-    u = np.round(uv[:, 0]).astype(np.int64)
-    v = np.round(uv[:, 1]).astype(np.int64)
-    ok &= (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    d = depth_t[v[ok], u[ok]]
+    u = np.round(uv[:, 0])
+    v = np.round(uv[:, 1])
+    ok = (z > 0) & np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    u, v = u[ok].astype(np.int64), v[ok].astype(np.int64)
+    d = depth_t[v, u]
     good = d > 0
     if good.sum() < 0.1 * len(pts):
-        return float("inf")
-    return float(np.median(np.abs(d[good] - z[ok][good])))
+        return float("inf"), float("inf")
+    geo = float(np.median(np.abs(d[good] - z[ok][good])))
+    i_s = gray_s.reshape(-1)[pix[ok][good]]
+    photo = float(np.median(np.abs(gray_t[v[good], u[good]] - i_s)))
+    return geo, photo
+
+
+def sift_features(color: np.ndarray, n: int):
+    """SIFT keypoints of an RGB image: ``(uv K×2 float64 pixels, descriptors K×128 float32)``."""
+    import cv2
+    g = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY) if color.ndim == 3 else color
+    kps, des = cv2.SIFT_create(nfeatures=int(n)).detectAndCompute(g, None)
+    if des is None or not kps:
+        return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
+    return np.array([k.pt for k in kps], dtype=np.float64), des.astype(np.float32)
+
+
+def feature_pose(feat_s, depth_s: np.ndarray, feat_t, K: np.ndarray, rconf,
+                 seed: int = 0) -> tuple[np.ndarray | None, int, str]:
+    """Wide-baseline relative pose ``cam_t_from_cam_s`` from features: SIFT matches (Lowe ratio test,
+    mutual best), source keypoints lifted to 3D with the source depth, PnP-RANSAC against the target
+    pixels (``cv2.solvePnPRansac``, threshold ``rgbd.pnp_px``), Levenberg-Marquardt refinement on the
+    inliers.  2D-3D rather than 3D-3D: a pixel is far more precise than a sensor depth, so only one depth
+    enters each residual.  Returns ``(T, inliers, "")`` or ``(None, inliers, reason)``."""
+    import cv2
+    (uv_s, des_s), (uv_t, des_t) = feat_s, feat_t
+    need = rconf.feature_min_inliers
+    if len(uv_s) < need or len(uv_t) < need:
+        return None, 0, f"too few SIFT features ({len(uv_s)}, {len(uv_t)})"
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    knn = matcher.knnMatch(des_s, des_t, k=2)
+    back = {m[0].queryIdx: m[0].trainIdx for m in matcher.knnMatch(des_t, des_s, k=1) if m}
+    pairs = np.array([(m[0].queryIdx, m[0].trainIdx) for m in knn
+                      if len(m) == 2 and m[0].distance < rconf.feature_ratio * m[1].distance
+                      and back.get(m[0].trainIdx) == m[0].queryIdx], dtype=np.int64).reshape(-1, 2)
+    H, W = depth_s.shape
+    if len(pairs):
+        uv = uv_s[pairs[:, 0]]
+        z = depth_s[np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1), np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)]
+        pairs, uv, z = pairs[z > 0], uv[z > 0], z[z > 0].astype(np.float64)
+    if len(pairs) < need:
+        return None, 0, f"{len(pairs)} SIFT matches with depth < rgbd.feature_min_inliers {need}"
+    obj = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
+    img = uv_t[pairs[:, 1]]
+    cv2.setRNGSeed(seed)   # reproducible RANSAC
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=2000,
+                                             reprojectionError=float(rconf.pnp_px), confidence=0.9999,
+                                             flags=cv2.SOLVEPNP_EPNP)
+    n_inl = 0 if inl is None else len(inl)
+    if not ok or n_inl < need:
+        return None, n_inl, f"{n_inl} PnP inliers < rgbd.feature_min_inliers {need}"
+    inl = inl.reshape(-1)
+    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T[:3, 3] = tvec.reshape(3)
+    if not is_rigid(T, tol=1e-4):
+        return None, n_inl, "PnP result is not a finite rigid transform"
+    return T, n_inl, ""
 
 
 def scaled_K(K: np.ndarray, width: int, height: int, scale: float) -> np.ndarray:
@@ -157,6 +221,8 @@ class RGBDPredictor(Predictor):
         self.rconf = conf.rgbd
         self._pairs: OrderedDict[tuple[int, int], tuple[np.ndarray, float]] = OrderedDict()
         self._images: OrderedDict[int, object] = OrderedDict()
+        self._feats: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self.last_candidates: list = []
         # bounded caches keep memory flat in sequence length
         self._max_pairs = 4 * max(conf.window, 2) + 8
         self._max_images = max(conf.window, 2) + 2
@@ -195,76 +261,129 @@ class RGBDPredictor(Predictor):
             self._images.popitem(last=False)
         return img
 
+    def _gray_depth(self, img) -> tuple[np.ndarray, np.ndarray]:
+        """Grey [0, 1] and depth (m) arrays of an odometry-resolution RGBDImage."""
+        c = img.color.as_tensor().numpy()
+        gray = c @ np.array([0.299, 0.587, 0.114], np.float32) if c.ndim == 3 and c.shape[2] == 3 else c[..., 0]
+        return np.ascontiguousarray(gray, dtype=np.float32), img.depth.as_tensor().numpy()[..., 0]
+
+    def _features(self, frame: Frame):
+        """SIFT features of a frame at full resolution (cached per frame index)."""
+        if frame.index in self._feats:
+            self._feats.move_to_end(frame.index)
+            return self._feats[frame.index]
+        f = sift_features(frame.color, self.rconf.feature_count)
+        self._feats[frame.index] = f
+        while len(self._feats) > self._max_images:
+            self._feats.popitem(last=False)
+        return f
+
     def pair(self, src: Frame, dst: Frame, K: np.ndarray, init: np.ndarray | None = None) -> tuple[np.ndarray, float]:
-        """``(cam_dst_from_cam_src 4×4, fitness)`` by RGB-D odometry (cached by frame index)."""
+        """``(cam_dst_from_cam_src 4×4, fitness)`` (cached by frame index).
+
+        Candidates: dense hybrid odometry from rest, from constant velocity and from point-to-plane odometry
+        (or from ``init`` when given), the feature pose (:func:`feature_pose`) and hybrid odometry started
+        from it.  The candidate with the lowest alignment residual wins (:meth:`_score`), so a dense result
+        replaces the feature pose only when it aligns the images better."""
         key = (src.index, dst.index)
         if key in self._pairs:
             self._pairs.move_to_end(key)
             self.stats["pairs_cached"] += 1
             return self._pairs[key]
-        img_s = self._image(src, self._depth(src))
-        img_d = self._image(dst, self._depth(dst))
+        depth_s, depth_d = self._depth(src), self._depth(dst)
+        img_s = self._image(src, depth_s)
+        img_d = self._image(dst, depth_d)
         Ko = self._odometry_K(K, src)
         where = f"RGB-D odometry {src.frame_id} -> {dst.frame_id}"
         self.stats["pairs_computed"] += 1
+        gs, ds = self._gray_depth(img_s)
+        gd, dd = self._gray_depth(img_d)
+        cands: list[tuple[str, np.ndarray, float | None]] = []   # (name, T, fitness or None)
+        errors: list[str] = []
+
+        def dense(name, start, method="hybrid"):
+            try:
+                T_, f_ = odometry(img_s, img_d, Ko, start, self.rconf, self.conf.max_depth_m, f"{where} ({name})",
+                                  method=method)
+            except PredictorFailure as exc:
+                errors.append(str(exc))
+                return None
+            if method == "hybrid":
+                cands.append((name, T_, f_))
+            return T_
+
         if init is None:
-            # two starts: rest and constant velocity (the previous consecutive motion); the hybrid term can
-            # lock onto a wrong minimum from one of them (repeated texture), the higher fitness wins
-            inits = [np.eye(4)] + ([self._last_motion] if self._last_motion is not None else [])
+            dense("rest", np.eye(4))
+            if self._last_motion is not None:
+                dense("constant velocity", self._last_motion)
+            T_g = dense("point-to-plane", np.eye(4), method="point_to_plane")
+            if T_g is not None:
+                dense("point-to-plane + hybrid", T_g)
         else:
-            inits = [np.asarray(init, dtype=np.float64)]
-        try:
-            best, first_exc = None, None
-            ds = img_s.depth.as_tensor().numpy()[..., 0] if init is None else None
-            dd = img_d.depth.as_tensor().numpy()[..., 0] if init is None else None
-
-            def score(T_):   # lower is better: median depth disagreement after the move
-                return depth_residual(ds, dd, Ko, T_) if ds is not None else 0.0
-
-            for start in inits:
+            cands.append(("init", np.asarray(init, np.float64), None))
+            dense("from init", np.asarray(init, np.float64))
+        if self.rconf.feature_init and init is None:   # a direct pair starts from the feature-backed chain
+            T_f, n_inl, reason = feature_pose(self._features(src), depth_s, self._features(dst), K, self.rconf)
+            if T_f is None:
+                errors.append(f"feature pose: {reason}")
+            else:
+                cands.append(("features", T_f, None))
+                dense("features + hybrid", T_f)
+        scored = []
+        for name, T_, f_ in cands:
+            geo, photo = alignment_residual(ds, gs, dd, gd, Ko, T_)
+            scored.append((self._score(geo, photo), name, T_, f_, geo, photo))
+        self.last_candidates = [(n, T_, f_, g, p) for _, n, T_, f_, g, p in scored]
+        best = None
+        for sc, name, T, fitness, geo, photo in sorted((c for c in scored if np.isfinite(c[0])), key=lambda c: c[0]):
+            dt, dr = float(np.linalg.norm(T[:3, 3])), rotation_angle_deg(T[:3, :3])
+            if dt > self.rconf.max_translation_m or dr > self.rconf.max_rotation_deg:
+                errors.append(f"{where} ({name}): implausible motion {dt:.2f} m / {dr:.1f} deg (limits "
+                              f"rgbd.max_translation_m {self.rconf.max_translation_m} m / rgbd.max_rotation_deg "
+                              f"{self.rconf.max_rotation_deg} deg)")
+                continue
+            if fitness is None:   # a pose no dense odometry confirmed: fitness from its depth correspondences
                 try:
-                    T_, f_ = odometry(img_s, img_d, Ko, start, self.rconf, self.conf.max_depth_m, where)
+                    fitness = self._fitness(img_s, img_d, Ko, T, f"{where} ({name})")
                 except PredictorFailure as exc:
-                    first_exc = first_exc or exc
+                    errors.append(str(exc))
                     continue
-                sc = score(T_)
-                if best is None or sc < best[2]:
-                    best = (T_, f_, sc)
-            if init is None:
-                # third start: geometric (point-to-plane) odometry, which has no photometric local minima,
-                # refined by the hybrid term
-                try:
-                    T_g, _ = odometry(img_s, img_d, Ko, np.eye(4), self.rconf, self.conf.max_depth_m, where,
-                                      method="point_to_plane")
-                    T_, f_ = odometry(img_s, img_d, Ko, T_g, self.rconf, self.conf.max_depth_m, where)
-                    sc = score(T_)
-                    if best is None or sc < best[2]:
-                        best = (T_, f_, sc)
-                except PredictorFailure as exc:
-                    first_exc = first_exc or exc
-            if best is None:
-                raise first_exc
-            T, fitness, _ = best
-        except PredictorFailure as first:
-            if not self.rconf.feature_init:
-                raise
-            # wide baseline: dense odometry only converges from a nearby start; start from ORB + RANSAC
-            from gasmap.geometry.loop import feature_ransac
-            T0, _, reason = feature_ransac(src.color, self._depth(src), K, dst.color, self._depth(dst), K, self.conf)
-            if T0 is None:
-                raise PredictorFailure(f"{first}; feature initialisation: {reason}") from None
-            T, fitness = odometry(img_s, img_d, Ko, T0, self.rconf, self.conf.max_depth_m, where + " (feature init)")
-            self.stats["feature_init"] = self.stats.get("feature_init", 0) + 1
-        dt, dr = float(np.linalg.norm(T[:3, 3])), rotation_angle_deg(T[:3, :3])
-        if dt > self.rconf.max_translation_m or dr > self.rconf.max_rotation_deg:
-            raise PredictorFailure(f"{where}: implausible motion {dt:.2f} m / {dr:.1f} deg "
-                                   f"(limits {self.rconf.max_translation_m} m / {self.rconf.max_rotation_deg} deg)")
+            best = (name, T, fitness, geo, photo)
+            break
+        if best is None:
+            raise PredictorFailure("; ".join(errors) or f"{where}: no candidate pose overlaps the target")
+        name, T, fitness, geo, photo = best
+        log.debug("%s: %s wins (geo %.4f m, photo %.4f)", where, name, geo, photo)
+        self.stats[f"won_{name}"] = self.stats.get(f"won_{name}", 0) + 1
         self._pairs[key] = (T, fitness)
         if init is None:
             self._last_motion = T
         while len(self._pairs) > self._max_pairs:
             self._pairs.popitem(last=False)
         return T, fitness
+
+    def _score(self, geo_m: float, photo: float) -> float:
+        """Lower is better: median depth disagreement plus median grey disagreement, each over its scale
+        (``rgbd.residual_depth_m``, ``rgbd.residual_intensity``)."""
+        return geo_m / self.rconf.residual_depth_m + photo / self.rconf.residual_intensity
+
+    def _fitness(self, img_s, img_d, Ko, T, where: str) -> float:
+        """Fraction of source pixels with a depth correspondence within ``rgbd.depth_outlier_trunc_m`` at
+        ``T``; below ``rgbd.min_fitness`` -> PredictorFailure."""
+        from gasmap.core.camera import backproject, project
+        from gasmap.core.transforms import transform_points
+        _, ds = self._gray_depth(img_s)
+        _, dd = self._gray_depth(img_d)
+        pts, _ = backproject(ds, Ko, stride=2)
+        uv, z = project(transform_points(T, pts.astype(np.float64)), Ko)
+        H, W = dd.shape
+        u, v = np.round(uv[:, 0]), np.round(uv[:, 1])
+        ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        d = dd[v[ok].astype(np.int64), u[ok].astype(np.int64)]
+        fit = float(((d > 0) & (np.abs(d - z[ok]) < self.rconf.depth_outlier_trunc_m)).sum() / max(len(pts), 1))
+        if fit < self.rconf.min_fitness:
+            raise PredictorFailure(f"{where}: fitness {fit:.2f} < rgbd.min_fitness {self.rconf.min_fitness}")
+        return fit
 
     # --- the Predictor interface --------------------------------------------------------------
     def predict(self, frames: Sequence[Frame], K: np.ndarray | None) -> WindowPrediction:

@@ -65,3 +65,57 @@ def test_rgbd_failures_are_predictor_failures(seq):
                                   depth_m=b.depth_m[::-1, ::-1].copy())
     with pytest.raises(PredictorFailure):
         strict.predict([a, flipped], seq.intrinsics.K)
+
+
+def _pair_error(T, src, dst):
+    gt = invert(dst.world_from_cam) @ src.world_from_cam        # cam_dst_from_cam_src
+    err = invert(gt) @ T
+    return float(np.linalg.norm(err[:3, 3])), rotation_angle_deg(err[:3, :3]), float(np.linalg.norm(gt[:3, 3]))
+
+
+def test_rgbd_pair_ten_frames_apart_matches_gt(seq):
+    """GAS keyframe spacing (stride 10): frames 0 and 10 of fragment 2 are 15 cm apart.  Measured: 1.9 cm /
+    0.4 deg from the SUN3D pose (whose own pairwise error is of the same order); ORB-init odometry gave 2.1 cm
+    here but 44 cm on fragment 1."""
+    pred = get_predictor("rgbd", GeometryConfig())
+    a, b = seq[0], seq[10]
+    T, fitness = pred.pair(a, b, seq.intrinsics.K)
+    dt, dr, motion = _pair_error(T, a, b)
+    assert motion > 0.1
+    assert dt < 0.03 and dr < 1.0, f"{dt:.3f} m, {dr:.2f} deg"
+    assert fitness >= GeometryConfig().rgbd.min_fitness
+    names = [c[0] for c in pred.last_candidates]
+    assert "features" in names and "features + hybrid" in names
+
+
+def test_feature_pose_alone_wide_baseline(seq):
+    """The feature stage alone (no dense refinement), frames 0 and 20 of fragment 2."""
+    from gasmap.geometry.rgbd import feature_pose, sift_features
+    rconf = GeometryConfig().rgbd
+    a, b = seq[0], seq[20]                        # 30 cm apart
+    T, inliers, reason = feature_pose(sift_features(a.color, rconf.feature_count), a.depth_m,
+                                      sift_features(b.color, rconf.feature_count), seq.intrinsics.K, rconf)
+    assert T is not None, reason
+    dt, dr, motion = _pair_error(T, a, b)
+    assert motion > 0.2 and inliers >= rconf.feature_min_inliers
+    assert dt < 0.07 and dr < 1.5, f"{dt:.3f} m, {dr:.2f} deg"    # measured 5.2 cm, 1.1 deg
+    # a textureless frame has no features: a reason, not an exception
+    blank = np.full_like(b.color, 128)
+    T, inliers, reason = feature_pose(sift_features(a.color, rconf.feature_count), a.depth_m,
+                                      sift_features(blank, rconf.feature_count), seq.intrinsics.K, rconf)
+    assert T is None and "SIFT" in reason
+
+
+def test_alignment_residual_hand_computed():
+    from gasmap.geometry.rgbd import alignment_residual
+    K = np.array([[100.0, 0, 16], [0, 100.0, 12], [0, 0, 1]])
+    depth = np.full((24, 32), 2.0, np.float32)
+    gray = np.tile(np.linspace(0, 1, 32, dtype=np.float32), (24, 1))
+    assert alignment_residual(depth, gray, depth, gray, K, np.eye(4), stride=1) == (0.0, 0.0)
+    # the target plane 5 cm further and 0.1 brighter: both medians are exactly those offsets
+    geo, photo = alignment_residual(depth, gray, depth + 0.05, gray + 0.1, K, np.eye(4), stride=1)
+    assert geo == pytest.approx(0.05, abs=1e-6) and photo == pytest.approx(0.1, abs=1e-6)
+    # moved fully out of view: no overlap -> inf
+    T = np.eye(4)
+    T[0, 3] = 10.0
+    assert alignment_residual(depth, gray, depth, gray, K, T, stride=1) == (float("inf"), float("inf"))
