@@ -221,11 +221,30 @@ class GeometryConfig:
         "help": "ICP refinement moving the predicted pose further than this is rejected (divergence)"})
     icp_max_correction_deg: float = field(default=5.0, metadata={
         "help": "ICP refinement rotating the predicted pose more than this is rejected (divergence)"})
+    icp_min_improvement: float = field(default=0.1, metadata={
+        "help": "ICP refinement is accepted only when it lowers the truncated squared residual (inliers: their "
+                "distance, outliers: the correspondence radius) by at least this fraction of its value at the "
+                "predicted pose"})
     relocalise_keyframes: int = field(default=4, metadata={
         "help": "after a failed window, try to re-localise the new keyframe against this many recent keyframes "
                 "before starting a new segment"})
     scale_min_pixels: int = field(default=500, metadata={
         "help": "non-metric predictors: shared-frame pixels with valid depth needed to estimate a window's scale"})
+    scale_source: Literal["auto", "depth_ratio", "translation_ratio"] = field(default="auto", metadata={
+        "help": "non-metric predictors: per-window scale from the shared frames' depth ratio (confident pixels "
+                "valid in both), from the ratio of the shared relative translation, or auto (translation ratio "
+                "when the shared baseline is long enough and agrees with the depth ratio, else the depth ratio)"})
+    scale_max_disagreement: float = field(default=0.25, metadata={
+        "help": "non-metric predictors: depth and translation scale ratios differing by more than this "
+                "(relative) make the window inconsistent (PredictorFailure: the keyframe is re-localised)"})
+    scale_min_baseline_m: float = field(default=0.05, metadata={
+        "help": "non-metric predictors: shared baseline (world units) below which the translation ratio is not used"})
+    shared_max_rotation_deg: float = field(default=3.0, metadata={
+        "help": "non-metric predictors: a window whose relative rotation between the shared frames differs from "
+                "the stored one by more than this fails (re-localised)"})
+    anchor: Literal["mean", "last"] = field(default="last", metadata={
+        "help": "non-metric predictors: place the new frame from the mean of the shared frames' candidates, or "
+                "relative to the most recent shared frame (metric predictors always use the mean)"})
     tsdf_trunc_voxels: float = field(default=4.0, metadata={"help": "TSDF truncation distance in voxels"})
     num_threads: int = field(default=1, metadata={
         "help": "OpenMP threads of Open3D (set before it is imported; on a shared 2-core box 1 is fastest)"})

@@ -21,17 +21,30 @@ What we do (and where we differ)
   ``T_first`` is the mean (rotation: chordal mean, translation: arithmetic) of ``T_k · S(E_k)`` over the
   shared frames ``k`` (for ``k = first`` that is just the stored pose).  World = the first keyframe's camera.
 - **Per-window scale, Sim(3) instead of SL(4).**  With ``metric = False`` the window's translations and
-  depth share one unknown scale.  We estimate it from the shared frames: the median ratio of stored depth
-  (world scale) to predicted depth over pixels valid in both, falling back to the ratio of shared relative
-  translations; ``S(E)`` scales ``E``'s translation, the depth is multiplied by ``s``.  We use Sim(3) because
-  our predictors return calibrated-camera geometry (known or self-calibrated K), where SL(4) only adds
-  degrees of freedom to fit noise.
+  depth share one unknown scale.  We estimate it from the shared frames (:func:`estimate_scale`): the median
+  ratio of stored depth (world scale) to predicted depth over pixels valid in both and confident in the
+  prediction, and the ratio of the shared relative translation.  ``geometry.scale_source = auto`` (default)
+  uses the translation ratio — it is what keeps the trajectory's step lengths consistent — when the shared
+  baseline is at least ``scale_min_baseline_m``, and fails the window when the two ratios disagree by more
+  than ``scale_max_disagreement`` (an inconsistent prediction; the keyframe is re-localised); 2-frame
+  windows have only the depth ratio.  ``S(E)`` scales ``E``'s translation, the depth is multiplied by ``s``.
+  We use Sim(3) because our predictors return calibrated-camera geometry (known or self-calibrated K), where
+  SL(4) only adds degrees of freedom to fit noise.
+- **Checks of up-to-scale windows.**  The window must reproduce the stored relative rotation of its shared
+  frames within ``shared_max_rotation_deg`` (else re-localised), and the new frame is placed relative to
+  the most recent shared frame (``geometry.anchor = last``), as chaining the predictor alone would; metric
+  predictors keep the mean over the shared frames.  ``windows.csv`` records both scale ratios, the
+  depth ratios' relative MAD and the shared-rotation error per window.
 - **ICP refinement** (for up-to-scale predictors; for metric ones only with
   ``geometry.icp_metric_predictors``, because dense RGB-D odometry already aligns depth and colour and, on
-  SUN3D, ICP on top of it made ATE worse: 3.9 cm instead of 1.5 cm).  The new keyframe's (confidence-filtered, voxel-downsampled) points are aligned to the
-  shared frames' points in the world by Open3D point-to-plane ICP with a robust kernel (Tukey/Huber).
-  The refinement is rejected (the predicted pose is kept, ``icp_status = rejected``) when fitness,
-  inlier RMSE or the size of the correction say it failed.
+  SUN3D, ICP on top of it made ATE worse: 3.9 cm instead of 1.5 cm).  The new keyframe's (confidence-filtered,
+  voxel-downsampled) points are aligned to the shared frames' points in the world by Open3D point-to-plane
+  ICP with a robust kernel (Tukey/Huber).  It is optional and only ever a refinement: accepted only when it
+  lowers the truncated squared residual (:func:`truncated_cost`, evaluated by Open3D at the predicted and at
+  the refined pose) by ``icp_min_improvement`` and passes the fitness / RMSE / correction-size (divergence)
+  checks; otherwise the predicted pose is kept (``icp_status = rejected``, reason in ``icp_reason``; not a
+  window failure).  Its thresholds are in world units, which for up-to-scale predictors are the first
+  window's (about the first frame's median depth), not metres.
 - **Duplicate removal.**  Each keyframe's depth is stored **once** — from the first window that places it —
   and the dense map is fused from the keyframe store with a TSDF and a voxel grid
   (:mod:`gasmap.geometry.fusion`), instead of stacking every window's point cloud.
@@ -101,41 +114,80 @@ def pose_delta(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(D[:3, 3])), rotation_angle_deg(D[:3, :3])
 
 
+def translation_scale(ref_poses: list[np.ndarray], pred_cam_from_first: list[np.ndarray],
+                      min_baseline_m: float = 1e-6) -> tuple[float, float] | None:
+    """Median ratio of the shared frames' relative translations, world over predicted.
+
+    ``ref_poses``: world_from_cam of the shared frames (world scale); ``pred_cam_from_first``: the
+    window's poses of the same frames.  Returns ``(scale, longest world baseline in m)`` or None when no
+    pair has a world baseline of at least ``min_baseline_m``."""
+    tr, base = [], 0.0
+    for a in range(len(ref_poses)):
+        for b in range(a + 1, len(ref_poses)):
+            d_ref = float(np.linalg.norm(ref_poses[b][:3, 3] - ref_poses[a][:3, 3]))
+            d_pred = float(np.linalg.norm((pred_cam_from_first[b] @ invert(pred_cam_from_first[a]))[:3, 3]))
+            if d_pred > 1e-9 and d_ref >= min_baseline_m:
+                tr.append(d_ref / d_pred)
+                base = max(base, d_ref)
+    return (float(np.median(tr)), base) if tr else None
+
+
 def estimate_scale(ref_depths: list[np.ndarray], pred_depths: list[np.ndarray],
                    ref_poses: list[np.ndarray] | None = None, pred_cam_from_first: list[np.ndarray] | None = None,
-                   min_pixels: int = 500) -> tuple[float, dict]:
+                   min_pixels: int = 500, pred_confs: list[np.ndarray] | None = None, conf_percentile: float = 0.0,
+                   source: str = "depth_ratio", min_baseline_m: float = 1e-6,
+                   max_disagreement: float = float("inf")) -> tuple[float, dict]:
     """Scale ``s`` that maps a window's up-to-scale prediction onto the world: ``depth_world ≈ s · depth_pred``.
 
-    ``ref_depths``: stored (world-scale) depth of the shared frames; ``pred_depths``: the window's
-    predicted depth of the same frames (0 = invalid).  Primary estimate: the median of the per-pixel ratios
-    (robust to outliers and to a few bad pixels).  Fallback when fewer than ``min_pixels`` pixels are valid
-    in both: the median ratio of relative translations between pairs of shared frames
-    (``ref_poses``: world_from_cam; ``pred_cam_from_first``).  Raises PredictorFailure when neither works.
+    ``ref_depths``: stored (world-scale, already confidence-filtered) depth of the shared frames;
+    ``pred_depths``: the window's predicted depth of the same frames (0 = invalid); ``pred_confs``: their
+    confidence — pixels below the ``conf_percentile``-th percentile are not used.
+
+    * depth ratio: the median of the per-pixel ratios over pixels valid (and confident) in both, with its
+      relative MAD; needs ``min_pixels`` pixels.
+    * translation ratio: the median ratio of relative translations between pairs of shared frames
+      (``ref_poses``: world_from_cam; ``pred_cam_from_first``) whose world baseline is ``>= min_baseline_m``.
+
+    ``source``: ``depth_ratio`` (translation ratio only as a fallback), ``translation_ratio`` (depth ratio as
+    a fallback) or ``auto`` (the translation ratio when available, cross-checked against the depth ratio:
+    a relative disagreement above ``max_disagreement`` raises PredictorFailure — an inconsistent window).
+    Raises PredictorFailure when neither estimate exists.
     """
     ratios = []
-    for ref, pred in zip(ref_depths, pred_depths):
+    for k, (ref, pred) in enumerate(zip(ref_depths, pred_depths)):
         ok = (ref > 0) & (pred > 0) & np.isfinite(ref) & np.isfinite(pred)
+        if pred_confs is not None and conf_percentile > 0 and ok.any():
+            ok &= pred_confs[k] >= np.percentile(pred_confs[k][ok], conf_percentile)
         if ok.any():
             ratios.append((ref[ok] / pred[ok]).astype(np.float64))
     r = np.concatenate(ratios) if ratios else np.zeros(0)
+    info: dict = {"scale_pixels": int(len(r)), "scale_rel_mad": float("nan"),
+                  "scale_depth": float("nan"), "scale_translation": float("nan")}
+    s_d = None
     if len(r) >= min_pixels:
-        s = float(np.median(r))
-        mad = float(np.median(np.abs(r - s)))
-        return s, {"scale_method": "depth_ratio", "scale_pixels": int(len(r)), "scale_rel_mad": mad / max(s, 1e-12)}
+        s_d = float(np.median(r))
+        info["scale_depth"] = s_d
+        info["scale_rel_mad"] = float(np.median(np.abs(r - s_d))) / max(s_d, 1e-12)
+    s_t = None
     if ref_poses is not None and pred_cam_from_first is not None and len(ref_poses) >= 2:
-        tr = []
-        for a in range(len(ref_poses)):
-            for b in range(a + 1, len(ref_poses)):
-                d_ref = np.linalg.norm(invert(ref_poses[a])[:3, :3] @ (ref_poses[b][:3, 3] - ref_poses[a][:3, 3]))
-                rel_pred = pred_cam_from_first[b] @ invert(pred_cam_from_first[a])
-                d_pred = np.linalg.norm(rel_pred[:3, 3])
-                if d_pred > 1e-9 and d_ref > 1e-6:
-                    tr.append(d_ref / d_pred)
-        if tr:
-            return float(np.median(tr)), {"scale_method": "translation_ratio", "scale_pixels": int(len(r)),
-                                          "scale_rel_mad": float("nan")}
-    raise PredictorFailure(f"cannot estimate the window scale: {len(r)} shared depth pixels "
-                           f"(< geometry.scale_min_pixels = {min_pixels}) and no usable shared baseline")
+        got = translation_scale(ref_poses, pred_cam_from_first, min_baseline_m)
+        if got is not None:
+            s_t = got[0]
+            info["scale_translation"] = s_t
+    if s_d is None and s_t is None:
+        raise PredictorFailure(f"cannot estimate the window scale: {len(r)} shared depth pixels "
+                               f"(< geometry.scale_min_pixels = {min_pixels}) and no usable shared baseline")
+    if source == "auto" and s_d is not None and s_t is not None:
+        dis = abs(s_t / s_d - 1.0)
+        info["scale_disagreement"] = dis
+        if dis > max_disagreement:
+            raise PredictorFailure(f"window scale inconsistent: shared depth ratio {s_d:.4g} vs shared translation "
+                                   f"ratio {s_t:.4g} ({dis:.0%} > geometry.scale_max_disagreement = "
+                                   f"{max_disagreement:.0%})")
+    prefer_t = source in ("auto", "translation_ratio")
+    if (prefer_t and s_t is not None) or s_d is None:
+        return s_t, {**info, "scale_method": "translation_ratio"}
+    return s_d, {**info, "scale_method": "depth_ratio"}
 
 
 def confidence_filter(depth_m: np.ndarray, conf: np.ndarray, percentile: float) -> np.ndarray:
@@ -170,6 +222,13 @@ def frame_cloud(depth_m: np.ndarray, K: np.ndarray, voxel_m: float, stride: int 
     return pcd
 
 
+def truncated_cost(fitness: float, inlier_rmse: float, radius_m: float) -> float:
+    """Mean truncated squared residual (m²) of a registration: inliers count their squared distance,
+    the ``1 - fitness`` outliers the squared correspondence radius."""
+    rmse = inlier_rmse if np.isfinite(inlier_rmse) else radius_m
+    return fitness * rmse ** 2 + (1.0 - fitness) * radius_m ** 2
+
+
 @dataclass
 class ICPResult:
     world_from_cam: np.ndarray
@@ -184,8 +243,8 @@ class ICPResult:
 def refine_icp(source_cam, target_world, init_world_from_cam: np.ndarray, conf) -> ICPResult:
     """Point-to-plane ICP of ``source_cam`` (camera frame) onto ``target_world`` starting at ``init``.
 
-    Rejected (``accepted = False``, ``world_from_cam = init``) when there are too few points, fitness
-    < ``icp_min_fitness``, inlier RMSE > ``icp_max_rmse_m`` or the correction exceeds
+    Rejected (``accepted = False``, ``world_from_cam = init``) when there are too few points, the truncated
+    residual (:func:`truncated_cost`) is not lower than at ``init``, fitness < ``icp_min_fitness``, inlier RMSE > ``icp_max_rmse_m`` or the correction exceeds
     ``icp_max_correction_m`` / ``icp_max_correction_deg`` (divergence)."""
     import open3d as o3d
     reg = o3d.pipelines.registration
@@ -207,12 +266,22 @@ def refine_icp(source_cam, target_world, init_world_from_cam: np.ndarray, conf) 
     dt, dr = pose_delta(init, T)
     fitness, rmse = float(res.fitness), float(res.inlier_rmse)
     reason = ""
+    # the refinement must lower a residual it did not choose itself: the truncated squared distance of
+    # every source point (inliers: their distance, outliers: the correspondence radius) at init vs after
+    before = reg.evaluate_registration(source_cam, target_world, conf.icp_max_correspondence_m, init)
+    cost_before = truncated_cost(float(before.fitness), float(before.inlier_rmse), conf.icp_max_correspondence_m)
+    cost_after = truncated_cost(fitness, rmse, conf.icp_max_correspondence_m)
     if not np.all(np.isfinite(T)):
         reason = "non-finite result"
     elif fitness < conf.icp_min_fitness:
         reason = f"fitness {fitness:.2f} < {conf.icp_min_fitness}"
     elif rmse > conf.icp_max_rmse_m:
         reason = f"rmse {rmse:.3f} m > {conf.icp_max_rmse_m}"
+    elif cost_after > (1.0 - conf.icp_min_improvement) * cost_before:
+        # also catches sliding along planes (walls, floor): the pose moves, the residual barely changes
+        reason = (f"no residual reduction (truncated rms {np.sqrt(cost_before) * 1000:.1f} -> "
+                  f"{np.sqrt(cost_after) * 1000:.1f} mm, < geometry.icp_min_improvement = "
+                  f"{conf.icp_min_improvement:.0%})")
     elif dt > conf.icp_max_correction_m or dr > conf.icp_max_correction_deg:
         reason = f"correction {dt:.3f} m / {dr:.2f} deg too large (divergence)"
     if reason:
@@ -239,6 +308,11 @@ class WindowRecord:
     icp_fitness: float = float("nan")
     icp_rmse_m: float = float("nan")
     icp_correction_m: float = float("nan")
+    icp_reason: str = ""            # why a refinement was rejected (the predicted pose is kept)
+    scale_depth: float = float("nan")          # non-metric: shared depth ratio (world / predicted)
+    scale_translation: float = float("nan")    # non-metric: shared relative-translation ratio
+    scale_rel_mad: float = float("nan")        # relative MAD of the per-pixel depth ratios
+    shared_rot_err_deg: float = float("nan")   # non-metric: predicted vs stored rotation between shared frames
     failure: str = ""
     predict_s: float = 0.0
     icp_s: float = 0.0
@@ -352,12 +426,31 @@ class TripletEngine:
             else:
                 s, sinfo = estimate_scale([lv.depth_world for lv in known], list(pred.depth_m[:m]),
                                           [lv.rec.world_from_cam for lv in known], list(pred.cam_from_first[:m]),
-                                          self.conf.scale_min_pixels)
+                                          self.conf.scale_min_pixels, pred_confs=list(pred.conf[:m]),
+                                          conf_percentile=self.conf.conf_percentile,
+                                          source=self.conf.scale_source,
+                                          min_baseline_m=self.conf.scale_min_baseline_m,
+                                          max_disagreement=self.conf.scale_max_disagreement)
                 if not (np.isfinite(s) and s > 0):
                     raise PredictorFailure(f"invalid window scale {s}")
+                rec.scale_depth, rec.scale_translation = sinfo["scale_depth"], sinfo["scale_translation"]
+                rec.scale_rel_mad = sinfo["scale_rel_mad"]
+                if m >= 2:   # the window must reproduce the stored relative rotation of the shared frames
+                    worst = 0.0
+                    for k in range(1, m):
+                        stored = invert(known[k].rec.world_from_cam) @ known[0].rec.world_from_cam
+                        pr = pred.cam_from_first[k] @ invert(pred.cam_from_first[0])
+                        worst = max(worst, rotation_angle_deg(stored[:3, :3].T @ pr[:3, :3]))
+                    rec.shared_rot_err_deg = worst
+                    if worst > self.conf.shared_max_rotation_deg:
+                        raise PredictorFailure(f"window's relative rotation of the shared frames differs from the "
+                                               f"stored one by {worst:.2f} deg (> geometry.shared_max_rotation_deg "
+                                               f"= {self.conf.shared_max_rotation_deg})")
             cands = [lv.rec.world_from_cam @ scale_translation(pred.cam_from_first[k], s)
                      for k, lv in enumerate(known)]
-            world_from_first = mean_pose(cands)
+            # up-to-scale windows: the new frame relative to the most recent shared frame (its own baseline is
+            # the one the window measures best); metric ones: the mean over the shared frames
+            world_from_first = cands[-1] if (not pred.metric and self.conf.anchor == "last") else mean_pose(cands)
             # consistency of the shared frames = a tracking-loss check independent of the predictor
             for k, c in enumerate(cands[1:], 1):
                 dt_, dr_ = pose_delta(cands[0], c)
@@ -389,9 +482,9 @@ class TripletEngine:
             rec.icp_s += dt
             rec.icp_status = "accepted" if res.accepted else "rejected"
             rec.icp_fitness, rec.icp_rmse_m, rec.icp_correction_m = res.fitness, res.rmse, res.correction_m
-            if not res.accepted:
+            if not res.accepted:   # the predicted pose is kept: a note, not a window failure
                 log.debug("window %d: ICP rejected (%s)", rec.window, res.reason)
-                rec.failure = (rec.failure + "; " if rec.failure else "") + f"icp rejected: {res.reason}"
+                rec.icp_reason = res.reason
             out[-1][1] = res.world_from_cam
         elif m > 0:
             rec.icp_status = "off"
@@ -526,8 +619,10 @@ class TripletEngine:
                 continue
             rec.frames = sub.frames
             rec.scale, rec.scale_method = sub.scale, sub.scale_method
+            rec.scale_depth, rec.scale_translation = sub.scale_depth, sub.scale_translation
+            rec.scale_rel_mad, rec.shared_rot_err_deg = sub.scale_rel_mad, sub.shared_rot_err_deg
             rec.icp_status, rec.icp_fitness, rec.icp_rmse_m = sub.icp_status, sub.icp_fitness, sub.icp_rmse_m
-            rec.icp_correction_m = sub.icp_correction_m
+            rec.icp_correction_m, rec.icp_reason = sub.icp_correction_m, sub.icp_reason
             rec.predict_s += sub.predict_s
             rec.icp_s += sub.icp_s
             log.info("frame %s re-localised against %s", frame.frame_id, lv.frame.frame_id)

@@ -12,7 +12,7 @@ from gasmap.datasets.base import Frame, FrameInfo
 from gasmap.errors import InputError, PredictorFailure
 from gasmap.geometry.config import GeometryConfig
 from gasmap.geometry.engine import (TripletEngine, chain, confidence_filter, estimate_scale, frame_cloud,
-                                    mean_pose, read_windows_csv, refine_icp, write_windows_csv)
+                                    mean_pose, read_windows_csv, refine_icp, truncated_cost, write_windows_csv)
 from gasmap.geometry.predictor import Predictor, WindowPrediction
 from gasmap.io import read_keyframe
 
@@ -66,6 +66,35 @@ def test_estimate_scale_falls_back_to_shared_translation():
         estimate_scale(no_depth, no_depth, min_pixels=10)
 
 
+def test_estimate_scale_auto_cross_checks_depth_and_translation():
+    # shared frames 0.6 m apart in the world, 0.2 apart predicted -> translation ratio 3; depth ratio 3 as well
+    ref_poses = [np.eye(4), make_T(np.eye(3), [0.6, 0, 0])]
+    pred_E = [np.eye(4), invert(make_T(np.eye(3), [0.2, 0, 0]))]
+    rng = np.random.default_rng(2)
+    pred = rng.uniform(0.5, 3.0, size=(2, 20, 30)).astype(np.float32)
+    conf = np.ones_like(pred)
+    ref = 3.0 * pred
+    ref[0, :10] = 0.1 * pred[0, :10]            # a third of frame 0's pixels are garbage ...
+    conf[0, :10] = 0.01                         # ... and the predictor says so
+    kw = dict(min_pixels=50, pred_confs=list(conf), conf_percentile=30, source="auto", max_disagreement=0.1)
+    s, info = estimate_scale(list(ref), list(pred), ref_poses, pred_E, **kw)
+    assert s == pytest.approx(3.0) and info["scale_method"] == "translation_ratio"
+    assert info["scale_depth"] == pytest.approx(3.0, rel=1e-6)        # garbage masked by confidence
+    assert info["scale_disagreement"] == pytest.approx(0.0, abs=1e-6)
+    # depth says 1.5, translation says 3: an inconsistent window
+    with pytest.raises(PredictorFailure, match="scale inconsistent"):
+        estimate_scale(list(ref / 2), list(pred), ref_poses, pred_E, **kw)
+    # a shared baseline below min_baseline_m is not used: the depth ratio decides
+    s, info = estimate_scale(list(ref / 2), list(pred), ref_poses, pred_E, **{**kw, "min_baseline_m": 1.0})
+    assert s == pytest.approx(1.5, rel=1e-6) and info["scale_method"] == "depth_ratio"
+
+
+def test_truncated_cost_by_hand():
+    # half the points inliers at 1 cm rms, half outliers at the 5 cm radius: 0.5 * 1e-4 + 0.5 * 25e-4
+    assert truncated_cost(0.5, 0.01, 0.05) == pytest.approx(13e-4)
+    assert truncated_cost(0.0, float("nan"), 0.05) == pytest.approx(25e-4)
+
+
 def test_confidence_filter_drops_lowest_percentile():
     depth = np.ones((2, 5), np.float32)
     depth[1, 4] = 0                                            # invalid, not counted
@@ -98,9 +127,10 @@ class FakeMonoPredictor(Predictor):
     name = "fake"
     metric = False
 
-    def __init__(self, truth, K, fail_frames=(), reloc_ok=True, seed=0):
+    def __init__(self, truth, K, fail_frames=(), reloc_ok=True, seed=0, twist_frames=()):
         self.truth, self.Kmat = truth, K
         self.fail, self.reloc_ok = set(fail_frames), reloc_ok
+        self.twist = set(twist_frames)      # 3-frame windows ending here get a 6 deg error on their 2nd frame
         self.rng = np.random.default_rng(seed)
         self.calls = []
 
@@ -113,6 +143,8 @@ class FakeMonoPredictor(Predictor):
         first = self.truth[idx[0]]
         E = np.stack([invert(self.truth[i]) @ first for i in idx])
         E[:, :3, 3] /= s
+        if len(frames) == 3 and idx[-1] in self.twist:
+            E[1] = _T(0, 6, 0, [0, 0, 0]) @ E[1]
         depth = np.stack([f.depth_m / s for f in frames])
         return WindowPrediction(cam_from_first=E, K=np.tile(self.Kmat, (len(frames), 1, 1)), depth_m=depth,
                                 conf=np.ones_like(depth), metric=False)
@@ -143,7 +175,9 @@ def test_engine_recovers_trajectory_from_up_to_scale_windows(tmp_path):
     for e, g in zip(est, gt_rel):
         assert np.allclose(e[:3, :3], g[:3, :3], atol=1e-5)
         assert np.allclose(e[:3, 3], s0 * g[:3, 3], atol=1e-4)
-    assert all(w.scale_method in ("first_window", "depth_ratio") for w in res.windows)
+    assert res.windows[0].scale_method == "first_window"
+    assert all(w.scale_method == "translation_ratio" for w in res.windows[1:])     # geometry.scale_source=auto
+    assert all(abs(w.scale_depth / w.scale_translation - 1) < 1e-4 for w in res.windows[1:])
     assert res.failures == 0 and res.segments == 1
     kf = read_keyframe(res.keyframes[5].path)
     assert np.allclose(kf.cam_from_world, invert(est[5]))
@@ -155,7 +189,11 @@ def test_engine_recovers_trajectory_from_up_to_scale_windows(tmp_path):
     frames, truth, K = _frames(8, 128, 96)
     res_icp = TripletEngine(FakeMonoPredictor(truth, K), GeometryConfig(conf_percentile=0.0, icp_voxel_m=0.03),
                             tmp_path / "kf2", K).run(frames)
-    assert [w.icp_status for w in res_icp.windows[1:]] == ["accepted"] * 5
+    # from exact poses a refinement may only be accepted when it lowers the residual; otherwise the
+    # (exact) predicted pose is kept and the reason recorded
+    assert all(w.icp_status in ("accepted", "rejected") for w in res_icp.windows[1:])
+    assert all("no residual reduction" in w.icp_reason for w in res_icp.windows[1:] if w.icp_status == "rejected")
+    assert res_icp.failures == 0
     est2 = np.stack([k.world_from_cam for k in res_icp.keyframes])
     s2 = np.linalg.norm(est2[1][:3, 3]) / np.linalg.norm(gt_rel[1][:3, 3])
     assert np.abs(est2[:, :3, 3] / s2 - gt_rel[:, :3, 3]).max() < 0.01
@@ -184,6 +222,25 @@ def test_engine_relocalises_then_drops_then_starts_a_segment(tmp_path):
     assert all(r["failure"] for r in rows if r["status"] == "dropped")
 
 
+def test_engine_relocalises_a_window_that_contradicts_the_stored_shared_rotation(tmp_path):
+    frames, truth, K = _frames(8)
+    pred = FakeMonoPredictor(truth, K, twist_frames={5})
+    res = TripletEngine(pred, GeometryConfig(conf_percentile=0.0, icp=False), tmp_path / "kf", K).run(frames)
+    w5 = next(w for w in res.windows if w.new_frame == 5)
+    assert w5.status == "relocalised" and "shared_max_rotation_deg" in w5.failure
+    assert w5.frames == "4-5"
+    ok = [w for w in res.windows if w.status == "ok"]
+    assert ok and all(w.shared_rot_err_deg < 1e-3 for w in ok)
+    # the twisted window left no trace: the trajectory is exact up to the first window's scale
+    est = np.stack([k.world_from_cam for k in res.keyframes])
+    gt_rel = np.stack([invert(truth[0]) @ T for T in truth])
+    s0 = np.linalg.norm(est[1][:3, 3]) / np.linalg.norm(gt_rel[1][:3, 3])
+    assert np.abs(est[:, :3, 3] - s0 * gt_rel[:, :3, 3]).max() < 1e-4
+    rows = read_windows_csv(write_windows_csv(tmp_path / "windows.csv", res.windows))
+    row5 = next(r for r in rows if r["new_frame"] == "5")
+    assert "by 6.00 deg" in row5["failure"] and row5["status"] == "relocalised"
+
+
 def test_engine_with_too_few_placeable_frames_is_an_input_error(tmp_path):
     frames, truth, K = _frames(3)
     pred = FakeMonoPredictor(truth, K, fail_frames={0, 1, 2}, reloc_ok=False)
@@ -203,6 +260,9 @@ def test_icp_accepts_a_small_offset_and_rejects_garbage():
     res = refine_icp(source, target, init, conf)
     assert res.accepted, res.reason
     assert np.linalg.norm(res.world_from_cam[:3, 3] - T[:3, 3]) < 0.01
+    # already aligned (zero residual): whatever ICP reports, the pose stays where it was
+    same = refine_icp(source, target, T, conf)
+    assert np.allclose(same.world_from_cam, T, atol=1e-6)
     # garbage: random points far from any surface
     import open3d as o3d
     junk = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.default_rng(0).uniform(-5, 5, (500, 3))))
