@@ -87,7 +87,13 @@ geometry:
     depth_outlier_trunc_m: 0.07  # depth residuals above this are outliers in the geometric term
     depth_huber_delta_m: 0.05  # Huber delta of the geometric term
     intensity_huber_delta: 0.1  # Huber delta of the photometric term (0..1)
-    feature_init: true  # when odometry fails from the default start (wide baseline), retry from an ORB + 3D RANSAC pose
+    feature_init: true  # also estimate each pair from SIFT + PnP-RANSAC (wide baselines) and start odometry from it
+    feature_count: 1500  # SIFT keypoints per frame of the feature pose
+    feature_ratio: 0.8  # Lowe ratio test of the SIFT matches
+    pnp_px: 2.0  # PnP-RANSAC reprojection threshold (px, full resolution)
+    feature_min_inliers: 20  # PnP inliers needed for a feature pose
+    residual_depth_m: 0.01  # pose candidates are ranked by median depth residual / this + median grey residual / residual_intensity
+    residual_intensity: 0.02  # grey scale (0..1) of the candidate ranking
     direct_pairs: true  # also align the window's first frame directly with each later frame (initialised by the chain of consecutive pairs); off = chain the consecutive pairs only
     min_fitness: 0.3  # odometry fitness (inlier fraction) below this -> PredictorFailure
     max_translation_m: 0.5  # a relative motion larger than this between two keyframes -> PredictorFailure
@@ -101,6 +107,7 @@ geometry:
     max_candidates: 3  # candidates verified per keyframe
     skip_after_loop: 5  # after an accepted loop, skip this many keyframes before verifying again (bounds the cost)
     max_loops: 200  # verified loop edges at most
+    max_graph_nodes: 300  # optimise the pose graph on at most this many anchor keyframes (Open3D's solver is dense: memory grows with the square of the node count); the others follow their anchor
     orb_features: 1000  # ORB keypoints per keyframe for verification
     min_inliers: 25  # 3D-3D RANSAC inliers needed to accept a loop
     ransac_threshold_m: 0.04  # RANSAC inlier distance (3D)
@@ -120,8 +127,14 @@ geometry:
   icp_max_rmse_m: 0.03  # ICP refinement with a larger inlier RMSE is rejected
   icp_max_correction_m: 0.1  # ICP refinement moving the predicted pose further than this is rejected (divergence)
   icp_max_correction_deg: 5.0  # ICP refinement rotating the predicted pose more than this is rejected (divergence)
+  icp_min_improvement: 0.1  # ICP refinement is accepted only when it lowers the truncated squared residual (inliers: their distance, outliers: the correspondence radius) by at least this fraction of its value at the predicted pose
   relocalise_keyframes: 4  # after a failed window, try to re-localise the new keyframe against this many recent keyframes before starting a new segment
   scale_min_pixels: 500  # non-metric predictors: shared-frame pixels with valid depth needed to estimate a window's scale
+  scale_source: auto  # non-metric predictors: per-window scale from the shared frames' depth ratio (confident pixels valid in both), from the ratio of the shared relative translation, or auto (translation ratio when the shared baseline is long enough and agrees with the depth ratio, else the depth ratio)
+  scale_max_disagreement: 0.25  # non-metric predictors: depth and translation scale ratios differing by more than this (relative) make the window inconsistent (PredictorFailure: the keyframe is re-localised)
+  scale_min_baseline_m: 0.05  # non-metric predictors: shared baseline (world units) below which the translation ratio is not used
+  shared_max_rotation_deg: 3.0  # non-metric predictors: a window whose relative rotation between the shared frames differs from the stored one by more than this fails (re-localised)
+  anchor: last  # non-metric predictors: place the new frame from the mean of the shared frames' candidates, or relative to the most recent shared frame (metric predictors always use the mean)
   tsdf_trunc_voxels: 4.0  # TSDF truncation distance in voxels
   num_threads: 1  # OpenMP threads of Open3D (set before it is imported; on a shared 2-core box 1 is fastest)
 

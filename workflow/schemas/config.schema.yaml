@@ -307,8 +307,27 @@ properties:
             description: Huber delta of the photometric term (0..1)
           feature_init:
             type: boolean
-            description: when odometry fails from the default start (wide baseline),
-              retry from an ORB + 3D RANSAC pose
+            description: also estimate each pair from SIFT + PnP-RANSAC (wide baselines)
+              and start odometry from it
+          feature_count:
+            type: integer
+            description: SIFT keypoints per frame of the feature pose
+          feature_ratio:
+            type: number
+            description: Lowe ratio test of the SIFT matches
+          pnp_px:
+            type: number
+            description: PnP-RANSAC reprojection threshold (px, full resolution)
+          feature_min_inliers:
+            type: integer
+            description: PnP inliers needed for a feature pose
+          residual_depth_m:
+            type: number
+            description: pose candidates are ranked by median depth residual / this
+              + median grey residual / residual_intensity
+          residual_intensity:
+            type: number
+            description: grey scale (0..1) of the candidate ranking
           direct_pairs:
             type: boolean
             description: also align the window's first frame directly with each later
@@ -360,6 +379,11 @@ properties:
           max_loops:
             type: integer
             description: verified loop edges at most
+          max_graph_nodes:
+            type: integer
+            description: 'optimise the pose graph on at most this many anchor keyframes
+              (Open3D''s solver is dense: memory grows with the square of the node
+              count); the others follow their anchor'
           orb_features:
             type: integer
             description: ORB keypoints per keyframe for verification
@@ -434,6 +458,11 @@ properties:
         type: number
         description: ICP refinement rotating the predicted pose more than this is
           rejected (divergence)
+      icp_min_improvement:
+        type: number
+        description: 'ICP refinement is accepted only when it lowers the truncated
+          squared residual (inliers: their distance, outliers: the correspondence
+          radius) by at least this fraction of its value at the predicted pose'
       relocalise_keyframes:
         type: integer
         description: after a failed window, try to re-localise the new keyframe against
@@ -442,6 +471,35 @@ properties:
         type: integer
         description: 'non-metric predictors: shared-frame pixels with valid depth
           needed to estimate a window''s scale'
+      scale_source:
+        enum:
+        - auto
+        - depth_ratio
+        - translation_ratio
+        description: 'non-metric predictors: per-window scale from the shared frames''
+          depth ratio (confident pixels valid in both), from the ratio of the shared
+          relative translation, or auto (translation ratio when the shared baseline
+          is long enough and agrees with the depth ratio, else the depth ratio)'
+      scale_max_disagreement:
+        type: number
+        description: 'non-metric predictors: depth and translation scale ratios differing
+          by more than this (relative) make the window inconsistent (PredictorFailure:
+          the keyframe is re-localised)'
+      scale_min_baseline_m:
+        type: number
+        description: 'non-metric predictors: shared baseline (world units) below which
+          the translation ratio is not used'
+      shared_max_rotation_deg:
+        type: number
+        description: 'non-metric predictors: a window whose relative rotation between
+          the shared frames differs from the stored one by more than this fails (re-localised)'
+      anchor:
+        enum:
+        - mean
+        - last
+        description: 'non-metric predictors: place the new frame from the mean of
+          the shared frames'' candidates, or relative to the most recent shared frame
+          (metric predictors always use the mean)'
       tsdf_trunc_voxels:
         type: number
         description: TSDF truncation distance in voxels
