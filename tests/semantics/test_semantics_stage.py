@@ -42,9 +42,13 @@ def test_room_with_oracle_detections(room, tmp_path):
     assert total == sum(x["num_points"] for x in objs["objects"])
     assert len(list((out / "overlays").glob("*.png"))) == conf.overlays
     # every fused chair sits where the GT chair is (within 10 cm)
-    gt_chairs = sorted(b.center[:2] for b in ROOM if b.cls == "chair")
-    got = sorted(tuple(o["obb"]["center"][:2]) for o in objs["objects"] if o["class"] == "chair")
-    np.testing.assert_allclose(got, gt_chairs, atol=0.1)
+    # (matched by distance: sorting centres that tie in x to 1e-6 would pair them at random)
+    gt_chairs = np.array([b.center[:2] for b in ROOM if b.cls == "chair"])
+    got = np.array([o["obb"]["center"][:2] for o in objs["objects"] if o["class"] == "chair"])
+    assert got.shape == gt_chairs.shape
+    dist = np.linalg.norm(got[:, None, :] - gt_chairs[None, :, :], axis=2)
+    assert sorted(dist.argmin(axis=1).tolist()) == list(range(len(gt_chairs)))
+    assert dist.min(axis=1).max() < 0.1
 
 
 def test_keyframe_without_depth_is_skipped_with_a_reason(tmp_path):
