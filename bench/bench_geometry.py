@@ -9,7 +9,8 @@ Every run is a fresh subprocess (``--child``) calling :func:`gasmap.geometry.sta
 closure + fusion + COLMAP export, without evaluation) and per stage, ATE, completion, peak RSS.  Cost vs
 sequence length uses prefixes (100, 300, 1000 frames) of one synthetic sequence
 (``gasmap synth OUT --frames 1000``): time per keyframe and peak RSS should stay flat.
-Run it on an otherwise idle machine; on a shared one the numbers only compare within one run.
+Run it on an otherwise idle machine; on a shared one compare the CPU columns (process CPU seconds of
+the stage, ``cpu_seconds`` in metrics.json): wall-clock numbers only compare within one run.
 """
 
 from __future__ import annotations
@@ -59,7 +60,9 @@ def bench(name: str, scene: dict, n: int, stride: int, conf: dict) -> dict:
 
 def table(rows: list[dict]) -> None:
     cols = [("name", "{}"), ("keyframes", "{}"), ("keyframes_per_s", "{:.2f}"), ("frontend_keyframes_per_s", "{:.2f}"),
+            ("keyframes_per_cpu_s", "{:.2f}"), ("frontend_keyframes_per_cpu_s", "{:.2f}"),
             ("s/kf frontend", "{:.3f}"), ("s/kf loop", "{:.3f}"), ("s/kf fusion", "{:.3f}"),
+            ("cpu s/kf frontend", "{:.3f}"), ("cpu s/kf loop", "{:.3f}"), ("cpu s/kf fusion", "{:.3f}"),
             ("ate_rmse_before_loop_m", "{:.4f}"), ("ate_rmse_m", "{:.4f}"), ("recon_completion_ratio_5cm", "{:.3f}"),
             ("rss frontend", "{:.0f}"), ("rss loop", "{:.0f}"), ("rss fusion", "{:.0f}"), ("peak_rss_mb", "{:.0f}")]
     for r in rows:
@@ -68,6 +71,9 @@ def table(rows: list[dict]) -> None:
         r["s/kf frontend"] = s.get("frontend", float("nan")) / k
         r["s/kf loop"] = s.get("loop_closure", float("nan")) / k
         r["s/kf fusion"] = s.get("fusion", float("nan")) / k
+        c = r.get("cpu_seconds", {})
+        for part, key in (("frontend", "frontend"), ("loop", "loop_closure"), ("fusion", "fusion")):
+            r[f"cpu s/kf {part}"] = c.get(key, float("nan")) / k
         rss = r.get("peak_rss_mb_after", {})
         r["rss frontend"], r["rss loop"], r["rss fusion"] = (rss.get("frontend"), rss.get("loop_closure"),
                                                               rss.get("fusion"))

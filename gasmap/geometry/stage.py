@@ -19,6 +19,11 @@ every frame; the synthetic scenes, 2.9 cm / 1.2° per frame: every frame).  With
 ``subsample.stride: 10`` the odometry fails its checks on both and the run ends in dropped frames and
 segments (reported, never silently wrong); use ``subsample.stride: 1``–``2`` for geometry.
 
+Timing (metrics.json): ``seconds`` (wall) and ``cpu_seconds`` (process CPU, all threads) per part;
+``keyframes_per_s`` is over the stage's wall time (front end, loop closure, fusion, COLMAP export, including
+importing Open3D; not the evaluation), ``keyframes_per_cpu_s`` over its CPU time, the number to compare
+on a shared machine.
+
 Evaluation (metrics.json): ATE/RPE after and before loop closure (:mod:`gasmap.eval.trajectory`); the map
 (``map.ply``) brought into the GT frame with ``gt_from_world`` (SE(3) for metric predictors, Sim(3)
 otherwise) and compared with a reference (:mod:`gasmap.eval.recon`): the visible part of
@@ -189,7 +194,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
     set_threads(conf.num_threads)
     out = Path(out)
     frames_csv = Path(frames_csv)
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     seq = scene.open()
     rows = read_frames_csv(frames_csv)
     infos = _select(seq, rows, frames_csv)
@@ -202,31 +207,35 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
     K = intr.K if intr is not None else None
     log.info("geometry: %s, %d keyframes, predictor %s", scene.scene, len(infos), name)
     seconds: dict[str, float] = {}
+    cpu: dict[str, float] = {}   # process CPU seconds (all threads): comparable on a shared machine
 
     with staged_dir(out) as tmp:
         work = tmp / "_work"
         descriptors: list[np.ndarray] = []
         engine = TripletEngine(predictor, conf, work / "keyframes", K,
                                on_keyframe=lambda fr, rec, d, K_: descriptors.append(global_descriptor(fr.color)))
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = engine.run((seq.load(i) for i in infos), total=len(infos))
         seconds["frontend"] = time.perf_counter() - t0
+        cpu["frontend"] = time.process_time() - c0
         rss = {"frontend": _peak_rss_mb()}
         seconds.update({f"frontend_{k}": v for k, v in res.seconds.items()})
         before = np.stack([k.world_from_cam for k in res.keyframes])
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         loop_info: dict = {"loop_closure": bool(conf.loop_closure)}
         after = before
         if conf.loop_closure:
             after, li = close_loops(res.keyframes, res.edges, np.stack(descriptors), conf)
             loop_info.update(li)
         seconds["loop_closure"] = time.perf_counter() - t0
+        cpu["loop_closure"] = time.process_time() - c0
         rss["loop_closure"] = _peak_rss_mb()
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fused = fuse([k.path for k in res.keyframes], after, tmp, conf)
         seconds["fusion"] = time.perf_counter() - t0
+        cpu["fusion"] = time.process_time() - c0
         rss["fusion"] = _peak_rss_mb()
         shutil.rmtree(work, ignore_errors=True)
 
@@ -239,10 +248,12 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
                  frame_index=frame_index)
         write_windows_csv(tmp / "windows.csv", res.windows)
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         colmap_status = _write_colmap(tmp / "colmap", seq, infos, res.keyframes, cam_from_world, fused, K)
         seconds["colmap_export"] = time.perf_counter() - t0
+        cpu["colmap_export"] = time.process_time() - c0
         seconds["total_geometry"] = time.perf_counter() - t_start
+        cpu["total_geometry"] = time.process_time() - c_start
 
         kf_infos = [seq.infos[k.frame_index] for k in res.keyframes]
         t0 = time.perf_counter()
@@ -259,6 +270,8 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
             "frames_listed": len(infos), "keyframes": n_kf,
             "keyframes_per_s": n_kf / max(seconds["total_geometry"], 1e-9),
             "frontend_keyframes_per_s": n_kf / max(seconds["frontend"], 1e-9),
+            "keyframes_per_cpu_s": n_kf / max(cpu["total_geometry"], 1e-9),
+            "frontend_keyframes_per_cpu_s": n_kf / max(cpu["frontend"], 1e-9),
             "failures": res.failures,
             "dropped": sum(1 for w in res.windows if w.status == "dropped"),
             "relocalised": sum(1 for w in res.windows if w.status == "relocalised"),
@@ -269,6 +282,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
             **{k: v for k, v in loop_info.items() if k != "loops"},
             **evaluation,
             "seconds": seconds,
+            "cpu_seconds": cpu,
             "peak_rss_mb_after": rss,
         }
         if hasattr(predictor, "stats"):
