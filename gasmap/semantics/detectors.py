@@ -30,7 +30,7 @@ import numpy as np
 
 from gasmap.errors import ConfigError, DependencyError, InputError
 from gasmap.semantics.config import SemanticsConfig
-from gasmap.semantics.labels import class_name, keep_class
+from gasmap.semantics.labels import COCO_LABELS, class_name, keep_class
 
 log = logging.getLogger(__name__)
 
@@ -209,8 +209,68 @@ class SSDCocoDetector(Detector):
 # ----------------------------------------------------------------------------------------------
 # frcnn (optional: torchvision + a local weights file)
 
+#: where users get the extras (torch/torchvision pair, checkpoints); named in error messages
+TORCH_EXTRAS_DOC = "docs/TORCH_EXTRAS.md"
+#: torchvision's COCO Faster R-CNN R50-FPN weights (the file its model zoo downloads)
+FRCNN_WEIGHTS_FILE = "fasterrcnn_resnet50_fpn_coco-258fb6c6.pth"
+
+
+def torch_device(torch, name: str):
+    """``semantics.device`` as a ``torch.device``; a device this torch build cannot use is an error."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise ConfigError(f"semantics.device: {name!r} is not a torch device (use cpu, cuda or cuda:N)") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise DependencyError(f"semantics.device={name}: torch {torch.__version__} sees no CUDA device "
+                              "(set semantics.device=cpu)")
+    return device
+
+
+def load_state_dict_file(torch, path: Path, key: str) -> dict:
+    """A checkpoint's tensors, read with ``weights_only=True`` onto the CPU (a checkpoint saved on a GPU
+    loads on a CPU-only machine).  ``{"model": ...}`` / ``{"state_dict": ...}`` wrappers are unwrapped.
+
+    ``key`` is the config key that names ``path`` (for the error message).
+    """
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # UnpicklingError (not plain tensors), zip/EOF errors (truncated download)
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise DependencyError(f"{path}: cannot read it as a PyTorch state dict with weights_only=True "
+                              f"({first}); set {key} to the original checkpoint file") from None
+    for wrapper in ("model", "state_dict"):
+        if isinstance(state, dict) and isinstance(state.get(wrapper), dict):
+            state = state[wrapper]
+    if not isinstance(state, dict) or not all(isinstance(k, str) for k in state):
+        raise DependencyError(f"{path}: not a state dict (a mapping of parameter names to tensors); "
+                              f"set {key} to the original checkpoint file")
+    return state
+
+
+def load_weights(model, state: dict, path: Path, key: str, what: str) -> None:
+    """Load ``state`` into ``model``, every parameter accounted for; a mismatch is one line naming ``key``."""
+    try:
+        result = model.load_state_dict(state, strict=False)
+    except RuntimeError as exc:  # shapes differ (another variant of the architecture)
+        n = str(exc).count("size mismatch")
+        raise DependencyError(f"{path}: {n} tensor(s) have the wrong shape for {what}; set {key} to a "
+                              f"{what} checkpoint") from None
+    missing, unexpected = list(result.missing_keys), list(result.unexpected_keys)
+    if missing or unexpected:
+        eg = "; ".join(f"{len(keys)} {kind}, e.g. {keys[0]}" for kind, keys in
+                       (("missing", missing), ("unexpected", unexpected)) if keys)
+        raise DependencyError(f"{path}: not a {what} checkpoint ({eg}); set {key} to a {what} checkpoint")
+
+
 class FasterRCNNDetector(Detector):
-    """torchvision Faster R-CNN R50-FPN (COCO, 91 outputs) from ``semantics.frcnn_weights``."""
+    """torchvision Faster R-CNN R50-FPN (COCO, 91 outputs) from ``semantics.frcnn_weights``.
+
+    The model's label ``c`` is the COCO category id ``c`` of the 90-id label map (torchvision's 91 outputs
+    are background + ids 1..90, the 10 ids COCO left unused included as "N/A"), so labels map to names
+    with :func:`gasmap.semantics.labels.class_name` directly.  Boxes come back ``xyxy`` in pixels of the
+    input image (torchvision resizes internally to a shorter side of 800 and scales the boxes back).
+    """
 
     name = "frcnn"
 
@@ -220,34 +280,41 @@ class FasterRCNNDetector(Detector):
             import torch
             from torchvision.models.detection import fasterrcnn_resnet50_fpn
         except ImportError as exc:
-            raise DependencyError(f"detector frcnn needs torchvision ({exc}); it is not installable next to "
-                                  "this torch build: use semantics.detector=ssd_coco") from None
+            raise DependencyError(f"detector frcnn needs torchvision ({exc}); it does not install next to the "
+                                  f"project's torch: see {TORCH_EXTRAS_DOC}, or use semantics.detector="
+                                  "ssd_coco") from None
         self.torch = torch
-        model = fasterrcnn_resnet50_fpn(weights=None, weights_backbone=None, num_classes=91)
+        path = None
         if conf.frcnn_weights:
             path = Path(conf.frcnn_weights)
             if not path.is_file():
                 raise DependencyError(f"{path}: Faster R-CNN weights not found (set semantics.frcnn_weights to "
-                                      "a local fasterrcnn_resnet50_fpn_coco .pth file)")
-            state = torch.load(path, map_location="cpu", weights_only=True)
-            if isinstance(state, dict) and "model" in state:
-                state = state["model"]
-            model.load_state_dict(state)
+                                      f"a local {FRCNN_WEIGHTS_FILE}, see {TORCH_EXTRAS_DOC})")
         elif not allow_random_weights:
-            raise DependencyError("detector frcnn needs semantics.frcnn_weights (a local "
-                                  "fasterrcnn_resnet50_fpn_coco .pth file); nothing is downloaded")
-        self.model = model.eval().to(conf.device)
+            raise DependencyError(f"detector frcnn needs semantics.frcnn_weights (a local {FRCNN_WEIGHTS_FILE}, "
+                                  f"see {TORCH_EXTRAS_DOC}); nothing is downloaded")
+        self.device = torch_device(torch, conf.device)
+        # torchvision drops boxes below box_score_thresh (default 0.05) before its NMS and keeps the
+        # best 100: use the stage's own threshold so min_score < 0.05 is not silently raised
+        model = fasterrcnn_resnet50_fpn(weights=None, weights_backbone=None, num_classes=91,
+                                        box_score_thresh=conf.min_score)
+        if path is not None:
+            state = load_state_dict_file(torch, path, "semantics.frcnn_weights")
+            load_weights(model, state, path, "semantics.frcnn_weights", "fasterrcnn_resnet50_fpn (COCO, 91 classes)")
+        self.model = model.eval().to(self.device)
 
     def _detect(self, color: np.ndarray, frame_index: int) -> list[Detection]:
         torch = self.torch
-        x = torch.from_numpy(color).permute(2, 0, 1).float().div(255.0).to(self.conf.device)
+        # C×H×W float32 RGB in [0, 1]; the model normalises with the ImageNet mean/std itself
+        x = torch.from_numpy(np.ascontiguousarray(color)).permute(2, 0, 1).to(self.device, torch.float32) / 255.0
         with torch.inference_mode():
             out = self.model([x])[0]
-        boxes = out["boxes"].cpu().numpy()
+        boxes = out["boxes"].cpu().numpy().astype(np.float64)
         labels = out["labels"].cpu().numpy()
         scores = out["scores"].cpu().numpy()
-        return [Detection(b.astype(np.float64), class_name(int(c)), int(c), float(s))
-                for b, c, s in zip(boxes, labels, scores)]
+        # the unused ids ("N/A") were never trained: a box there carries no class
+        return [Detection(b, class_name(int(c)), int(c), float(s))
+                for b, c, s in zip(boxes, labels, scores) if int(c) in COCO_LABELS]
 
 
 # ----------------------------------------------------------------------------------------------

@@ -290,41 +290,77 @@ class DepthGrabCutSegmenter(Segmenter):
         return keep[labels]
 
 
+#: width of SAM's ViT patch embedding -> model type (how a checkpoint says which ViT it is)
+SAM_TYPE_BY_WIDTH = {768: "vit_b", 1024: "vit_l", 1280: "vit_h"}
+#: the official checkpoints (facebookresearch/segment-anything)
+SAM_CHECKPOINTS = {"vit_b": "sam_vit_b_01ec64.pth", "vit_l": "sam_vit_l_0b3195.pth",
+                   "vit_h": "sam_vit_h_4b8939.pth"}
+
+
+def sam_type_of(state: dict) -> str | None:
+    """``vit_b`` / ``vit_l`` / ``vit_h`` from a SAM state dict's patch embedding (None if unknown)."""
+    w = state.get("image_encoder.patch_embed.proj.weight")
+    return SAM_TYPE_BY_WIDTH.get(int(w.shape[0])) if w is not None and hasattr(w, "shape") else None
+
+
 class SAMSegmenter(Segmenter):
-    """Segment Anything with a local checkpoint; one embedding per frame, one mask per box."""
+    """Segment Anything with a local checkpoint; one image embedding per frame, all boxes of the frame
+    decoded in one batch.
+
+    Each box gets SAM's single-mask output (``multimask_output=False``): SAM's authors use it for box
+    prompts, which are not ambiguous; the three-mask output is meant for single points.
+    """
 
     name = "sam"
 
     def __init__(self, conf: SemanticsConfig):
         super().__init__(conf)
+        from gasmap.semantics.detectors import (TORCH_EXTRAS_DOC, load_state_dict_file, load_weights,
+                                                torch_device)
         try:
+            import torch
             from segment_anything import SamPredictor, sam_model_registry
         except ImportError as exc:
             raise DependencyError(f"segmenter sam needs the segment_anything package ({exc}); it imports "
-                                  "torchvision, which is not installable here: use semantics.segmenter="
-                                  "depth_grabcut") from None
+                                  f"torchvision, which does not install next to the project's torch: see "
+                                  f"{TORCH_EXTRAS_DOC}, or use semantics.segmenter=depth_grabcut") from None
+        model_type = "vit_h" if conf.sam_model_type == "default" else conf.sam_model_type
+        if model_type not in SAM_CHECKPOINTS:
+            raise ConfigError(f"semantics.sam_model_type: {conf.sam_model_type!r} is not one of "
+                              f"{', '.join(SAM_CHECKPOINTS)}")
         if not conf.sam_checkpoint:
-            raise DependencyError("segmenter sam needs semantics.sam_checkpoint (a local sam_vit_*.pth file)")
+            raise DependencyError(f"segmenter sam needs semantics.sam_checkpoint (a local "
+                                  f"{SAM_CHECKPOINTS[model_type]}, see {TORCH_EXTRAS_DOC}); nothing is downloaded")
         path = Path(conf.sam_checkpoint)
         if not path.is_file():
-            raise DependencyError(f"{path}: SAM checkpoint not found (set semantics.sam_checkpoint)")
-        if conf.sam_model_type not in sam_model_registry:
-            raise ConfigError(f"semantics.sam_model_type: {conf.sam_model_type!r} is not one of "
-                              f"{', '.join(sam_model_registry)}")
-        model = sam_model_registry[conf.sam_model_type](checkpoint=str(path)).to(conf.device)
-        self.predictor = SamPredictor(model)
+            raise DependencyError(f"{path}: SAM checkpoint not found (set semantics.sam_checkpoint to a local "
+                                  f"{SAM_CHECKPOINTS[model_type]}, see {TORCH_EXTRAS_DOC})")
+        self.torch = torch
+        device = torch_device(torch, conf.device)
+        # segment_anything's own loader calls torch.load without map_location; load the tensors here
+        # (weights_only, onto the CPU) and check the ViT size before building a model of the wrong one
+        state = load_state_dict_file(torch, path, "semantics.sam_checkpoint")
+        found = sam_type_of(state)
+        if found is not None and found != model_type:
+            raise ConfigError(f"{path}: this is a SAM {found} checkpoint but semantics.sam_model_type is "
+                              f"{conf.sam_model_type} (set semantics.sam_model_type={found})")
+        model = sam_model_registry[model_type](checkpoint=None)
+        load_weights(model, state, path, "semantics.sam_checkpoint", f"SAM {model_type}")
+        self.predictor = SamPredictor(model.eval().to(device))
 
     def segment(self, color, depth_m, detections, background=None):
         H, W = color.shape[:2]
         if not detections:
             return []
-        self.predictor.set_image(color)  # RGB, one embedding for every box of the frame
-        masks = []
-        for det in detections:
-            m, _, _ = self.predictor.predict(box=np.asarray(det.box_xyxy, dtype=np.float32),
-                                             multimask_output=False)
-            masks.append(np.asarray(m[0], dtype=bool).reshape(H, W))
-        return masks
+        torch = self.torch
+        self.predictor.set_image(np.ascontiguousarray(color), image_format="RGB")  # one embedding per frame
+        boxes = torch.as_tensor(np.stack([d.box_xyxy for d in detections]), dtype=torch.float32,
+                                device=self.predictor.device)
+        boxes = self.predictor.transform.apply_boxes_torch(boxes, (H, W))  # to SAM's 1024-px input frame
+        with torch.inference_mode():
+            masks, _, _ = self.predictor.predict_torch(None, None, boxes=boxes, multimask_output=False)
+        masks = masks[:, 0].cpu().numpy()  # B×H×W bool at the input image's size
+        return [np.asarray(m, dtype=bool) for m in masks]
 
 
 SEGMENTERS: dict[str, str] = {

@@ -1,19 +1,14 @@
-"""Detectors: the COCO label map, ssd_coco on a real SUN3D frame, oracle boxes from masks, filters,
-optional backends and malformed input."""
-
-import importlib.util
+"""Detectors: the COCO label map, ssd_coco on a real SUN3D frame, oracle boxes from masks, filters
+and malformed input (frcnn and sam: test_torch_backends.py)."""
 
 import numpy as np
 import pytest
 
-from gasmap.errors import ConfigError, DependencyError, InputError
+from gasmap.errors import ConfigError, InputError
 from gasmap.semantics.config import SemanticsConfig
 from gasmap.semantics.detectors import (Detection, Detector, box_iou, detections_from_masks, get_detector,
                                         nms, resolve_detector_name, ssd_model_files, tile_grid)
 from gasmap.semantics.labels import COCO_LABELS, canonical, class_name, coco_id, keep_class
-
-HAS_TORCHVISION = importlib.util.find_spec("torchvision") is not None
-HAS_SAM = importlib.util.find_spec("segment_anything") is not None
 
 
 def test_label_map_and_synonyms():
@@ -102,28 +97,3 @@ def test_ssd_finds_the_chair_in_a_real_sun3d_frame(sun3d_fragment):
     x0, y0, x1, y1 = chairs[0].box_xyxy
     assert 60 < x0 < 110 and 215 < x1 < 265 and 100 < y0 < 150 and 340 < y1 < 390
     assert all(d.score >= 0.5 for d in dets)
-
-
-@pytest.mark.skipif(HAS_TORCHVISION, reason="torchvision is installed")
-def test_frcnn_without_torchvision_is_a_dependency_error():
-    with pytest.raises(DependencyError, match="torchvision"):
-        get_detector("frcnn", SemanticsConfig(frcnn_weights="/nonexistent.pth"))
-
-
-@pytest.mark.skipif(not HAS_TORCHVISION, reason="torchvision not importable next to this torch")
-def test_frcnn_random_weights_runs_and_missing_weights_fail():
-    from gasmap.semantics.detectors import FasterRCNNDetector
-    with pytest.raises(DependencyError, match="frcnn_weights"):
-        get_detector("frcnn", SemanticsConfig())
-    with pytest.raises(DependencyError, match="not found"):
-        get_detector("frcnn", SemanticsConfig(frcnn_weights="/nonexistent.pth"))
-    det = FasterRCNNDetector(SemanticsConfig(min_score=0.0, classes=()), allow_random_weights=True)
-    out = det.detect(np.zeros((64, 64, 3), np.uint8))
-    assert isinstance(out, list)
-
-
-@pytest.mark.skipif(HAS_SAM, reason="segment_anything is installed")
-def test_sam_without_package_is_a_dependency_error():
-    from gasmap.semantics.segmenters import get_segmenter
-    with pytest.raises(DependencyError, match="segment_anything"):
-        get_segmenter("sam", SemanticsConfig(sam_checkpoint="/nonexistent.pth"))
