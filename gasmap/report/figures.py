@@ -83,76 +83,143 @@ def coverage_grid(ref_xy: np.ndarray, covered: np.ndarray, cell_m: float,
     return frac.reshape(shape[1], shape[0]), (lo[0], lo[0] + shape[0] * cell_m, lo[1], lo[1] + shape[1] * cell_m)
 
 
-def completion_figure(ratios: dict[str, float | None], reasons: dict[str, str],
-                      coverage: dict[str, tuple[np.ndarray, np.ndarray]], threshold_m: float,
-                      reference_label: str, dpi: int = 110) -> bytes:
-    """Bar chart of the completion ratio per method, then one top-down coverage map per method.
+def _factor_headline(ratios: dict[str, float | None]) -> str:
+    """"gasmap covers 4.0× as much of the reference as the ORB baseline" (or "" when not computable)."""
+    g, o = ratios.get("gasmap"), ratios.get("orb_baseline")
+    if g is None or o is None:
+        return ""
+    if o <= 0:
+        return f"gasmap covers {100 * g:.0f}% of the reference, the ORB baseline none of it"
+    return f"gasmap covers {g / o:.1f}× as much of the reference as the ORB baseline ({100 * g:.0f}% vs {100 * o:.0f}%)"
 
-    ``coverage[name] = (ref_xy N×2, covered N bool)`` over all reference points; each map cell
-    (``threshold_m`` wide) is coloured by the share of its reference points that the method covers
-    (green: all, red: none).  Methods without a map get a panel that says why.
-    """
-    plt = _plt()
-    names = list(ratios)
-    lo = hi = None
-    aspect = 1.0
-    if coverage:
-        xy = next(iter(coverage.values()))[0]
-        lo, hi = xy.min(0), xy.max(0)
-        aspect = float((hi - lo)[1] / max((hi - lo)[0], 1e-6))
-    wide = aspect < 0.7
-    if wide:   # a wide scene: maps stacked in one column beside the bars, each as wide as possible
-        map_h = max(1.3, 5.6 * aspect)
-        fig = plt.figure(figsize=(11.5, max(4.6, len(names) * (map_h + 0.7))))
-        outer = fig.add_gridspec(1, 3, width_ratios=[1, 2.3, 0.05], wspace=0.22)
-        ax = fig.add_subplot(outer[0, 0])
-        inner = outer[0, 1].subgridspec(len(names), 1, hspace=0.45)
-        map_axes = [fig.add_subplot(inner[k, 0]) for k in range(len(names))]
-        cax_spec = outer[0, 2]
-    else:
-        fig = plt.figure(figsize=(4.0 + 3.7 * len(names), 4.6))
-        gs = fig.add_gridspec(1, 2 + len(names), width_ratios=[1.2] + [1] * len(names) + [0.06], wspace=0.28)
-        ax = fig.add_subplot(gs[0, 0])
-        map_axes = [fig.add_subplot(gs[0, 1 + k]) for k in range(len(names))]
-        cax_spec = gs[0, -1]
-    vals = [100 * ratios[n] if ratios[n] is not None else 0.0 for n in names]
-    bars = ax.bar(range(len(names)), vals, color=[COLORS.get(n, "grey") for n in names])
-    for b, n in zip(bars, names):
-        text = f"{100 * ratios[n]:.1f}%" if ratios[n] is not None else "n/a"
-        ax.text(b.get_x() + b.get_width() / 2, b.get_height() + 1.5, text, ha="center", va="bottom",
-                fontsize=11, fontweight="bold")
+
+def _value_bars(ax, names, values, fmt, ylabel, title, top=None):
+    vals = [v if v is not None else 0.0 for v in values]
+    bars = ax.bar(range(len(names)), vals, color=[COLORS.get(n, "grey") for n in names], width=0.7)
+    top = top if top is not None else max([v for v in vals if v] + [1e-9]) * 1.25
+    for b, v in zip(bars, values):
+        ax.text(b.get_x() + b.get_width() / 2, (v or 0) + 0.02 * top, fmt(v) if v is not None else "n/a",
+                ha="center", va="bottom", fontsize=11, fontweight="bold")
     ax.set_xticks(range(len(names)))
     ax.set_xticklabels([LABELS.get(n, n).replace(" (", "\n(") for n in names], fontsize=8)
-    ax.set_ylim(0, 112)
-    ax.set_ylabel(f"reference points within {threshold_m * 100:.0f} cm of the map (%)")
-    ax.set_title(f"Completion ratio at {threshold_m * 100:.0f} cm (higher is better)", fontsize=10)
+    ax.set_ylim(0, top)
+    ax.set_ylabel(ylabel, fontsize=9)
+    ax.set_title(title, fontsize=10)
     ax.grid(axis="y", alpha=0.3)
-    im = None
-    for k, n in enumerate(names):
-        a = map_axes[k]
-        a.set_title(f"{LABELS.get(n, n)}: coverage", fontsize=10, color=COLORS.get(n, "black"))
+
+
+def completion_figure(ratios: dict[str, float | None], reasons: dict[str, str],
+                      coverage: dict[str, tuple[np.ndarray, np.ndarray]], threshold_m: float,
+                      reference_label: str, dpi: int = 110, accuracy: dict[str, float | None] | None = None,
+                      distances: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+                      max_distance_m: float = 0.10) -> bytes:
+    """gasmap vs the baselines at a glance: bars on top, top-down maps below, all on the same axes.
+
+    * Top: the completion ratio at ``threshold_m`` per method (higher is better) and, when ``accuracy`` is
+      given, the mean distance map → reference (lower is better); the title gives gasmap's factor over the
+      ORB baseline.
+    * Below, one row per method: left, the reference seen from above (``coverage[name] = (ref_xy N×2,
+      covered N bool)``), each ``threshold_m`` cell coloured by the share of its points the method covers
+      (green: all, red: none); right (when ``distances`` is given), the method's own map points
+      (``distances[name] = (map_xy M×2, distance to the reference M)``) over the reference in light grey,
+      coloured by their distance to the reference, clipped at ``max_distance_m``.  Every map panel uses
+      the reference's extent, so the methods are compared on the same axes.  Methods without a map get a
+      panel that says why.
+    """
+    plt = _plt()
+    from matplotlib.colors import Normalize
+
+    names = list(ratios)
+    distances = distances or {}
+    lo = hi = None
+    ref_xy = None
+    aspect = 1.0
+    if coverage:
+        ref_xy = next(iter(coverage.values()))[0]
+        lo, hi = ref_xy.min(0), ref_xy.max(0)
+        pad = 0.03 * (hi - lo).max()
+        lo, hi = lo - pad, hi + pad
+        aspect = float((hi - lo)[1] / max((hi - lo)[0], 1e-6))
+    n_cols = 2 if distances else 1
+    map_w = 4.6 if n_cols == 2 else 6.0
+    map_h = float(np.clip(map_w * aspect, 1.6, 5.0))
+    bar_h, row_h, cbar_h, title_h = 3.0, map_h + 0.45, 0.6, 0.95
+    fig_h = title_h + bar_h + 0.6 + len(names) * row_h + cbar_h
+    fig = plt.figure(figsize=(2 * map_w + 1.0 if n_cols == 2 else map_w + 5.0, fig_h))
+    outer = fig.add_gridspec(3, 1, height_ratios=[bar_h, len(names) * row_h, cbar_h], hspace=0.6 / fig_h * 4,
+                             top=1 - title_h / fig_h, bottom=0.25 / fig_h, left=0.07, right=0.98)
+    top = outer[0].subgridspec(1, 2 if accuracy is not None else 1, wspace=0.3)
+    ax = fig.add_subplot(top[0, 0])
+    _value_bars(ax, names, [100 * ratios[n] if ratios[n] is not None else None for n in names],
+                lambda v: f"{v:.1f}%", f"reference points within {threshold_m * 100:.0f} cm (%)",
+                f"Completion at {threshold_m * 100:.0f} cm — higher is better", top=112)
+    if accuracy is not None:
+        ax2 = fig.add_subplot(top[0, 1])
+        acc = [100 * accuracy[n] if accuracy.get(n) is not None else None for n in names]
+        _value_bars(ax2, names, acc, lambda v: f"{v:.1f} cm", "mean distance map → reference (cm)",
+                    "Accuracy — lower is better")
+    grid = outer[1].subgridspec(len(names), n_cols, hspace=0.35, wspace=0.12)
+    cbars = outer[2].subgridspec(2, n_cols, height_ratios=[1.2, 1], wspace=0.25)
+    norm_d = Normalize(0, max_distance_m * 100)
+    im_cov = im_dist = None
+    for r, n in enumerate(names):
+        colour = COLORS.get(n, "black")
+        a = fig.add_subplot(grid[r, 0])
+        a.set_title(f"{LABELS.get(n, n)}: reference covered (green) / missed (red)", fontsize=9, color=colour)
         if n in coverage:
             xy, cov = coverage[n]
-            grid, extent = coverage_grid(xy, cov, threshold_m, lo, hi)
-            im = a.imshow(grid, origin="lower", extent=extent, cmap="RdYlGn", vmin=0, vmax=1,
-                          interpolation="nearest")
-            a.text(0.02, 0.98, f"{100 * cov.mean():.1f}% covered", transform=a.transAxes, va="top",
-                   fontsize=9, bbox=dict(fc="white", alpha=0.85, lw=0))
-            a.set_xlabel("floor x (m)", fontsize=8)
-            a.set_ylabel("floor y (m)", fontsize=8)
-            a.tick_params(labelsize=7)
+            g, extent = coverage_grid(xy, cov, threshold_m, lo, hi)
+            im_cov = a.imshow(g, origin="lower", extent=extent, cmap="RdYlGn", vmin=0, vmax=1,
+                              interpolation="nearest")
+            a.text(0.02, 0.97, f"{100 * cov.mean():.1f}% covered", transform=a.transAxes, va="top",
+                   fontsize=9, fontweight="bold", bbox=dict(fc="white", alpha=0.85, lw=0))
         else:
-            a.text(0.5, 0.5, "n/a\n" + _wrap(reasons.get(n, "not available")), ha="center", va="center",
-                   fontsize=8, transform=a.transAxes)
-            a.set_xticks([])
-            a.set_yticks([])
-    if im is not None:
-        cax = fig.add_subplot(cax_spec)
-        cb = fig.colorbar(im, cax=cax)
-        cb.set_label(f"share of reference points covered (≤ {threshold_m * 100:.0f} cm)", fontsize=8)
-        cb.ax.tick_params(labelsize=7)
-    fig.suptitle(f"Reference: {reference_label}", fontsize=9, y=1.0)
+            _na_panel(a, reasons.get(n, "not available"))
+        _map_axes(a, lo, hi, r == len(names) - 1)
+        if n_cols == 2:
+            a = fig.add_subplot(grid[r, 1])
+            a.set_title(f"{LABELS.get(n, n)}: its map points, coloured by error", fontsize=9, color=colour)
+            if n in distances:
+                if ref_xy is not None:
+                    a.scatter(ref_xy[:, 0], ref_xy[:, 1], s=0.2, c="#d9d9d9", lw=0, rasterized=True)
+                xy, d = distances[n]
+                order = np.argsort(-d)              # the accurate points drawn last, on top
+                size = float(np.clip(4000.0 / max(len(xy), 1), 0.5, 3.0))
+                im_dist = a.scatter(xy[order, 0], xy[order, 1], s=size, c=np.minimum(d[order], max_distance_m) * 100,
+                                    cmap="RdYlGn_r", norm=norm_d, lw=0, rasterized=True)
+                a.text(0.02, 0.97, f"{len(xy):,} points", transform=a.transAxes, va="top", fontsize=9,
+                       bbox=dict(fc="white", alpha=0.85, lw=0))
+            else:
+                _na_panel(a, reasons.get(n, "not available"))
+            _map_axes(a, lo, hi, r == len(names) - 1, ylabel=False)
+    for col, im, label, extend in ((0, im_cov, f"share of the cell's reference points covered (≤ {threshold_m * 100:.0f} cm)",
+                                     "neither"),
+                                    (1, im_dist, "distance of the map point to the reference (cm)", "max")):
+        if im is not None and col < n_cols:
+            cb = fig.colorbar(im, cax=fig.add_subplot(cbars[1, col]), orientation="horizontal", extend=extend)
+            cb.set_label(label, fontsize=8)
+            cb.ax.tick_params(labelsize=7)
+    head = _factor_headline(ratios)
+    if head:
+        fig.text(0.5, 1 - 0.12 / fig_h, head, ha="center", va="top", fontsize=12, fontweight="bold")
+    fig.text(0.5, 1 - 0.42 / fig_h, f"Reference: {reference_label}", ha="center", va="top", fontsize=9)
     return _png(fig, dpi)
+
+
+def _na_panel(a, reason: str) -> None:
+    a.text(0.5, 0.5, "n/a\n" + _wrap(reason), ha="center", va="center", fontsize=8, transform=a.transAxes)
+
+
+def _map_axes(a, lo, hi, bottom: bool, ylabel: bool = True) -> None:
+    if lo is not None:
+        a.set_xlim(lo[0], hi[0])
+        a.set_ylim(lo[1], hi[1])
+        a.set_aspect("equal")
+    if bottom:
+        a.set_xlabel("floor x (m)", fontsize=8)
+    if ylabel:
+        a.set_ylabel("floor y (m)", fontsize=8)
+    a.tick_params(labelsize=7)
 
 
 def _part_label(key: str) -> str:

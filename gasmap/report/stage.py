@@ -216,6 +216,20 @@ def coverage(ref_points: np.ndarray, pred_gt: np.ndarray, threshold_m: float) ->
     return d <= threshold_m
 
 
+def _map_distances(pred_gt: np.ndarray, ref_points: np.ndarray, up: np.ndarray, max_points: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Top-down ``(xy M×2, distance to the nearest reference point M)`` of a map (GT frame), at most
+    ``max_points`` of them (a fixed random subset) for drawing."""
+    from scipy.spatial import cKDTree
+
+    from gasmap.report.figures import top_down
+    pred = pred_gt[np.all(np.isfinite(pred_gt), axis=1)]
+    if len(pred) > max_points:
+        pred = pred[np.sort(np.random.default_rng(0).choice(len(pred), max_points, replace=False))]
+    d, _ = cKDTree(ref_points).query(pred, k=1, workers=1)
+    return top_down(pred, up), d
+
+
 def _fmt(v, key: str = "") -> str:
     if v is None:
         return "n/a"
@@ -332,6 +346,7 @@ def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfi
     # --- per-method values -------------------------------------------------------------------
     table: dict[str, dict] = {}
     cov_maps: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    dist_maps: dict[str, tuple[np.ndarray, np.ndarray]] = {}     # map points top-down, distance to the reference
     tracks: dict[str, np.ndarray] = {}
     track_notes: dict[str, str] = {}
     stage_recon: dict[str, dict] = {}
@@ -387,6 +402,7 @@ def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfi
                 na[name].pop(k, None)
             cov = coverage(ref.points, pred, conf.coverage_threshold_m)
             cov_maps[name] = (ref_xy, cov) if sub is None else (ref_xy[sub], cov[sub])
+            dist_maps[name] = _map_distances(pred, ref.points, up, conf.coverage_max_points)
         else:
             for k in RECON_KEYS:
                 if row.get(k) is not None:
@@ -417,7 +433,8 @@ def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfi
     if cov_maps or any(v is not None for v in ratios.values()):
         figs["completion"] = figures.completion_figure(
             ratios, cov_reasons, cov_maps, conf.coverage_threshold_m,
-            ref.description or f"none ({ref.reason})", conf.figure_dpi)
+            ref.description or f"none ({ref.reason})", conf.figure_dpi,
+            accuracy={n: table[n].get("recon_accuracy_m") for n in METHODS}, distances=dist_maps)
     else:
         fig_reason["completion"] = f"no completion ratio for any method ({ref.reason or 'no maps'})"
     runtime = {"gasmap": _times(methods["gasmap"].metrics), "orb_baseline": _times(methods["orb_baseline"].metrics)}
@@ -528,6 +545,15 @@ def _html_page(spec, m, table, na, figs, fig_reason, results, objs, objs_reason,
     for note in m["notes"]:
         h.note(note)
 
+    h.h2("At a glance: how much of the scene each map reconstructs, and how accurately")
+    h.figure(figs.get("completion"),
+             f"Top: completion (share of reference points within {m['reference']['threshold_m'] * 100:.0f} cm "
+             "of the map; higher is better) and accuracy (mean distance of the map's points to the reference; "
+             "lower is better). Below, one row per method, all on the same floor-plane axes: the reference "
+             "seen from above, green where the method's map covers it and red where it misses, and the "
+             "method's own map points over the reference (grey), coloured by their distance to it.",
+             fig_reason.get("completion"))
+
     h.h2("Trajectory and reconstruction, side by side")
     ref_text = (f"Reconstruction metrics use one reference for all methods: {ref.description}; "
                 f"{m['reference']['num_points']:,} points; a reference point is covered when a map point lies "
@@ -563,11 +589,6 @@ def _html_page(spec, m, table, na, figs, fig_reason, results, objs, objs_reason,
     h.h3("Camera paths over ground truth")
     h.figure(figs.get("trajectory"), "Top-down camera paths, each aligned to GT with its own alignment.",
              fig_reason.get("trajectory"))
-    h.h3("How much of the scene each map covers")
-    h.figure(figs.get("completion"),
-             "Left: share of reference points within 5 cm of each map. Right: the reference seen from above, "
-             "green where that method's map covers it, red where it misses.", fig_reason.get("completion"))
-
     h.h2("COLMAP (pycolmap SfM on the same keyframes)")
     if methods["colmap"].metrics is None:
         h.p(html.na(methods["colmap"].reason), raw=True)
