@@ -25,13 +25,14 @@ from pathlib import Path
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from shapely.geometry import MultiPoint, Polygon
+from shapely.geometry import Polygon
 from shapely.ops import unary_union
 
 from gasmap.core.transforms import invert_sim3
 from gasmap.errors import InputError
 from gasmap.floorplan.plan import Floorplan
 from gasmap.io import read_json
+from gasmap.semantics.labels import canonical
 
 log = logging.getLogger(__name__)
 
@@ -90,30 +91,10 @@ def read_gt_floorplan(path: str | Path) -> dict:
 
 
 def read_gt_objects(path: str | Path) -> list[dict]:
-    """GT objects with a footprint polygon (``footprint``, or from the oriented box ``center``/``extent``/``R``)."""
-    path = Path(path)
-    data = read_json(path)
-    objs = data.get("objects") if isinstance(data, dict) else data
-    if not isinstance(objs, list):
-        raise InputError("expected {\"objects\": [...]} or a list of objects", path)
-    out = []
-    for k, o in enumerate(objs):
-        if not isinstance(o, dict) or ("class" not in o and "coco_id" not in o):
-            raise InputError(f"objects[{k}]: needs 'class' or 'coco_id'", path)
-        if o.get("footprint") is not None:
-            poly = _polygon(o["footprint"], f"objects[{k}].footprint", path)
-        elif all(key in o for key in ("center", "extent")):
-            c = np.asarray(o["center"], dtype=np.float64).reshape(3)
-            e = np.asarray(o["extent"], dtype=np.float64).reshape(3)
-            R = np.asarray(o.get("R", np.eye(3)), dtype=np.float64).reshape(3, 3)
-            signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-            corners = c + (signs * e / 2) @ R.T
-            poly = MultiPoint(corners[:, :2]).convex_hull
-        else:
-            raise InputError(f"objects[{k}]: needs a footprint polygon or center/extent/R", path)
-        out.append({"id": o.get("id", k), "class": str(o.get("class", "")).strip().lower(),
-                    "coco_id": int(o["coco_id"]) if o.get("coco_id") is not None else None, "polygon": poly})
-    return out
+    """GT objects with a floor footprint ``polygon`` (the file's ``footprint``, or from the oriented box):
+    :func:`gasmap.semantics.evaluate.read_gt_objects` without requiring the box."""
+    from gasmap.semantics.evaluate import read_gt_objects as read_objects
+    return read_objects(path, require_box=False)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -251,7 +232,7 @@ def evaluate(plan: Floorplan, gt_plan: dict, gt_objects: list[dict] | None, gt_f
                 if o.coco_id and g["coco_id"]:
                     allowed[i, j] = int(o.coco_id) == int(g["coco_id"])
                 else:
-                    allowed[i, j] = o.cls.strip().lower() == g["class"]
+                    allowed[i, j] = canonical(o.cls) == g["class"]
         M, pairs = match_polygons(pred_objs, [g["polygon"] for g in gt_objects], allowed)
         ious = [float(M[i, j]) for i, j in pairs]
         out["object_footprint_iou_mean"] = float(np.mean(ious)) if ious else (0.0 if gt_objects else None)

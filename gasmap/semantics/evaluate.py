@@ -22,7 +22,7 @@ import numpy as np
 from gasmap.core.transforms import transform_points
 from gasmap.errors import InputError
 from gasmap.io import read_json
-from gasmap.semantics.boxes import box_footprint, box_height_range, gravity_box, upright_iou
+from gasmap.semantics.boxes import box_corners, box_footprint, box_height_range, gravity_box, upright_iou
 from gasmap.semantics.labels import canonical, class_name
 
 log = logging.getLogger(__name__)
@@ -30,9 +30,16 @@ log = logging.getLogger(__name__)
 IOU_THRESHOLDS = (0.25, 0.5)
 
 
-def read_gt_objects(path: str | Path) -> list[dict]:
-    """Read ``gt/objects.json`` strictly: each object needs ``id``, ``class`` (or ``coco_id``),
-    ``center`` (3), ``extent`` (3) and ``R`` (3×3)."""
+def read_gt_objects(path: str | Path, require_box: bool = True) -> list[dict]:
+    """Read ``gt/objects.json`` strictly (the one reader for semantics and floorplan evaluation).
+
+    Each object needs ``class`` (or ``coco_id``) and, with ``require_box``, the oriented box ``center``
+    (3), ``extent`` (3) and ``R`` (3×3, default identity); without it a ``footprint`` polygon may take the
+    box's place.  Returns per object ``{"id", "class"`` (canonical name, synonyms merged), ``"coco_id"``
+    (int or None), ``"center"``, ``"extent"``, ``"R"`` (None without a box), ``"polygon"`` (shapely floor
+    footprint in GT ``[x, y]``: the file's ``footprint``, else the box's projection along z)``}``.
+    """
+    from shapely.geometry import MultiPoint, Polygon
     path = Path(path)
     data = read_json(path)
     objs = data.get("objects") if isinstance(data, dict) else data
@@ -42,20 +49,37 @@ def read_gt_objects(path: str | Path) -> list[dict]:
     for k, o in enumerate(objs):
         if not isinstance(o, dict):
             raise InputError(f"object #{k} is not a mapping", path)
-        try:
-            center = np.asarray(o["center"], dtype=np.float64).reshape(3)
-            extent = np.asarray(o["extent"], dtype=np.float64).reshape(3)
-            R = np.asarray(o.get("R", np.eye(3)), dtype=np.float64).reshape(3, 3)
-        except (KeyError, ValueError, TypeError) as exc:
-            raise InputError(f"object #{k}: needs center (3 numbers), extent (3 numbers) and R (3×3) ({exc})",
-                             path) from None
         if "class" in o:
             name = canonical(str(o["class"]))
         elif "coco_id" in o:
             name = class_name(int(o["coco_id"]))
         else:
             raise InputError(f"object #{k}: needs 'class' or 'coco_id'", path)
-        out.append({"id": o.get("id", k), "class": name, "center": center, "extent": extent, "R": R})
+        center = extent = R = None
+        if "center" in o or "extent" in o or require_box or o.get("footprint") is None:
+            try:
+                center = np.asarray(o["center"], dtype=np.float64).reshape(3)
+                extent = np.asarray(o["extent"], dtype=np.float64).reshape(3)
+                R = np.asarray(o.get("R", np.eye(3)), dtype=np.float64).reshape(3, 3)
+            except (KeyError, ValueError, TypeError) as exc:
+                if require_box or o.get("footprint") is None:
+                    raise InputError(f"object #{k}: needs center (3 numbers), extent (3 numbers) and R (3×3)"
+                                     f"{'' if require_box else ' or a footprint polygon'} ({exc})", path) from None
+                center = extent = R = None
+        if o.get("footprint") is not None:
+            try:
+                xy = np.asarray(o["footprint"], dtype=np.float64)
+            except (ValueError, TypeError):
+                xy = np.zeros(0)
+            if xy.ndim != 2 or xy.shape[1] not in (2, 3) or len(xy) < 3 or not np.all(np.isfinite(xy)):
+                raise InputError(f"object #{k}: footprint must be a polygon of at least 3 [x, y] points", path)
+            poly = Polygon(xy[:, :2])
+            poly = poly if poly.is_valid else poly.buffer(0)
+        else:
+            poly = MultiPoint(box_corners(center, extent, R)[:, :2]).convex_hull
+        coco = o.get("coco_id")
+        out.append({"id": o.get("id", k), "class": name, "coco_id": int(coco) if coco is not None else None,
+                    "center": center, "extent": extent, "R": R, "polygon": poly})
     return out
 
 

@@ -2,8 +2,8 @@
 
 The rough up direction comes from the cameras (:func:`gasmap.semantics.boxes.estimate_up`); it is
 biased by the cameras' common pitch (a camera looking down at a table tilts its −y axis forward).
-The floor fixes that: Open3D RANSAC planes are peeled off a sparse sample of the keyframes' points,
-and the lowest large plane whose normal is within ``max_tilt_deg`` of the rough up is the floor.
+The floor fixes that: the floorplan stage's plane fit (:func:`gasmap.floorplan.gravity.fit_floor`,
+Open3D RANSAC on near-horizontal points) runs on a sparse sample of the keyframes' points.
 Its normal becomes "up" and its height lets the segmenter mark floor pixels as background (a chair's
 legs stand on the floor; without this the floor around them joins the chair's depth band).
 """
@@ -44,43 +44,34 @@ class Floor:
         return out.reshape(H, W)
 
 
-def estimate_floor(samples: list[np.ndarray], up_rough: np.ndarray, max_tilt_deg: float = 30.0,
-                   dist_m: float = 0.02, min_ratio: float = 0.05, max_planes: int = 6,
-                   seed: int = 0) -> Floor | None:
-    """Floor plane from world point samples (list of N_i×3 arrays), or None when no plane qualifies."""
-    import open3d as o3d
+def estimate_floor(samples: list[np.ndarray], up_rough: np.ndarray, cam_centres: np.ndarray | None = None,
+                   max_tilt_deg: float = 30.0, dist_m: float = 0.02, min_points: int = 200) -> Floor | None:
+    """Floor plane from world point samples (list of N_i×3 arrays), or None when no plane qualifies.
+
+    The plane fit is the floorplan stage's (:func:`gasmap.floorplan.gravity.fit_floor`: RANSAC on the
+    points whose normal is within ``max_tilt_deg`` of ``up_rough``, the largest such plane below the
+    cameras); ``cam_centres`` (K×3 world) give the camera height, else the median point height does.
+    """
+    from gasmap.floorplan.config import FloorplanConfig
+    from gasmap.floorplan.gravity import fit_floor
     pts = np.concatenate([s for s in samples if len(s)], axis=0) if samples else np.zeros((0, 3))
     if len(pts) < 500:
         return None
     up_rough = np.asarray(up_rough, np.float64) / np.linalg.norm(up_rough)
-    o3d.utility.random.seed(seed)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    total = len(pts)
-    cos_tilt = np.cos(np.radians(max_tilt_deg))
-    best = None
-    for _ in range(max_planes):
-        if len(pcd.points) < 200:
-            break
-        (a, b, c, d), inliers = pcd.segment_plane(distance_threshold=dist_m, ransac_n=3, num_iterations=500)
-        n = np.array([a, b, c])
-        norm = np.linalg.norm(n)
-        n, d = n / norm, d / norm
-        ratio = len(inliers) / total
-        if ratio < min_ratio:
-            break
-        if n @ up_rough < 0:
-            n, d = -n, -d
-        if n @ up_rough >= cos_tilt:
-            height = -d  # plane n·p + d = 0  ->  n·p = -d
-            # the floor is the lowest such plane: most of the other points are above it
-            above = np.mean(pts @ n - height > -dist_m)
-            if above > 0.9 and (best is None or height < best.height_m):
-                best = Floor(n, float(height), float(ratio))
-        pcd = pcd.select_by_index(inliers, invert=True)
-    if best is not None:
-        tilt = np.degrees(np.arccos(np.clip(best.up @ up_rough, -1, 1)))
-        log.info("floor: up %s, height %.3f m, %.0f%% of sampled points, %.1f° from the camera estimate",
-                 np.round(best.up, 3).tolist(), best.height_m, 100 * best.inlier_ratio, tilt)
+    conf = FloorplanConfig(plane_dist_m=dist_m, max_up_tilt_deg=max_tilt_deg, min_floor_points=min_points)
+    centres = np.zeros((0, 3)) if cam_centres is None else np.asarray(cam_centres, np.float64).reshape(-1, 3)
+    fit = fit_floor(pts, up_rough, centres, conf)
+    if fit.floor_source != "ransac":
+        return None
+    n, height = fit.floor.normal, -fit.floor.offset
+    # the floor is the lowest large plane: most of the other points are above it
+    if np.mean(pts @ n - height > -2 * dist_m) < 0.9:
+        log.info("floor: the plane at %.3f m has more than 10%% of the points below it; no floor", height)
+        return None
+    best = Floor(n, float(height), float(fit.floor.inliers / max(1, len(pts))))
+    tilt = np.degrees(np.arccos(np.clip(best.up @ up_rough, -1, 1)))
+    log.info("floor: up %s, height %.3f m, %d inliers, %.1f° from the camera estimate",
+             np.round(best.up, 3).tolist(), best.height_m, fit.floor.inliers, tilt)
     return best
 
 

@@ -70,7 +70,7 @@ def test_floor_plane_found_below_a_table():
     table = np.c_[rng.uniform(-0.5, 0.5, (1500, 2)), 0.75 + rng.normal(0, 0.005, 1500)]
     wall = np.c_[rng.uniform(-3, 3, 1500), np.full(1500, 3.0), rng.uniform(0, 2.5, 1500)]
     tilted_up = np.array([0.0, -np.sin(np.radians(20)), np.cos(np.radians(20))])
-    f = estimate_floor([floor, table, wall], tilted_up)
+    f = estimate_floor([floor, table, wall], tilted_up, np.array([[0.0, 0.0, 1.5]]))
     assert f is not None
     assert abs(f.up @ [0, 0, 1]) == pytest.approx(1.0, abs=1e-3)
     assert f.height_m == pytest.approx(0.0, abs=0.01)
