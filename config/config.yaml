@@ -142,6 +142,7 @@ geometry:
 semantics:
   detector: auto  # auto = gt when the sequence has instance masks, ssd_coco otherwise
   segmenter: depth_grabcut  # per-box segmenter: depth_grabcut (weight-free), sam, box
+  depth_source: auto  # depth that masks are lifted with: keyframe (geometry's, after geometry.conf_percentile dropped its least confident pixels, oblique table tops among them), sensor (the RGB-D sequence's own depth), auto = sensor for an RGB-D scene whose sequence has depth, else keyframe
   min_score: 0.5  # detection score threshold (GAS: 0.5)
   classes: [chair, sofa, bed, dining table, toilet, tv, laptop, potted plant, refrigerator, oven, microwave, sink, book, clock, vase, bottle, cup, bench, keyboard, mouse, backpack, suitcase, teddy bear, bowl, toaster, hair drier, umbrella, handbag]  # COCO classes kept (after synonyms: couch->sofa, tvmonitor->tv, ...); empty = all
   frame_step: 10  # process a keyframe when its frame index is >= this many frames after the last processed one (GAS: every 10th frame); 1 = every keyframe
@@ -166,7 +167,7 @@ semantics:
   floor_tol_m: 0.04  # pixels within this of the floor are floor
   cluster_keep_ratio: 0.2  # keep_largest_cluster also keeps clusters at least this fraction of the largest (a pot under a plant, the legs under a seat)
   floor_supported_classes: [chair, sofa, bed, dining table, toilet, refrigerator, oven, potted plant, bench]  # classes that stand on the floor: their boxes/height ranges are extended down to the floor (legs and pots are thin or hidden); needs a floor plane
-  floor_support_gap_m: 0.6  # extend only when the object's lowest point is this close to the floor
+  floor_support_gap_m: 1.0  # extend only when the object's lowest point is this close to the floor (above a dining table's top, ~0.75 m: often all that survives of a table whose legs are thin) and it does not rest on another instance
   max_depth_m: 8.0  # ignore depth beyond this
   grabcut_iters: 3  # depth_grabcut: GrabCut iterations (0 = the depth band alone)
   grabcut_max_px: 160  # depth_grabcut: run GrabCut on the box ROI resized to at most this many pixels on a side (speed)

@@ -22,6 +22,11 @@ class SemanticsConfig:
         default="auto", metadata={"help": "auto = gt when the sequence has instance masks, ssd_coco otherwise"})
     segmenter: Literal["depth_grabcut", "sam", "box"] = field(
         default="depth_grabcut", metadata={"help": "per-box segmenter: depth_grabcut (weight-free), sam, box"})
+    depth_source: Literal["auto", "keyframe", "sensor"] = field(
+        default="auto", metadata={"help": "depth that masks are lifted with: keyframe (geometry's, after "
+                                          "geometry.conf_percentile dropped its least confident pixels, oblique "
+                                          "table tops among them), sensor (the RGB-D sequence's own depth), auto "
+                                          "= sensor for an RGB-D scene whose sequence has depth, else keyframe"})
     min_score: float = field(default=0.5, metadata={"help": "detection score threshold (GAS: 0.5)"})
     classes: tuple[str, ...] = field(
         default=INDOOR_CLASSES,
@@ -72,7 +77,9 @@ class SemanticsConfig:
         metadata={"help": "classes that stand on the floor: their boxes/height ranges are extended down to "
                           "the floor (legs and pots are thin or hidden); needs a floor plane"})
     floor_support_gap_m: float = field(
-        default=0.6, metadata={"help": "extend only when the object's lowest point is this close to the floor"})
+        default=1.0, metadata={"help": "extend only when the object's lowest point is this close to the floor "
+                                       "(above a dining table's top, ~0.75 m: often all that survives of a "
+                                       "table whose legs are thin) and it does not rest on another instance"})
     max_depth_m: float = field(default=8.0, metadata={"help": "ignore depth beyond this"})
     grabcut_iters: int = field(
         default=3, metadata={"help": "depth_grabcut: GrabCut iterations (0 = the depth band alone)"})

@@ -209,6 +209,23 @@ class InstanceMap:
         touch = np.all((los <= hi) & (his >= lo), axis=1)
         return [self.instances[k] for k in np.flatnonzero(touch) if self.instances[k].class_name == class_name]
 
+    def best_match(self, obs: Observation) -> tuple[Instance | None, float]:
+        """The same-class instance ``obs`` would be fused into (None: it would start a new one) and the
+        score, without changing the map."""
+        keys = voxel_keys(obs.points, self.voxel_size_m)
+        if len(keys) == 0:
+            raise ValueError("observation without points")
+        return self._best(keys, obs.class_name)
+
+    def _best(self, keys: np.ndarray, class_name: str) -> tuple[Instance | None, float]:
+        ijk = unpack_keys(keys)
+        best, best_s = None, 0.0
+        for inst in self._candidates(ijk.min(0), ijk.max(0), class_name):
+            s = self.score(keys, inst.keys)
+            if s > best_s:
+                best, best_s = inst, s
+        return (best, best_s) if best is not None and best_s > self.threshold else (None, best_s)
+
     def add(self, obs: Observation) -> tuple[int, float]:
         """Fuse one observation; returns ``(instance id, best score)`` (score 0 for a new instance)."""
         keys = voxel_keys(obs.points, self.voxel_size_m)
@@ -216,12 +233,8 @@ class InstanceMap:
             raise ValueError("observation without points")
         ijk = unpack_keys(keys)
         lo, hi = ijk.min(0), ijk.max(0)
-        best, best_s = None, 0.0
-        for inst in self._candidates(lo, hi, obs.class_name):
-            s = self.score(keys, inst.keys)
-            if s > best_s:
-                best, best_s = inst, s
-        if best is not None and best_s > self.threshold:
+        best, best_s = self._best(keys, obs.class_name)
+        if best is not None:
             self._absorb(best, keys, obs.points, {obs.class_name: obs.score}, {obs.class_name: obs.coco_id},
                          [obs.score], [obs.kf])
             return best.id, best_s

@@ -9,6 +9,16 @@ Outputs (``OUT/``): ``objects.json``, ``instances.ply`` (points coloured by inst
 The "up" direction: the GT floorplan's ``up`` (brought into the map frame with
 ``geometry/alignment.json``) when the scene has one, else the mean of the keyframe cameras' −y axes
 (:func:`gasmap.semantics.boxes.estimate_up`).
+
+Depth (``semantics.depth_source``): for an RGB-D scene the masks are lifted with the sequence's own
+depth, checked against the keyframe's (same size, same scale), with the keyframe's pose: the keyframe
+depth has lost ``geometry.conf_percentile`` of its pixels to the fusion's confidence filter, oblique
+surfaces such as table tops first, and a box whose object lost its depth is segmented as whatever lies
+behind it (synthetic seed 23 through the workflow: P/R@0.25 0.45/0.50 -> 0.80/0.80).
+
+Per keyframe, observations are fused largest first, and a second same-class observation that would
+land on an instance this keyframe already observed is skipped (logged): an object is detected once
+per frame, so it is an occluder's pixels segmented in an occluded neighbour's box.
 """
 
 from __future__ import annotations
@@ -66,11 +76,44 @@ def _open_sequence(scene: SceneSpec | None, needed: bool):
         return None
     try:
         return scene.open()
-    except ImportError as exc:
+    except (ImportError, InputError) as exc:
         if needed:
             raise
         log.warning("cannot open scene %s (%s); continuing without it", scene.path, exc)
         return None
+
+
+def _use_sensor_depth(depth_source: str, scene: SceneSpec | None, sequence) -> bool:
+    """Whether masks are lifted with the sequence's own depth (see ``semantics.depth_source``)."""
+    if depth_source == "keyframe":
+        return False
+    has = sequence is not None and sequence.has_depth
+    if depth_source == "sensor":
+        if not has:
+            raise ConfigError("semantics.depth_source=sensor needs a sequence with depth "
+                              "(use depth_source=keyframe or auto)")
+        return True
+    return has and (scene is None or scene.modality == "rgbd")
+
+
+def sensor_depth(sequence, kf, max_rel_diff: float = 0.01) -> tuple[np.ndarray | None, str]:
+    """The sensor depth (H×W metres) of keyframe ``kf``'s frame, or ``(None, reason)`` when it cannot
+    stand in for the keyframe's depth: another size, or a scale that disagrees with the keyframe's own
+    (median relative difference over pixels valid in both above ``max_rel_diff``)."""
+    frame = sequence[kf.frame_index]
+    d = frame.depth_m
+    if d is None:
+        return None, "the frame has no sensor depth"
+    d = np.asarray(d, np.float32)
+    if d.shape != kf.depth_m.shape:
+        return None, f"sensor depth {d.shape} and keyframe depth {kf.depth_m.shape} differ in size"
+    both = (d > 0) & (kf.depth_m > 0) & np.isfinite(d) & np.isfinite(kf.depth_m)
+    if both.sum() < 100:
+        return None, "too few pixels valid in both sensor and keyframe depth to check the scale"
+    rel = float(np.median(np.abs(d[both] - kf.depth_m[both]) / kf.depth_m[both]))
+    if rel > max_rel_diff:
+        return None, f"sensor depth differs from the keyframe depth by {100 * rel:.1f}% (median)"
+    return np.where(np.isfinite(d), d, 0.0).astype(np.float32), ""
 
 
 def write_ply(path: Path, points: np.ndarray, colors_u8: np.ndarray) -> Path:
@@ -108,9 +151,10 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
     if not kf_paths:
         raise InputError("no keyframes (kf_*.npz)", geometry_dir / "keyframes", fix="re-run the geometry stage")
     t_start = time.perf_counter()
-    needs_seq = conf.detector in ("gt", "auto")
+    needs_seq = conf.detector in ("gt", "auto") or conf.depth_source != "keyframe"
     if sequence is None and needs_seq:
-        sequence = _open_sequence(scene, conf.detector == "gt")
+        sequence = _open_sequence(scene, conf.detector == "gt" or conf.depth_source == "sensor")
+    use_sensor = _use_sensor_depth(conf.depth_source, scene, sequence)
     det_name = resolve_detector_name(conf.detector, sequence)
     detector = get_detector(det_name, conf, sequence)
     segmenter = get_segmenter(conf.segmenter, conf)
@@ -148,7 +192,8 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
         up_source = f"{gt_plan_path} via alignment"
     else:
         up = estimate_up(np.stack([m[2] for m in metas]))
-    floor = estimate_floor(samples, up) if conf.floor else None
+    cam_centres = np.stack([m[2][:3, 3] for m in metas])
+    floor = estimate_floor(samples, up, cam_centres) if conf.floor else None
     if floor is not None and gt_plan_path is None:
         up = floor.up
         up_source = "floor plane (RANSAC), seeded by the cameras' mean -y axis"
@@ -158,6 +203,7 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
                        conf.merge_iou if conf.merge_criterion == "iou" else conf.merge_overlap,
                        conf.merge_contact_voxels)
     skipped: Counter = Counter()
+    depth_notes: Counter = Counter()
     t_det = t_seg = t_lift = t_fuse = 0.0
     n_det = n_obs = n_frames_nodet = 0
     per_frame = []
@@ -168,6 +214,14 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
             if kf.depth_m.shape != kf.color.shape[:2]:
                 raise InputError(f"depth {kf.depth_m.shape} and colour {kf.color.shape[:2]} differ in size",
                                  metas[pos][0], fix="re-run the geometry stage")
+            if use_sensor:
+                depth, note = sensor_depth(sequence, kf)
+                if depth is None:
+                    depth_notes[note] += 1
+                    log.info("keyframe %d: keyframe depth kept: %s", kf.kf, note)
+                else:
+                    kf.depth_m = depth
+                    depth_notes["sensor"] += 1
             t0 = time.perf_counter()
             dets = detector.detect(kf.color, kf.frame_index)
             t1 = time.perf_counter()
@@ -185,8 +239,9 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
             t2 = time.perf_counter()
             t_seg += t2 - t1
             edges = depth_edges(kf.depth_m, conf.depth_edge_rel)
-            labels = []
-            for det, mask in zip(dets, masks):
+            labels = [""] * len(dets)
+            lifted = []
+            for k, (det, mask) in enumerate(zip(dets, masks)):
                 t3 = time.perf_counter()
                 if floor_px is not None:
                     mask = mask & ~floor_px
@@ -196,17 +251,33 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
                     pts, reason = np.zeros((0, 3)), "mask covers too little of its box (occluded)"
                 else:
                     pts, reason = lift_mask(mask, kf.depth_m, kf.K, world_from_cam, conf, edges)
-                t4 = time.perf_counter()
-                t_lift += t4 - t3
+                t_lift += time.perf_counter() - t3
                 if reason:
                     skipped["too few 3D points" if reason.startswith("only") else reason] += 1
                     log.info("keyframe %d: %s %.2f skipped: %s", kf.kf, det.class_name, det.score, reason)
-                    labels.append(f"{det.class_name} {det.score:.2f} (skipped)")
+                    labels[k] = f"{det.class_name} {det.score:.2f} (skipped)"
+                else:
+                    lifted.append((k, det, pts))
+            # largest observation first: one object is detected once per frame, so a second same-class
+            # observation of this frame landing on the same instance is an occluder's pixels segmented
+            # in an occluded neighbour's box (a plant behind a plant), not a view of that instance
+            seen_here: set[int] = set()
+            for k, det, pts in sorted(lifted, key=lambda t: -len(t[2])):
+                t4 = time.perf_counter()
+                obs = Observation(pts, det.class_name, det.coco_id, det.score, kf.kf)
+                target, _ = imap.best_match(obs)
+                if target is not None and target.id in seen_here:
+                    reason = "same-class duplicate of an instance already observed in this keyframe"
+                    skipped[reason] += 1
+                    log.info("keyframe %d: %s %.2f skipped: %s (#%d)", kf.kf, det.class_name, det.score, reason,
+                             target.id)
+                    labels[k] = f"{det.class_name} {det.score:.2f} (duplicate)"
                     continue
-                iid, s = imap.add(Observation(pts, det.class_name, det.coco_id, det.score, kf.kf))
+                iid, _ = imap.add(obs)
+                seen_here.add(iid)
                 t_fuse += time.perf_counter() - t4
                 n_obs += 1
-                labels.append(f"{det.class_name} {det.score:.2f} -> #{iid}")
+                labels[k] = f"{det.class_name} {det.score:.2f} -> #{iid}"
             per_frame.append({"kf": kf.kf, "frame_index": kf.frame_index, "detections": len(dets)})
             if overlays_written < conf.overlays:
                 write_overlay(tmp / "overlays" / f"kf_{kf.kf:06d}.png", kf.color, dets, masks, labels)
@@ -220,10 +291,7 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
         floor_h = None
         if floor is not None and float(floor.up @ up) > np.cos(np.radians(5)):
             floor_h = floor.height_m * float(floor.up @ up)
-        supported = [floor_h is not None and keep_class(i.class_name, conf.floor_supported_classes)
-                     and conf.floor_supported_classes != ()
-                     and float(np.min(i.points @ up)) - floor_h < conf.floor_support_gap_m
-                     for i in imap.instances]
+        supported = floor_supported(imap.instances, up, floor_h, conf)
         objects = _write_objects(tmp, imap, up, det_name, conf, supported, floor_h)
 
         metrics = {
@@ -232,6 +300,7 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
             "keyframes_total": len(kf_paths), "keyframes_processed": len(chosen),
             "keyframes_without_detections": n_frames_nodet, "detections": n_det,
             "observations_fused": n_obs, "observations_skipped": dict(skipped),
+            "depth_source": "sensor" if use_sensor else "keyframe", "depth_per_keyframe": dict(depth_notes),
             "instances_before_final_pass": online_instances, "final_pass_merges": final_merges, "instances_pruned": pruned,
             "num_instances": len(objects), "instances_per_class": dict(Counter(o["class"] for o in objects)),
             "up": up, "up_source": up_source,
@@ -267,6 +336,37 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
         write_json(tmp / "metrics.json", metrics)
     log.info("semantics: %d instances from %d observations (%d keyframes) -> %s",
              len(objects), n_obs, len(chosen), out)
+    return out
+
+
+def floor_supported(instances: list, up: np.ndarray, floor_h: float | None, conf: SemanticsConfig,
+                    rest_tol_m: float = 0.1, rest_overlap: float = 0.3) -> list[bool]:
+    """Per instance: whether its box is extended down to the floor (``floor_h`` along ``up``).
+
+    A ``floor_supported_classes`` instance whose lowest point is less than ``floor_support_gap_m`` above
+    the floor, unless it rests on another instance: one whose top lies within ``rest_tol_m`` of its
+    bottom under at least ``rest_overlap`` of its footprint (a plant on a table keeps its own bottom).
+    """
+    from shapely.geometry import MultiPoint
+    if floor_h is None or conf.floor_supported_classes == ():
+        return [False] * len(instances)
+    e1, e2 = plane_basis(up)
+    hulls, lo, hi = [], [], []
+    for inst in instances:
+        h = inst.points @ up
+        lo.append(float(h.min()))
+        hi.append(float(h.max()))
+        hulls.append(MultiPoint(np.stack([inst.points @ e1, inst.points @ e2], 1)).convex_hull)
+    out = []
+    for k, inst in enumerate(instances):
+        ok = keep_class(inst.class_name, conf.floor_supported_classes) and lo[k] - floor_h < conf.floor_support_gap_m
+        if ok and hulls[k].area > 0:
+            for j in range(len(instances)):
+                if j != k and abs(hi[j] - lo[k]) <= rest_tol_m and \
+                        hulls[k].intersection(hulls[j]).area >= rest_overlap * hulls[k].area:
+                    ok = False
+                    break
+        out.append(bool(ok))
     return out
 
 

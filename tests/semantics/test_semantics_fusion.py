@@ -113,3 +113,16 @@ def test_observation_without_points_is_rejected():
         InstanceMap().add(Observation(np.zeros((0, 3)), "chair", 62, 0.9))
     with pytest.raises(ValueError):
         InstanceMap(criterion="dice")
+
+
+def test_best_match_leaves_the_map_unchanged():
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(0, 0.5, (2000, 3)).astype(np.float32)
+    imap = InstanceMap(0.05, "overlap", 0.5)
+    iid, _ = imap.add(Observation(pts, "chair", 62, 0.9))
+    keys_before = imap.instances[0].keys.copy()
+    inst, s = imap.best_match(Observation(pts[:1000] + 0.01, "chair", 62, 0.9))
+    assert inst is imap.instances[0] and inst.id == iid and s > 0.5
+    np.testing.assert_array_equal(imap.instances[0].keys, keys_before)
+    assert imap.best_match(Observation(pts, "sofa", 63, 0.9)) == (None, 0.0)      # other class
+    assert imap.best_match(Observation(pts + 5.0, "chair", 62, 0.9))[0] is None   # elsewhere

@@ -129,3 +129,47 @@ def test_sun3d_fragment_with_ssd(sun3d_fragment, tmp_path):
     assert main_chair["observations"] == 5
     ext = sorted(main_chair["obb"]["extent"][:2])
     assert 0.3 < ext[0] and ext[1] < 0.9 and 0.6 < main_chair["obb"]["extent"][2] < 1.3
+
+
+def test_sensor_depth_stands_in_for_filtered_keyframe_depth():
+    from gasmap.semantics.stage import sensor_depth
+
+    class Seq:
+        def __init__(self, depth):
+            self.depth = depth
+
+        def __getitem__(self, i):
+            return type("F", (), {"depth_m": self.depth})()
+
+    full = np.full((40, 50), 2.0, np.float32)
+    filtered = full.copy()
+    filtered[:, :20] = 0  # the geometry's confidence filter dropped these
+    kf = Keyframe(0, 0, "0", 0.0, np.zeros((40, 50, 3), np.uint8), filtered, np.ones_like(full), K, np.eye(4))
+    d, note = sensor_depth(Seq(full), kf)
+    assert note == "" and np.all(d == 2.0)
+    d, note = sensor_depth(Seq(2 * full), kf)        # map units are not metres (an up-to-scale map)
+    assert d is None and "differs" in note
+    d, note = sensor_depth(Seq(np.full((20, 25), 2.0, np.float32)), kf)
+    assert d is None and "size" in note
+    kf.depth_m = np.zeros_like(full)                 # nothing to check the scale against
+    d, note = sensor_depth(Seq(full), kf)
+    assert d is None and "too few" in note
+
+
+def test_floor_support_extends_a_bare_table_top_but_not_what_rests_on_it():
+    from gasmap.semantics.fusion import InstanceMap, Observation
+    from gasmap.semantics.stage import floor_supported
+    rng = np.random.default_rng(0)
+
+    def slab(x0, x1, y0, y1, z0, z1, n=3000):
+        return np.c_[rng.uniform(x0, x1, n), rng.uniform(y0, y1, n), rng.uniform(z0, z1, n)].astype(np.float32)
+
+    imap = InstanceMap(0.05, "overlap", 0.5)
+    imap.add(Observation(slab(0, 1.2, 0, 0.8, 0.70, 0.74), "dining table", 67, 1.0))   # top only, no legs
+    imap.add(Observation(slab(0.4, 0.7, 0.3, 0.6, 0.75, 1.2), "potted plant", 64, 1.0))  # on the table
+    imap.add(Observation(slab(2, 2.5, 0, 0.5, 0.05, 0.9), "chair", 62, 1.0))
+    imap.add(Observation(slab(3, 3.5, 0, 0.5, 1.4, 1.8), "chair", 62, 1.0))             # on a shelf
+    imap.add(Observation(slab(4, 5, 0, 0.1, 0.8, 1.4), "tv", 72, 1.0))                   # not a floor class
+    conf = SemanticsConfig()
+    assert floor_supported(imap.instances, np.array([0, 0, 1.0]), 0.0, conf) == [True, False, True, False, False]
+    assert floor_supported(imap.instances, np.array([0, 0, 1.0]), None, conf) == [False] * 5

@@ -526,6 +526,15 @@ properties:
         - sam
         - box
         description: 'per-box segmenter: depth_grabcut (weight-free), sam, box'
+      depth_source:
+        enum:
+        - auto
+        - keyframe
+        - sensor
+        description: 'depth that masks are lifted with: keyframe (geometry''s, after
+          geometry.conf_percentile dropped its least confident pixels, oblique table
+          tops among them), sensor (the RGB-D sequence''s own depth), auto = sensor
+          for an RGB-D scene whose sequence has depth, else keyframe'
       min_score:
         type: number
         description: 'detection score threshold (GAS: 0.5)'
@@ -619,8 +628,9 @@ properties:
           plane'
       floor_support_gap_m:
         type: number
-        description: extend only when the object's lowest point is this close to the
-          floor
+        description: 'extend only when the object''s lowest point is this close to
+          the floor (above a dining table''s top, ~0.75 m: often all that survives
+          of a table whose legs are thin) and it does not rest on another instance'
       max_depth_m:
         type: number
         description: ignore depth beyond this
