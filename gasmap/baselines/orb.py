@@ -15,6 +15,25 @@ In the spirit of ORB-SLAM (tracking + local mapping, no loop closure):
   by ``scipy.optimize.least_squares`` with an analytic sparse Jacobian and a soft-L1 robust loss.  The oldest
   keyframe of the window is held fixed (two for monocular, which also fixes the scale gauge).
   RGB-D observations add a disparity residual ``bf·(1/z_pred − 1/z_meas)`` as ORB-SLAM's RGB-D BA does.
+* **The map** is what ORB-SLAM keeps, its map points, not every keypoint of every keyframe:
+
+  - *one point per landmark*: a keypoint matched to a map point (PnP, then a guided search around the
+    projections of the local map) observes it instead of adding a point; after each keyframe the points it
+    created are projected into the other keyframes of the window and fused with the landmark found there
+    (ORB-SLAM's SearchInNeighbors: radius :data:`FUSE_RADIUS_PX`, Hamming <= :data:`FUSE_MAX_HAMMING`,
+    consistent disparity), the landmark with fewer observations going into the other;
+  - *culling* (ORB-SLAM's MapPointCulling, run at every keyframe): a new point leaves the map when it was
+    found in fewer than 25 % of the keyframes whose pose puts it in the image, or when two keyframes have
+    passed since its creation and fewer than 3 keyframes observe it (:data:`CULL_MIN_FOUND_RATIO`,
+    :data:`CULL_MIN_KEYFRAMES`, the paper's rule).  Points created by the last two keyframes have not been
+    tested yet when the sequence ends; they stay, as they would in ORB-SLAM's map (``points_pending_cull``
+    in the stage metrics counts them).  BA outliers are removed too.
+
+  Culling and fusing change only the map's bookkeeping, not what tracking matches against: the tracker
+  keeps matching culled and fused points, which ORB-SLAM would not.  The workflow hands the baseline
+  keyframes 10 frames apart, far sparser than ORB-SLAM's own keyframes, and removing those points from
+  tracking cost 0.2–0.5 cm of ATE on the SUN3D fragments; this way the trajectory is exactly the one
+  without the map policy and the comparison can only favour the baseline's tracking.
 * **Failures**: too few PnP inliers = tracking lost.  The tracker counts the event, tries to
   relocalise against the whole current map for ``relocalize_tries`` frames, then re-initialises a new
   map segment anchored at the last tracked pose.  Lost frames get no pose.  It never raises on bad
@@ -44,6 +63,15 @@ log = logging.getLogger(__name__)
 
 #: ORB-SLAM's "bf" for RGB-D (focal × virtual stereo baseline): weights the disparity residual in BA.
 VIRTUAL_BASELINE_M = 0.08
+#: ORB-SLAM's map point culling (LocalMapping::MapPointCulling): a new point must be found in at least this
+#: share of the keyframes predicted to see it ...
+CULL_MIN_FOUND_RATIO = 0.25
+#: ... and, once two keyframes have passed since its creation, be observed by at least this many keyframes
+CULL_MIN_KEYFRAMES = 3
+#: fusing duplicate points (ORB-SLAM's SearchInNeighbors): search radius around the projection (pixels) and
+#: the largest Hamming distance of one landmark's descriptors (ORB-SLAM's TH_LOW)
+FUSE_RADIUS_PX = 3.0
+FUSE_MAX_HAMMING = 50
 
 
 @dataclass
@@ -65,6 +93,7 @@ class KeyframeState:
     cam_from_world: np.ndarray
     feats: Features
     point_id: np.ndarray       # N int64
+    kf_id: int = -1            # insertion order over the whole run (set by Tracker._insert_keyframe)
 
 
 @dataclass
@@ -86,6 +115,8 @@ class TrackerStats:
     relocalizations: int = 0
     segments: int = 0
     ba_runs: int = 0
+    culled_points: int = 0          # map points removed by the ORB-SLAM culling test
+    fused_points: int = 0           # duplicate map points merged into an existing one
     time_features_s: float = 0.0
     time_tracking_s: float = 0.0
     time_mapping_s: float = 0.0
@@ -95,7 +126,12 @@ class TrackerStats:
 
 class SparseMap:
     """Map points in growable arrays: ``xyz`` N×3 (world), ``desc`` N×32, ``color`` N×3, ``segment`` N,
-    ``n_obs`` N, ``valid`` N (False once culled as a BA outlier)."""
+    ``n_obs`` N (keyframes observing the point), ``first_kf`` N (id of the keyframe that created it),
+    ``n_visible`` / ``n_found`` N (keyframes whose tracked pose put the point in the image / that matched
+    it: ORB-SLAM's found ratio), ``valid`` N (False once rejected as a BA outlier: no longer tracked),
+    ``culled`` N (True once ORB-SLAM's culling test removed it from the map) and ``root`` N (the point a
+    duplicate was fused into; itself for a point that stands for its landmark).  The observation counts
+    are kept on the root points."""
 
     def __init__(self):
         self.xyz = np.zeros((0, 3))
@@ -103,26 +139,46 @@ class SparseMap:
         self.color = np.zeros((0, 3), np.uint8)
         self.segment = np.zeros(0, np.int64)
         self.n_obs = np.zeros(0, np.int64)
+        self.first_kf = np.zeros(0, np.int64)
+        self.n_visible = np.zeros(0, np.int64)
+        self.n_found = np.zeros(0, np.int64)
         self.valid = np.zeros(0, bool)
+        self.culled = np.zeros(0, bool)
+        self.root = np.zeros(0, np.int64)
 
     def __len__(self) -> int:
         return len(self.xyz)
 
-    def add(self, xyz: np.ndarray, desc: np.ndarray, color: np.ndarray, segment: int) -> np.ndarray:
-        """Append points; returns their ids."""
+    def add(self, xyz: np.ndarray, desc: np.ndarray, color: np.ndarray, segment: int, first_kf: int = 0,
+            n_obs: int = 1) -> np.ndarray:
+        """Append points created by keyframe ``first_kf`` and seen by ``n_obs`` keyframes; returns their ids."""
         start = len(self.xyz)
         n = len(xyz)
         self.xyz = np.concatenate([self.xyz, xyz.reshape(-1, 3)])
         self.desc = np.concatenate([self.desc, desc.reshape(-1, 32)])
         self.color = np.concatenate([self.color, color.reshape(-1, 3)])
         self.segment = np.concatenate([self.segment, np.full(n, segment, np.int64)])
-        self.n_obs = np.concatenate([self.n_obs, np.ones(n, np.int64)])
+        self.n_obs = np.concatenate([self.n_obs, np.full(n, n_obs, np.int64)])
+        self.first_kf = np.concatenate([self.first_kf, np.full(n, first_kf, np.int64)])
+        self.n_visible = np.concatenate([self.n_visible, np.ones(n, np.int64)])
+        self.n_found = np.concatenate([self.n_found, np.ones(n, np.int64)])
         self.valid = np.concatenate([self.valid, np.ones(n, bool)])
+        self.culled = np.concatenate([self.culled, np.zeros(n, bool)])
+        self.root = np.concatenate([self.root, np.arange(start, start + n)])
         return np.arange(start, start + n)
 
     def good(self) -> np.ndarray:
-        """Ids of the points kept in the output map."""
-        return np.flatnonzero(self.valid)
+        """Ids of the points kept in the output map: one per landmark (roots), not BA outliers, not culled."""
+        return np.flatnonzero(self.valid & ~self.culled & (self.root == np.arange(len(self.root))))
+
+    def roots(self, ids: np.ndarray) -> np.ndarray:
+        """The landmark (root point) of each point of ``ids``."""
+        r = self.root[np.asarray(ids, dtype=np.int64)]
+        while True:
+            nxt = self.root[r]
+            if np.array_equal(nxt, r):
+                return r
+            r = nxt
 
 
 def extract_features(color: np.ndarray, depth_m: np.ndarray | None, conf: BaselineConfig,
@@ -400,11 +456,15 @@ class Tracker:
         self._last_pose: np.ndarray | None = None     # last tracked cam_from_world (any segment)
         self._init_ref: tuple[int, Features] | None = None   # monocular initialisation reference
         self._scale_hint = 1.0        # monocular: median depth the new segment is scaled to
+        self._image_size: tuple[int, int] | None = None      # (W, H) of the keyframes
+        self._recent = np.zeros(0, np.int64)  # new map points whose culling test is still pending
+        self._obs: dict[int, set[int]] = {}      # landmark (root point) -> ids of the keyframes observing it
 
     # ------------------------------------------------------------------------------------------
     def track(self, frame: int, color: np.ndarray, depth_m: np.ndarray | None = None) -> TrackResult:
         """Track one keyframe.  ``color`` H×W×3 uint8 RGB; ``depth_m`` H×W metres (RGB-D mode)."""
         t0 = time.perf_counter()
+        self._image_size = (color.shape[1], color.shape[0])
         feats = extract_features(color, depth_m if self.mode == "rgbd" else None, self.conf, self._orb)
         self.stats.time_features_s += time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -467,9 +527,8 @@ class Tracker:
         # A new segment starts where the previous one was last seen (identity for the first).
         T = self._last_pose.copy() if self._last_pose is not None else np.eye(4)
         seg = self._new_segment()
-        kf = KeyframeState(frame, seg, T, feats, np.full(len(feats.uv), -1, np.int64))
+        kf = self._insert_keyframe(KeyframeState(frame, seg, T, feats, np.full(len(feats.uv), -1, np.int64)))
         self._add_depth_points(kf, np.flatnonzero(has_d))
-        self.keyframes.append(kf)
         self._state = "tracking"
         return TrackResult(frame, True, T, int(has_d.sum()), "init" if seg == 0 else "reinit")
 
@@ -516,14 +575,12 @@ class Tracker:
         T_cur_w = T_cur @ invert(world_from_ref)
         xyz_w = xyz @ world_from_ref[:3, :3].T + world_from_ref[:3, 3]
         seg = self._new_segment()
-        kf_ref = KeyframeState(ref_frame, seg, T_ref_w, ref, np.full(len(ref.uv), -1, np.int64))
-        kf_cur = KeyframeState(frame, seg, T_cur_w, feats, np.full(len(feats.uv), -1, np.int64))
+        kf_ref = self._insert_keyframe(KeyframeState(ref_frame, seg, T_ref_w, ref, np.full(len(ref.uv), -1, np.int64)))
+        kf_cur = self._insert_keyframe(KeyframeState(frame, seg, T_cur_w, feats, np.full(len(feats.uv), -1, np.int64)))
         sel = inl[ok]
-        ids = self.map.add(xyz_w, feats.desc[qi[sel]], feats.color[qi[sel]], seg)
-        self.map.n_obs[ids] = 2
+        ids = self._new_points(xyz_w, feats.desc[qi[sel]], feats.color[qi[sel]], kf_cur, also=kf_ref)
         kf_ref.point_id[ti[sel]] = ids
         kf_cur.point_id[qi[sel]] = ids
-        self.keyframes += [kf_ref, kf_cur]
         # The reference frame was reported lost while waiting; it now has a pose.
         for r in self.results:
             if r.frame == ref_frame and not r.ok:
@@ -560,15 +617,16 @@ class Tracker:
         T, point_id = self._guided_search(T, feats, point_id, ids)
         n_inl = int((point_id >= 0).sum())
         t0 = time.perf_counter()
-        kf = KeyframeState(frame, self._segment, T, feats, point_id)
+        kf = self._insert_keyframe(KeyframeState(frame, self._segment, T, feats, point_id))
         matched = point_id[point_id >= 0]
-        self.map.n_obs[matched] += 1
         self.map.desc[matched] = feats.desc[point_id >= 0]   # latest appearance matches best next time
-        self.keyframes.append(kf)
+        self._count_visible(T, ids, matched, kf.kf_id)
+        self._cull_recent_points(kf.kf_id)
         if self.mode == "rgbd":
             self._add_depth_points(kf, np.flatnonzero((point_id < 0) & np.isfinite(feats.depth_m)))
         else:
             self._triangulate_new(kf)
+        self._fuse_new_points(kf)
         self.stats.time_mapping_s += time.perf_counter() - t0
         self._local_ba()
         return TrackResult(frame, True, kf.cam_from_world, n_inl, "tracked")
@@ -629,6 +687,145 @@ class Tracker:
         return T2, out
 
     # ------------------------------------------------------------------------------------------
+    @property
+    def points_pending_cull(self) -> int:
+        """Map points still waiting for their culling test (created by the last two keyframes)."""
+        good = self.map.good()
+        return int(np.count_nonzero(len(self.keyframes) - 1 - self.map.first_kf[good] < 2))
+
+    def _insert_keyframe(self, kf: KeyframeState) -> KeyframeState:
+        kf.kf_id = len(self.keyframes)
+        self.keyframes.append(kf)
+        return kf
+
+    def _new_points(self, xyz: np.ndarray, desc: np.ndarray, color: np.ndarray, kf: KeyframeState,
+                    also: KeyframeState | None = None) -> np.ndarray:
+        """Add map points created by ``kf`` (and observed by ``also`` too: two-view triangulation); they
+        wait in the recent list for the culling test."""
+        seen_by = {kf.kf_id} if also is None else {kf.kf_id, also.kf_id}
+        ids = self.map.add(xyz, desc, color, kf.segment, kf.kf_id, len(seen_by))
+        self._obs.update((int(i), set(seen_by)) for i in ids)
+        self._recent = np.concatenate([self._recent, ids])
+        return ids
+
+    def _observe(self, root: int, kf_id: int) -> None:
+        obs = self._obs.setdefault(root, set())
+        obs.add(kf_id)
+        self.map.n_obs[root] = len(obs)
+
+    def _count_visible(self, cam_from_world: np.ndarray, candidates: np.ndarray, found: np.ndarray,
+                       kf_id: int) -> None:
+        """ORB-SLAM's IncreaseVisible / IncreaseFound: the local-map ``candidates`` that project into the
+        image of the tracked pose were visible, the ``found`` ones were matched."""
+        pc = self.map.xyz[candidates] @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = self.K[0, 0] * pc[:, 0] / z + self.K[0, 2]
+            v = self.K[1, 1] * pc[:, 1] / z + self.K[1, 2]
+        W, H = self._image_size
+        inside = (z > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        if self.mode == "rgbd":
+            inside &= (z >= self.conf.min_depth_m) & (z <= self.conf.max_depth_m)
+        seen = np.zeros(len(self.map), bool)
+        seen[self.map.roots(candidates[inside])] = True
+        found = np.unique(self.map.roots(found))
+        seen[found] = True
+        self.map.n_visible[seen] += 1
+        self.map.n_found[found] += 1
+        for r in found.tolist():
+            self._observe(r, kf_id)
+
+    def _cull_recent_points(self, kf_id: int) -> None:
+        """ORB-SLAM's map point culling, run when keyframe ``kf_id`` is inserted (its matches counted).
+
+        A recent point of the current segment is culled when it was matched in fewer than
+        :data:`CULL_MIN_FOUND_RATIO` of the keyframes it was visible in, or when two keyframes have passed
+        since its creation and fewer than :data:`CULL_MIN_KEYFRAMES` keyframes observe it.  Three keyframes
+        after its creation a point that survived leaves the recent list for good.  Points of earlier
+        segments (tracking was lost) are no longer tested.  A culled point leaves the map
+        (:meth:`SparseMap.good`) but stays matchable by tracking (see the module docstring).
+        """
+        m = self.map
+        rec = self._recent
+        ids = rec[m.valid[rec] & (m.segment[rec] == self._segment) & (m.root[rec] == rec)]
+        age = kf_id - m.first_kf[ids]
+        ratio = m.n_found[ids] / np.maximum(m.n_visible[ids], 1)
+        bad = (ratio < CULL_MIN_FOUND_RATIO) | ((age >= 2) & (m.n_obs[ids] < CULL_MIN_KEYFRAMES))
+        m.culled[ids[bad]] = True
+        self.stats.culled_points += int(bad.sum())
+        self._recent = ids[~bad & (age < 3)]
+
+    def _fuse_new_points(self, kf: KeyframeState) -> None:
+        """ORB-SLAM's SearchInNeighbors / Fuse, for the map: one map point per landmark.
+
+        The points ``kf`` just created are projected into the other keyframes of the local window.  Where
+        one lands within :data:`FUSE_RADIUS_PX` of a keypoint with a similar descriptor (Hamming distance
+        <= :data:`FUSE_MAX_HAMMING`) and, for RGB-D, a consistent disparity, the two are one landmark: if
+        that keypoint already has a map point, the landmark with fewer observations is fused into the other
+        (its counts move over, it leaves the map); if the keypoint has none, it counts as one more
+        observation of the new point.  Only the map's bookkeeping changes: tracking and BA keep matching
+        the individual points (see the module docstring).
+        """
+        m = self.map
+        new = np.flatnonzero((m.first_kf == kf.kf_id) & m.valid & (m.segment == kf.segment))
+        neighbours = [k for k in self._segment_keyframes()[-self.conf.local_window:] if k is not kf]
+        if len(new) == 0 or not neighbours:
+            return
+        from scipy.spatial import cKDTree
+        bf = self.K[0, 0] * VIRTUAL_BASELINE_M
+        W, H = self._image_size
+        in_kf = set(m.roots(kf.point_id[kf.point_id >= 0]).tolist())   # landmarks kf observes
+        new_bits_all = np.unpackbits(m.desc[new], axis=1)
+        for nb in neighbours:
+            if len(nb.feats.uv) == 0:
+                continue
+            pc = m.xyz[new] @ nb.cam_from_world[:3, :3].T + nb.cam_from_world[:3, 3]
+            z = pc[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uv = np.stack([self.K[0, 0] * pc[:, 0] / z + self.K[0, 2],
+                               self.K[1, 1] * pc[:, 1] / z + self.K[1, 2]], 1)
+            ok = np.flatnonzero((z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H))
+            if len(ok) == 0:
+                continue
+            neigh = cKDTree(nb.feats.uv).query_ball_point(uv[ok], r=FUSE_RADIUS_PX)
+            nb_bits = np.unpackbits(nb.feats.desc, axis=1)
+            for j, cand in zip(ok, neigh):
+                if not cand:
+                    continue
+                cand = np.asarray(cand)
+                if self.mode == "rgbd":
+                    # ORB-SLAM checks the stereo coordinate; here the disparity residual bf·|1/z − 1/z_meas|
+                    d_meas = nb.feats.depth_m[cand]
+                    with np.errstate(invalid="ignore", divide="ignore"):
+                        cons = ~np.isfinite(d_meas) | (bf * np.abs(1 / z[j] - 1 / d_meas) <= FUSE_RADIUS_PX)
+                    cand = cand[cons]
+                    if len(cand) == 0:
+                        continue
+                ham = np.count_nonzero(nb_bits[cand] != new_bits_all[j], axis=1)
+                best = int(np.argmin(ham))
+                if ham[best] > FUSE_MAX_HAMMING:
+                    continue
+                rp = int(m.roots([new[j]])[0])
+                q = int(nb.point_id[cand[best]])
+                if q < 0:
+                    self._observe(rp, nb.kf_id)   # the neighbour sees the landmark at a keypoint without a point
+                    continue
+                rq = int(m.roots([q])[0])
+                if rq == rp or not m.valid[rq] or m.culled[rq]:
+                    continue
+                if rq in in_kf:               # kf matched that landmark already: p is a second copy of it
+                    keep, drop = rq, rp
+                else:
+                    keep, drop = (rp, rq) if m.n_obs[rp] > m.n_obs[rq] else (rq, rp)
+                m.root[drop] = keep
+                obs = self._obs.setdefault(keep, set())
+                obs |= self._obs.pop(drop, set())
+                m.n_obs[keep] = max(len(obs), 1)
+                m.n_visible[keep] += m.n_visible[drop]
+                m.n_found[keep] += m.n_found[drop]
+                in_kf.add(keep)
+                self.stats.fused_points += 1
+
     def _add_depth_points(self, kf: KeyframeState, kp_idx: np.ndarray) -> None:
         if len(kp_idx) == 0:
             return
@@ -637,8 +834,7 @@ class Tracker:
                        (uv[:, 1] - self.K[1, 2]) / self.K[1, 1] * z, z], 1)
         world_from_cam = invert(kf.cam_from_world)
         xyz = pc @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
-        ids = self.map.add(xyz, kf.feats.desc[kp_idx], kf.feats.color[kp_idx], kf.segment)
-        kf.point_id[kp_idx] = ids
+        kf.point_id[kp_idx] = self._new_points(xyz, kf.feats.desc[kp_idx], kf.feats.color[kp_idx], kf)
 
     def _triangulate_new(self, kf: KeyframeState) -> None:
         """Monocular mapping: match unmatched keypoints with the previous keyframes' unmatched ones."""
@@ -658,8 +854,7 @@ class Tracker:
                                   kf.feats.uv[ic], self.K, max_err_px=2.0, min_parallax_deg=1.0)
             if len(ok) == 0:
                 continue
-            ids = self.map.add(xyz, kf.feats.desc[ic[ok]], kf.feats.color[ic[ok]], kf.segment)
-            self.map.n_obs[ids] = 2
+            ids = self._new_points(xyz, kf.feats.desc[ic[ok]], kf.feats.color[ic[ok]], kf, also=other)
             kf.point_id[ic[ok]] = ids
             other.point_id[io[ok]] = ids
 

@@ -8,7 +8,9 @@
 * ``OUT/metrics.json`` — the trajectory and reconstruction metrics under the same names as
   ``geometry/metrics.json`` (``ate_rmse_m``, ``ate_sim3_rmse_m``, ``sim3_scale``, ``rpe_trans_m``,
   ``rpe_rot_deg``, ``recon_accuracy_m``, ``recon_completion_m``, ``recon_completion_ratio_5cm``,
-  ``keyframes_per_s``) plus ``tracking_failures``, ``lost_frames``, ``points`` and per-part seconds.
+  ``keyframes_per_s``) plus ``tracking_failures``, ``lost_frames``, ``points`` (the map after ORB-SLAM's
+  fusing and culling, see :mod:`gasmap.baselines.orb`), ``points_culled``, ``points_fused``,
+  ``points_pending_cull`` and per-part seconds.
   A metric that cannot be computed is ``null`` and ``na_reasons[metric]`` says why.
 
 Trajectory metrics use the tracked keyframes only (``tracked_ratio`` says how many those are).  The sparse
@@ -108,6 +110,8 @@ def run(spec: SceneSpec, frames_csv: str | Path, out: str | Path, conf: Baseline
                      "tracking_failures": st.tracking_failures, "lost_frames": st.lost_frames,
                      "relocalizations": st.relocalizations, "reinitializations": st.reinitializations,
                      "segments": st.segments, "local_ba_runs": st.ba_runs, "points": int(len(xyz)),
+                     "points_culled": st.culled_points, "points_fused": st.fused_points,
+                     "points_pending_cull": tracker.points_pending_cull,
                      "median_inliers": float(np.median(st.inliers)) if st.inliers else None,
                      "keyframes_per_s": len(indices) / t_loop if t_loop > 0 else None}
     na: dict[str, str] = {}

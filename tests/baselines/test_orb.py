@@ -198,3 +198,56 @@ def test_bundle_problem_recovers_perturbed_poses_and_points():
         assert np.abs(T[i][:3, 3] - poses[i][:3, 3]).max() < 5e-3
     np.testing.assert_allclose(T[0], noisy[0])             # the fixed pose did not move
     assert np.median(np.linalg.norm(Xs - X, axis=1)) < 0.03        # points 3-6 m away, 0.45 m baseline
+
+
+def _tracker_with_points(first_kf, n_obs, n_visible, n_found):
+    """A tracker whose map holds hand-made points of segment 0, all in the recent list."""
+    tr = Tracker(K, "rgbd", BaselineConfig())
+    tr._segment = 0
+    n = len(first_kf)
+    for i in range(n):
+        tr.map.add(np.zeros((1, 3)), np.zeros((1, 32), np.uint8), np.zeros((1, 3), np.uint8), 0, first_kf[i],
+                   n_obs[i])
+    tr.map.n_visible[:] = n_visible
+    tr.map.n_found[:] = n_found
+    tr._recent = np.arange(n)
+    return tr
+
+
+def test_map_culling_follows_orbslam_rule():
+    # at keyframe 5: age 5-first_kf; cull when found/visible < 0.25, or age >= 2 with < 3 observing keyframes
+    first_kf = [3, 3, 4, 5, 2, 1]
+    n_obs = [2, 3, 1, 1, 3, 4]
+    n_visible = [3, 3, 2, 1, 4, 5]
+    n_found = [2, 3, 1, 1, 3, 1]
+    tr = _tracker_with_points(first_kf, n_obs, n_visible, n_found)
+    tr._cull_recent_points(5)
+    # 0: age 2, 2 keyframes -> culled; 1: age 2, 3 keyframes -> kept; 2, 3: too young -> kept;
+    # 4: age 3, kept and no longer tested; 5: found in 1 of 5 visible keyframes (20 %) -> culled
+    assert tr.map.culled.tolist() == [True, False, False, False, False, True]
+    assert sorted(tr._recent.tolist()) == [1, 2, 3]
+    assert tr.map.good().tolist() == [1, 2, 3, 4]
+    assert tr.stats.culled_points == 2
+
+
+def test_sun3d_map_is_one_point_per_landmark_that_survived_culling(sun3d_fragment):
+    seq, frames = _sun3d_frames(sun3d_fragment, 10)
+    tr = Tracker(seq.intrinsics.K, "rgbd", BaselineConfig())
+    n_depth = 0
+    for i, f in enumerate(frames):
+        assert tr.track(i, f.color, f.depth_m).ok
+        n_depth += int(np.isfinite(tr.keyframes[-1].feats.depth_m).sum())
+    m, good = tr.map, tr.map.good()
+    last = len(tr.keyframes) - 1
+    tested = good[last - m.first_kf[good] >= 2]
+    # every point old enough to be tested is seen by >= 3 keyframes and found in >= 25 % of those that see it
+    assert len(tested) > 100 and (m.n_obs[tested] >= 3).all()
+    assert (m.n_found[good] >= 0.25 * m.n_visible[good]).all()
+    assert (m.n_obs[good] <= len(tr.keyframes)).all()
+    # fused duplicates are out of the map and point at a kept landmark
+    assert tr.stats.fused_points > 0 and tr.stats.culled_points > 0
+    assert (m.root[good] == good).all()
+    assert len(good) + tr.stats.culled_points + tr.stats.fused_points <= len(m)
+    # far fewer points than depth-backed keypoints: not every keypoint of every keyframe back-projected
+    assert len(good) < 0.5 * n_depth
+    assert tr.points_pending_cull == int((last - m.first_kf[good] < 2).sum())
