@@ -217,6 +217,18 @@ class InstanceMap:
             raise ValueError("observation without points")
         return self._best(keys, obs.class_name)
 
+    def overlapping(self, obs: Observation, ids: set[int]) -> Instance | None:
+        """The instance among ``ids`` (any class) whose score with ``obs`` is highest above the
+        threshold, or None; the map is not changed."""
+        keys = voxel_keys(obs.points, self.voxel_size_m)
+        best, best_s = None, self.threshold
+        for inst in self.instances:
+            if inst.id in ids:
+                s = self.score(keys, inst.keys)
+                if s > best_s:
+                    best, best_s = inst, s
+        return best
+
     def _best(self, keys: np.ndarray, class_name: str) -> tuple[Instance | None, float]:
         ijk = unpack_keys(keys)
         best, best_s = None, 0.0

@@ -16,9 +16,9 @@ depth has lost ``geometry.conf_percentile`` of its pixels to the fusion's confid
 surfaces such as table tops first, and a box whose object lost its depth is segmented as whatever lies
 behind it (synthetic seed 23 through the workflow: P/R@0.25 0.45/0.50 -> 0.80/0.80).
 
-Per keyframe, observations are fused largest first, and a second same-class observation that would
-land on an instance this keyframe already observed is skipped (logged): an object is detected once
-per frame, so it is an occluder's pixels segmented in an occluded neighbour's box.
+Per keyframe, observations are fused largest first, and one that would land on an instance (of any
+class) this keyframe already observed is skipped (logged): an object is detected once per frame, so it
+is an occluder's pixels segmented in an occluded neighbour's box.
 """
 
 from __future__ import annotations
@@ -258,16 +258,18 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
                     labels[k] = f"{det.class_name} {det.score:.2f} (skipped)"
                 else:
                     lifted.append((k, det, pts))
-            # largest observation first: one object is detected once per frame, so a second same-class
-            # observation of this frame landing on the same instance is an occluder's pixels segmented
-            # in an occluded neighbour's box (a plant behind a plant), not a view of that instance
+            # largest observation first: one object is detected once per frame, so a second observation
+            # of this frame landing on an instance this frame already observed is an occluder's pixels
+            # segmented in an occluded neighbour's box (a plant behind a plant, a chair behind a table),
+            # not a view of that instance.  (The segmenter gives nearer boxes their pixels first, so a
+            # cup on a table keeps its pixels and does not land on the table.)
             seen_here: set[int] = set()
             for k, det, pts in sorted(lifted, key=lambda t: -len(t[2])):
                 t4 = time.perf_counter()
                 obs = Observation(pts, det.class_name, det.coco_id, det.score, kf.kf)
-                target, _ = imap.best_match(obs)
-                if target is not None and target.id in seen_here:
-                    reason = "same-class duplicate of an instance already observed in this keyframe"
+                target = imap.overlapping(obs, seen_here) if seen_here else None
+                if target is not None:
+                    reason = "lands on an instance already observed in this keyframe"
                     skipped[reason] += 1
                     log.info("keyframe %d: %s %.2f skipped: %s (#%d)", kf.kf, det.class_name, det.score, reason,
                              target.id)

@@ -126,3 +126,15 @@ def test_best_match_leaves_the_map_unchanged():
     np.testing.assert_array_equal(imap.instances[0].keys, keys_before)
     assert imap.best_match(Observation(pts, "sofa", 63, 0.9)) == (None, 0.0)      # other class
     assert imap.best_match(Observation(pts + 5.0, "chair", 62, 0.9))[0] is None   # elsewhere
+
+
+def test_overlapping_looks_at_the_given_instances_of_any_class():
+    rng = np.random.default_rng(2)
+    table = rng.uniform([0, 0, 0.7], [1.2, 0.8, 0.75], (3000, 3)).astype(np.float32)
+    imap = InstanceMap(0.05, "overlap", 0.5)
+    tid, _ = imap.add(Observation(table, "dining table", 67, 0.9))
+    cid, _ = imap.add(Observation(table + [3.0, 0, 0], "chair", 62, 0.9))
+    piece = Observation(table[table[:, 0] < 0.4], "chair", 62, 0.9)   # a chair box filled with table
+    assert imap.overlapping(piece, {tid, cid}).id == tid
+    assert imap.overlapping(piece, {cid}) is None
+    assert imap.overlapping(piece, set()) is None
