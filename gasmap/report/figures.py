@@ -262,26 +262,47 @@ def runtime_figure(times: dict[str, dict[str, float]], dpi: int = 110) -> bytes:
     return _png(fig, dpi)
 
 
-def summary_figure(scenes: list[str], ratios: dict[str, list[float | None]], dpi: int = 110) -> bytes:
-    """Grouped bars of the completion ratio per scene and method (dataset summary)."""
+def summary_figure(scenes: list[str], ratios: dict[str, list[float | None]], dpi: int = 110,
+                   accuracy: dict[str, list[float | None]] | None = None) -> bytes:
+    """Dataset summary: grouped bars per scene and method of the completion ratio (gasmap's factor over
+    the ORB baseline written above each scene) and, when given, of the accuracy (mean map → reference)."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.3 * len(scenes) + 2), 3.8))
-    names = list(ratios)
-    w = 0.8 / max(1, len(names))
-    for k, n in enumerate(names):
-        xs = np.arange(len(scenes)) + (k - (len(names) - 1) / 2) * w
-        vals = [100 * v if v is not None else 0.0 for v in ratios[n]]
-        ax.bar(xs, vals, w, color=COLORS.get(n, "grey"), label=LABELS.get(n, n))
-        for x, v in zip(xs, ratios[n]):
-            ax.text(x, (100 * v if v is not None else 0) + 1, f"{100 * v:.0f}" if v is not None else "n/a",
-                    ha="center", va="bottom", fontsize=7)
-    ax.set_xticks(range(len(scenes)))
-    ax.set_xticklabels(scenes, rotation=20, ha="right", fontsize=8)
-    ax.set_ylim(0, 110)
-    ax.set_ylabel("completion ratio at 5 cm (%)")
-    ax.set_title("Completion ratio per scene")
-    ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=8)
+    panels = [("ratio", ratios)] + ([("accuracy", accuracy)] if accuracy is not None else [])
+    width = max(5.0, 1.3 * len(scenes) + 2)
+    fig, axes = plt.subplots(1, len(panels), figsize=(width * len(panels), 4.0), squeeze=False)
+    for ax, (kind, data) in zip(axes[0], panels):
+        names = list(data)
+        w = 0.8 / max(1, len(names))
+        scale = 100.0
+        for k, n in enumerate(names):
+            xs = np.arange(len(scenes)) + (k - (len(names) - 1) / 2) * w
+            vals = [scale * v if v is not None else 0.0 for v in data[n]]
+            ax.bar(xs, vals, w, color=COLORS.get(n, "grey"), label=LABELS.get(n, n))
+            for x, v in zip(xs, data[n]):
+                text = "n/a" if v is None else (f"{scale * v:.0f}" if kind == "ratio" else f"{scale * v:.1f}")
+                ax.text(x, (scale * v if v is not None else 0) + (1 if kind == "ratio" else 0.05), text,
+                        ha="center", va="bottom", fontsize=7)
+        ax.set_xticks(range(len(scenes)))
+        ax.set_xticklabels(scenes, rotation=20, ha="right", fontsize=8)
+        ax.grid(axis="y", alpha=0.3)
+        if kind == "ratio":
+            ax.set_ylim(0, 122)
+            ax.set_ylabel("completion ratio at 5 cm (%)")
+            ax.set_title("Completion per scene — higher is better")
+            g, o = data.get("gasmap"), data.get("orb_baseline")
+            for i in range(len(scenes)) if g is not None and o is not None else []:
+                if g[i] is not None and o[i]:
+                    ax.text(i, 110, f"gasmap = {g[i] / o[i]:.1f}× ORB", ha="center", va="center", fontsize=9,
+                            fontweight="bold")
+        else:
+            top = max([scale * v for vals in data.values() for v in vals if v is not None] + [1.0])
+            ax.set_ylim(0, top * 1.2)
+            ax.set_ylabel("mean distance map → reference (cm)")
+            ax.set_title("Accuracy per scene — lower is better")
+    fig.tight_layout()
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=9, bbox_to_anchor=(0.5, 1.0),
+               frameon=False)
     return _png(fig, dpi)
 
 

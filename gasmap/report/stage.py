@@ -585,6 +585,13 @@ def _html_page(spec, m, table, na, figs, fig_reason, results, objs, objs_reason,
             f"tracked, {ob.get('tracking_failures', 'n/a')} tracking failures, {ob.get('lost_frames', 'n/a')} lost "
             f"keyframes, {ob.get('reinitializations', 'n/a')} re-initialisations; trajectory metrics use the tracked "
             "keyframes only.")
+        if isinstance(ob.get("points_culled"), int):
+            h.p(f"Its map is what ORB-SLAM keeps: {_fmt(ob.get('points'), 'n')} map points, one per landmark "
+                f"({_fmt(ob.get('points_fused'), 'n')} duplicates fused), after culling "
+                f"{_fmt(ob.get('points_culled'), 'n')} new points that fewer than 3 keyframes observed or that "
+                "were found in fewer than 25 % of the keyframes that should see them; "
+                f"{_fmt(ob.get('points_pending_cull'), 'n')} of the kept points come from the last two keyframes "
+                "and were not tested yet, as in ORB-SLAM at the end of a sequence.")
 
     h.h3("Camera paths over ground truth")
     h.figure(figs.get("trajectory"), "Top-down camera paths, each aligned to GT with its own alignment.",

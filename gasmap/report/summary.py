@@ -75,13 +75,15 @@ def run(report_paths: Seq[str | Path], out: str | Path) -> Path:
                          fix="pass each scene's report once")
     rows = summarize(reports)
     ratios = {m: [(r.get(m) or {}).get("recon_completion_ratio_5cm") for r in reports] for m in SUMMARY_METHODS}
-    png = figures.summary_figure(scenes, ratios)
+    accuracy = {m: [(r.get(m) or {}).get("recon_accuracy_m") for r in reports] for m in SUMMARY_METHODS}
+    png = figures.summary_figure(scenes, ratios, accuracy=accuracy)
 
     page = html.Page("gasmap dataset summary")
     page.h1(f"gasmap dataset summary ({len(reports)} scenes)")
     page.p("Per scene and method, the metrics of each scene report (same names as geometry/metrics.json). "
            "The mean row averages the scenes where the value exists (n in brackets).")
-    page.figure(png, "Completion ratio at 5 cm per scene: gasmap vs ORB baseline vs COLMAP.")
+    page.figure(png, "Left: completion ratio at 5 cm per scene (gasmap's factor over the ORB baseline above each "
+                     "scene). Right: accuracy, the mean distance of each map's points to the scene's reference.")
     factor_rows = []
     for rep in reports:
         g = (rep.get("gasmap") or {}).get("recon_completion_ratio_5cm")

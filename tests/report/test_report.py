@@ -247,3 +247,20 @@ def test_colmap_model_is_aligned_by_sim3_and_scored(fixture_results):
     assert m["colmap"]["recon_accuracy_m"] < 0.035                 # the Sim(3) undid scale 0.5 + rotation
     assert 0.05 < m["colmap"]["recon_completion_ratio_5cm"] < 1.0
     assert "colmap" not in m["na_reasons"] or "recon_completion_ratio_5cm" not in m["na_reasons"]["colmap"]
+
+
+def test_completion_headline_and_map_distances():
+    from gasmap.report.figures import _factor_headline
+    from gasmap.report.stage import _map_distances
+
+    assert "4.0×" in _factor_headline({"gasmap": 0.96, "orb_baseline": 0.24, "colmap": None})
+    assert "96% vs 24%" in _factor_headline({"gasmap": 0.96, "orb_baseline": 0.24})
+    assert _factor_headline({"gasmap": 0.9, "orb_baseline": None}) == ""
+    assert "none of it" in _factor_headline({"gasmap": 0.5, "orb_baseline": 0.0})
+    ref = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    pred = np.array([[0.0, 0, 0.3], [1, 0.04, 0], [np.nan, 0, 0]])       # z up: top-down drops z
+    xy, d = _map_distances(pred, ref, np.array([0.0, 0, 1]), 1000)
+    np.testing.assert_allclose(np.sort(d), [0.04, 0.3])                 # the non-finite point is dropped
+    assert xy.shape == (2, 2)
+    _, d_sub = _map_distances(np.repeat(pred[:2], 1500, 0), ref, np.array([0.0, 0, 1]), 1000)
+    assert len(d_sub) == 1000
