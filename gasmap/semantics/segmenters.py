@@ -312,6 +312,8 @@ class SAMSegmenter(Segmenter):
     """
 
     name = "sam"
+    #: boxes decoded per batch
+    batch_boxes = 32
 
     def __init__(self, conf: SemanticsConfig):
         super().__init__(conf)
@@ -357,10 +359,14 @@ class SAMSegmenter(Segmenter):
         boxes = torch.as_tensor(np.stack([d.box_xyxy for d in detections]), dtype=torch.float32,
                                 device=self.predictor.device)
         boxes = self.predictor.transform.apply_boxes_torch(boxes, (H, W))  # to SAM's 1024-px input frame
-        with torch.inference_mode():
-            masks, _, _ = self.predictor.predict_torch(None, None, boxes=boxes, multimask_output=False)
-        masks = masks[:, 0].cpu().numpy()  # B×H×W bool at the input image's size
-        return [np.asarray(m, dtype=bool) for m in masks]
+        out = []
+        # in chunks: each box's logits are upsampled to 1024×1024 floats (4 MB) before the crop
+        for i in range(0, len(boxes), self.batch_boxes):
+            with torch.inference_mode():
+                masks, _, _ = self.predictor.predict_torch(None, None, boxes=boxes[i:i + self.batch_boxes],
+                                                           multimask_output=False)
+            out += [np.asarray(m, dtype=bool) for m in masks[:, 0].cpu().numpy()]  # H×W at the input size
+        return out
 
 
 SEGMENTERS: dict[str, str] = {

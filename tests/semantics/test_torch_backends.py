@@ -232,6 +232,7 @@ def test_sam_config_errors_before_building_a_model(tmp_path):
 @needs_sam
 def test_sam_one_embedding_per_frame_and_batched_boxes_match_single_predict(sam_vit_b):
     seg = get_segmenter("sam", SemanticsConfig(sam_checkpoint=str(sam_vit_b), sam_model_type="vit_b"))
+    seg.batch_boxes = 2   # three boxes: two decoder batches
     calls = []
     set_image = seg.predictor.set_image
     seg.predictor.set_image = lambda *a, **k: (calls.append(1), set_image(*a, **k))[1]
