@@ -274,7 +274,7 @@ class FasterRCNNDetector(Detector):
 
     name = "frcnn"
 
-    def __init__(self, conf: SemanticsConfig, *, allow_random_weights: bool = False):
+    def __init__(self, conf: SemanticsConfig):
         super().__init__(conf)
         try:
             import torch
@@ -284,23 +284,20 @@ class FasterRCNNDetector(Detector):
                                   f"project's torch: see {TORCH_EXTRAS_DOC}, or use semantics.detector="
                                   "ssd_coco") from None
         self.torch = torch
-        path = None
-        if conf.frcnn_weights:
-            path = Path(conf.frcnn_weights)
-            if not path.is_file():
-                raise DependencyError(f"{path}: Faster R-CNN weights not found (set semantics.frcnn_weights to "
-                                      f"a local {FRCNN_WEIGHTS_FILE}, see {TORCH_EXTRAS_DOC})")
-        elif not allow_random_weights:
+        if not conf.frcnn_weights:
             raise DependencyError(f"detector frcnn needs semantics.frcnn_weights (a local {FRCNN_WEIGHTS_FILE}, "
                                   f"see {TORCH_EXTRAS_DOC}); nothing is downloaded")
+        path = Path(conf.frcnn_weights)
+        if not path.is_file():
+            raise DependencyError(f"{path}: Faster R-CNN weights not found (set semantics.frcnn_weights to "
+                                  f"a local {FRCNN_WEIGHTS_FILE}, see {TORCH_EXTRAS_DOC})")
         self.device = torch_device(torch, conf.device)
         # torchvision drops boxes below box_score_thresh (default 0.05) before its NMS and keeps the
         # best 100: use the stage's own threshold so min_score < 0.05 is not silently raised
         model = fasterrcnn_resnet50_fpn(weights=None, weights_backbone=None, num_classes=91,
                                         box_score_thresh=conf.min_score)
-        if path is not None:
-            state = load_state_dict_file(torch, path, "semantics.frcnn_weights")
-            load_weights(model, state, path, "semantics.frcnn_weights", "fasterrcnn_resnet50_fpn (COCO, 91 classes)")
+        state = load_state_dict_file(torch, path, "semantics.frcnn_weights")
+        load_weights(model, state, path, "semantics.frcnn_weights", "fasterrcnn_resnet50_fpn (COCO, 91 classes)")
         self.model = model.eval().to(self.device)
 
     def _detect(self, color: np.ndarray, frame_index: int) -> list[Detection]:
