@@ -6,6 +6,9 @@
     .venv/bin/python bench/bench_semantics.py sun3d -o /tmp/sem_sun3d  # whole stage on SUN3D fragment 2
     .venv/bin/python bench/bench_semantics.py scene /tmp/synth_s11 -o /tmp/sem_s11 --conf '{"detector": "gt"}'
     (keyframes from GT poses + sensor depth, written once into OUT/geometry)
+    .venv/bin/python bench/bench_semantics.py stages /tmp/s23 --geometry /tmp/r23/geometry -o /tmp/r23_sem
+    (semantics + floorplan with their default config on a workflow run's geometry output, as the
+    workflow's rules call them: P/R@0.25/0.5, room IoU, wall P/R, footprint IoU, CPU and wall seconds)
 """
 
 from __future__ import annotations
@@ -160,6 +163,36 @@ def bench_scene(args):
     print(f"stage wall time {time.perf_counter() - t:.1f} s")
 
 
+def bench_stages(args):
+    """Semantics then floorplan on an existing geometry folder (e.g. ``results/{scene}/geometry`` of
+    ``gasmap run``), with the defaults or ``--conf`` / ``--floorplan-conf`` overrides."""
+    import logging
+    from gasmap.floorplan.config import FloorplanConfig
+    from gasmap.floorplan.stage import run as run_floorplan
+    from gasmap.scenes import SceneSpec
+    from gasmap.semantics.config import SemanticsConfig
+    from gasmap.semantics.stage import run as run_semantics
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    out = Path(args.out)
+    spec = SceneSpec(Path(args.path).name, str(args.path), args.layout, args.modality)
+    row = {"scene": str(args.path)}
+    for name, fn in (("semantics", lambda: run_semantics(spec, args.geometry, out / "semantics",
+                                                          SemanticsConfig(**json.loads(args.conf)))),
+                     ("floorplan", lambda: run_floorplan(spec, args.geometry, out / "semantics", out / "floorplan",
+                                                         FloorplanConfig(**json.loads(args.floorplan_conf))))):
+        t, c = time.perf_counter(), time.process_time()
+        fn()
+        row[f"{name}_wall_s"] = round(time.perf_counter() - t, 1)
+        row[f"{name}_cpu_s"] = round(time.process_time() - c, 1)
+    sem = json.loads((out / "semantics" / "metrics.json").read_text())
+    fp = json.loads((out / "floorplan" / "metrics.json").read_text())
+    for k in ("precision_iou25", "recall_iou25", "precision_iou50", "recall_iou50", "num_instances"):
+        row[k] = sem.get(k)
+    for k in ("room_iou", "wall_precision", "wall_recall", "object_footprint_iou_mean", "object_footprint_recall"):
+        row[k] = fp.get(k)
+    print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}))
+
+
 def bench_sun3d(args):
     args.path, args.layout = str(FRAG2), "sun3d"
     args.conf = json.dumps({"detector": "ssd_coco", **json.loads(args.conf)})
@@ -186,9 +219,17 @@ def main():
     p.add_argument("--layout", default="auto")
     p.add_argument("-o", "--out", required=True)
     p.add_argument("--conf", default="{}", help="semantics config overrides as JSON")
+    p = sub.add_parser("stages")
+    p.add_argument("path", help="scene folder (e.g. the output of `gasmap synth`)")
+    p.add_argument("--geometry", required=True, help="geometry stage output folder of a workflow run")
+    p.add_argument("--layout", default="auto")
+    p.add_argument("--modality", default="rgbd", choices=["rgbd", "mono"])
+    p.add_argument("-o", "--out", required=True)
+    p.add_argument("--conf", default="{}", help="semantics config overrides as JSON")
+    p.add_argument("--floorplan-conf", default="{}", help="floorplan config overrides as JSON")
     args = ap.parse_args()
     {"detector": bench_detector, "segmenter": bench_segmenter, "fusion": bench_fusion, "sun3d": bench_sun3d,
-     "scene": bench_scene}[args.what](args)
+     "scene": bench_scene, "stages": bench_stages}[args.what](args)
 
 
 if __name__ == "__main__":

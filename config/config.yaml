@@ -155,7 +155,7 @@ semantics:
   merge_overlap: 0.5  # merge above this overlap ratio when merge_criterion = overlap
   final_merge: true  # final pass merging over-split instances
   merge_contact_voxels: 8  # final pass also merges same-class instances touching along at least this many voxels (pieces of one object seen from different sides); 0 = off
-  min_observations: 1  # drop instances seen in fewer keyframes
+  min_observations: 2  # drop instances seen in fewer processed keyframes: at GAS's one frame in 10 an object stays in view for several, and a one-off is more often an occluder's pixels in a neighbour's box (1 = keep all, as GAS)
   min_mask_fraction: 0.05  # skip an observation whose mask covers less of its box (a sliver of an occluded object is unreliable)
   min_points: 50  # skip an observation with fewer 3D points
   depth_edge_rel: 0.05  # depth discontinuity: neighbour depth differs by more than this fraction

@@ -51,7 +51,10 @@ class SemanticsConfig:
         default=8, metadata={"help": "final pass also merges same-class instances touching along at least "
                                      "this many voxels (pieces of one object seen from different sides); "
                                      "0 = off"})
-    min_observations: int = field(default=1, metadata={"help": "drop instances seen in fewer keyframes"})
+    min_observations: int = field(
+        default=2, metadata={"help": "drop instances seen in fewer processed keyframes: at GAS's one frame in "
+                                     "10 an object stays in view for several, and a one-off is more often an "
+                                     "occluder's pixels in a neighbour's box (1 = keep all, as GAS)"})
     min_mask_fraction: float = field(
         default=0.05, metadata={"help": "skip an observation whose mask covers less of its box (a sliver of "
                                         "an occluded object is unreliable)"})

@@ -583,7 +583,9 @@ properties:
           0 = off
       min_observations:
         type: integer
-        description: drop instances seen in fewer keyframes
+        description: 'drop instances seen in fewer processed keyframes: at GAS''s
+          one frame in 10 an object stays in view for several, and a one-off is more
+          often an occluder''s pixels in a neighbour''s box (1 = keep all, as GAS)'
       min_mask_fraction:
         type: number
         description: skip an observation whose mask covers less of its box (a sliver
