@@ -2,8 +2,9 @@
 
     .venv/bin/python bench/bench_baseline.py [--stride 10] [--mode rgbd|mono] [--fragment 1|2]
 
-Prints keyframes/s, per-part seconds, ATE and the reconstruction metrics for each fragment.  Timings go
-here, never into tests.
+Prints keyframes/s, wall and CPU seconds (``time.process_time``: the machine may be shared), per-part
+seconds, ATE, the map (points kept after ORB-SLAM's fusing and culling, fused, culled, not yet tested) and
+the reconstruction metrics for each fragment.  Timings go here, never into tests.
 """
 
 from __future__ import annotations
@@ -38,15 +39,16 @@ def main() -> None:
         spec = SceneSpec(f"sun3d_f{frag}", str(root), "sun3d", args.mode)
         with tempfile.TemporaryDirectory() as tmp:
             frames = subsample(spec.open(), Path(tmp) / "frames.csv", SubsampleConfig(stride=args.stride))
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             out = run(spec, frames, Path(tmp) / "baseline", BaselineConfig())
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             m = json.loads((out / "metrics.json").read_text())
-        keys = ("num_keyframes", "tracked_keyframes", "tracking_failures", "points", "keyframes_per_s",
+        keys = ("num_keyframes", "tracked_keyframes", "tracking_failures", "points", "points_fused",
+                "points_culled", "points_pending_cull", "keyframes_per_s",
                 "ate_rmse_m", "ate_sim3_rmse_m", "rpe_trans_m", "rpe_rot_deg", "recon_accuracy_m",
                 "recon_completion_m", "recon_completion_ratio_5cm", "time_features_s", "time_tracking_s",
                 "time_local_ba_s", "time_eval_s")
-        print(f"fragment-{frag} {args.mode} stride {args.stride}: wall {wall:.1f} s")
+        print(f"fragment-{frag} {args.mode} stride {args.stride}: wall {wall:.1f} s, CPU {cpu:.1f} s")
         for k in keys:
             v = m.get(k)
             print(f"  {k:28s} {v:.4f}" if isinstance(v, float) else f"  {k:28s} {v}")

@@ -174,6 +174,12 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
             def predict(self, win, K_):
                 return timed_predict(list(win))
 
+            def refine_trajectory(self, frame_index, world_from_cam, K_):   # the chain before refinement
+                chained.update(zip(frame_index, np.array(world_from_cam)))
+                return super().refine_trajectory(frame_index, world_from_cam, K_)
+
+        chained: dict = {}
+
         with tempfile.TemporaryDirectory(prefix="bench_mono_") as tmp:
             t0 = time.perf_counter()
             try:
@@ -183,7 +189,12 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
                 est = np.stack([placed[frames[i].index] for i in keep])
                 engine = {**sim3_ate(est, gt_T[keep]), "placed": len(keep), "segments": res.segments,
                           "failures": res.failures, "seconds": time.perf_counter() - t0,
-                          "window_failures": [w.failure for w in res.windows if w.failure][:5]}
+                          "window_failures": [w.failure for w in res.windows if w.failure][:5],
+                          "refinement": res.refinement}
+                if res.refinement:
+                    keep_c = [i for i in keep if frames[i].index in chained]
+                    engine["before_refinement"] = sim3_ate(np.stack([chained[frames[i].index] for i in keep_c]),
+                                                           gt_T[keep_c])
             except GasmapError as exc:
                 engine = {"error": str(exc)}
     total = time.perf_counter() - t_all

@@ -29,7 +29,7 @@ geometry:
   predictor: auto  # auto = rgbd for RGB-D scenes, vggt/mono_mvs for monocular
   window: 3  # keyframes per window (slides by one)
   conf_percentile: 20.0  # drop points below this confidence percentile
-  icp: true  # refine each window against the previous one by ICP
+  icp: false  # refine each window of an up-to-scale predictor against the previous one by ICP; off by default: on mono_mvs's plane-sweep depth it made the trajectory worse (synthetic 30 kf: 1.4 cm without, 5.4 cm with; SUN3D fragment-2 stride 5: 0.95 vs 1.6 cm)
   loop_closure: true
   tsdf_voxel_m: 0.02  # TSDF voxel size for mesh.ply
   map_voxel_m: 0.02  # voxel size of the deduplicated map.ply
@@ -71,16 +71,21 @@ geometry:
     min_parallax_px: 3.0  # median rotation-compensated flow below this (px) = pure rotation -> failure
     min_texture: 4.0  # grey std (0..255) of a frame's gradients below this = textureless -> failure
     bundle_adjust: true  # bundle-adjust poses and points over the window
+    window_ba: colmap  # window bundle adjustment: pycolmap (Ceres) or our SciPy solver (always used for self-calibration)
+    window_ba_iterations: 50  # Ceres iterations of the window BA
     ba_max_points: 400  # tracks kept for the window BA (most-observed first)
     scale_norm: median_depth  # window scale: median sparse depth of the first frame = 1, or |t(first->second)| = 1
-    stereo_width: 320  # image width (px) the plane sweep runs at
-    num_planes: 64  # depth planes (uniform in inverse depth)
+    stereo_width: 160  # image width (px) the plane sweep runs at (depth upsampled to the colour size; 160: ~8x cheaper than 320 with 32 planes, synthetic AbsRel 0.035)
+    num_planes: 32  # depth planes (uniform in inverse depth; the winner is refined by a parabola between planes)
     zncc_window: 7  # ZNCC window (px, odd, at stereo resolution)
     aggregation_window: 5  # box filter over the cost volume (px, odd; 1 = off)
     consistency_rel: 0.03  # relative depth agreement for the consistency check
     min_consistent: 1  # neighbours that must agree, else depth = 0
     self_calibrate: true  # estimate K on the first window when unknown
     num_threads: 0  # torch CPU threads (0 = torch default)
+    global_ba: true  # after chaining, bundle-adjust all keyframes of a segment on the windows' feature tracks (pycolmap BA) and rescale each keyframe's depth to match
+    global_ba_iterations: 50  # Ceres iterations of the global BA
+    global_ba_max_reproj_px: 4.0  # tracks whose chained-pose triangulation reprojects worse than this (px) are left out of the global BA
   rgbd:
     odometry_scale: 0.5  # run odometry on images resized by this factor (0.5: 640x480 -> 320x240; as accurate, ~6x faster)
     iterations: [10, 5, 3]  # Gauss-Newton iterations per pyramid level, coarse to fine (the level count is its length)
@@ -132,6 +137,8 @@ geometry:
   scale_min_pixels: 500  # non-metric predictors: shared-frame pixels with valid depth needed to estimate a window's scale
   scale_source: auto  # non-metric predictors: per-window scale from the shared frames' depth ratio (confident pixels valid in both), from the ratio of the shared relative translation, or auto (translation ratio when the shared baseline is long enough and agrees with the depth ratio, else the depth ratio)
   scale_max_disagreement: 0.25  # non-metric predictors: depth and translation scale ratios differing by more than this (relative) make the window inconsistent (PredictorFailure: the keyframe is re-localised)
+  scale_max_rel_mad: 0.15  # non-metric predictors: a depth-ratio scale whose per-pixel ratios spread more than this (relative MAD) is unreliable (the shared depth maps overlap only where one of them is wrong)
+  scale_motion_prior: true  # non-metric predictors: a 2-frame (re-localisation) window whose scale the shared depth cannot fix takes the previous step's length per frame (constant speed) instead of failing
   scale_min_baseline_m: 0.05  # non-metric predictors: shared baseline (world units) below which the translation ratio is not used
   shared_max_rotation_deg: 3.0  # non-metric predictors: a window whose relative rotation between the shared frames differs from the stored one by more than this fails (re-localised)
   anchor: last  # non-metric predictors: place the new frame from the mean of the shared frames' candidates, or relative to the most recent shared frame (metric predictors always use the mean)

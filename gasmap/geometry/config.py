@@ -94,18 +94,30 @@ class MonoConfig:
     min_texture: float = field(
         default=4.0, metadata={"help": "grey std (0..255) of a frame's gradients below this = textureless -> failure"})
     bundle_adjust: bool = field(default=True, metadata={"help": "bundle-adjust poses and points over the window"})
+    window_ba: Literal["colmap", "scipy"] = field(default="colmap", metadata={
+        "help": "window bundle adjustment: pycolmap (Ceres) or our SciPy solver (always used for self-calibration)"})
+    window_ba_iterations: int = field(default=50, metadata={"help": "Ceres iterations of the window BA"})
     ba_max_points: int = field(default=400, metadata={"help": "tracks kept for the window BA (most-observed first)"})
     scale_norm: Literal["median_depth", "first_baseline"] = field(
         default="median_depth", metadata={"help": "window scale: median sparse depth of the first frame = 1, "
                                                   "or |t(first->second)| = 1"})
-    stereo_width: int = field(default=320, metadata={"help": "image width (px) the plane sweep runs at"})
-    num_planes: int = field(default=64, metadata={"help": "depth planes (uniform in inverse depth)"})
+    stereo_width: int = field(default=160, metadata={
+        "help": "image width (px) the plane sweep runs at (depth upsampled to the colour size; 160: ~8x cheaper "
+                "than 320 with 32 planes, synthetic AbsRel 0.035)"})
+    num_planes: int = field(default=32, metadata={
+        "help": "depth planes (uniform in inverse depth; the winner is refined by a parabola between planes)"})
     zncc_window: int = field(default=7, metadata={"help": "ZNCC window (px, odd, at stereo resolution)"})
     aggregation_window: int = field(default=5, metadata={"help": "box filter over the cost volume (px, odd; 1 = off)"})
     consistency_rel: float = field(default=0.03, metadata={"help": "relative depth agreement for the consistency check"})
     min_consistent: int = field(default=1, metadata={"help": "neighbours that must agree, else depth = 0"})
     self_calibrate: bool = field(default=True, metadata={"help": "estimate K on the first window when unknown"})
     num_threads: int = field(default=0, metadata={"help": "torch CPU threads (0 = torch default)"})
+    global_ba: bool = field(default=True, metadata={
+        "help": "after chaining, bundle-adjust all keyframes of a segment on the windows' feature tracks "
+                "(pycolmap BA) and rescale each keyframe's depth to match"})
+    global_ba_iterations: int = field(default=50, metadata={"help": "Ceres iterations of the global BA"})
+    global_ba_max_reproj_px: float = field(default=4.0, metadata={
+        "help": "tracks whose chained-pose triangulation reprojects worse than this (px) are left out of the global BA"})
 
 
 @dataclass(frozen=True)
@@ -191,7 +203,10 @@ class GeometryConfig:
         default="auto", metadata={"help": "auto = rgbd for RGB-D scenes, vggt/mono_mvs for monocular"})
     window: int = field(default=3, metadata={"help": "keyframes per window (slides by one)"})
     conf_percentile: float = field(default=20.0, metadata={"help": "drop points below this confidence percentile"})
-    icp: bool = field(default=True, metadata={"help": "refine each window against the previous one by ICP"})
+    icp: bool = field(default=False, metadata={
+        "help": "refine each window of an up-to-scale predictor against the previous one by ICP; off by default: on "
+                "mono_mvs's plane-sweep depth it made the trajectory worse (synthetic 30 kf: 1.4 cm without, 5.4 cm "
+                "with; SUN3D fragment-2 stride 5: 0.95 vs 1.6 cm)"})
     loop_closure: bool = True
     tsdf_voxel_m: float = field(default=0.02, metadata={"help": "TSDF voxel size for mesh.ply"})
     map_voxel_m: float = field(default=0.02, metadata={"help": "voxel size of the deduplicated map.ply"})
@@ -237,6 +252,12 @@ class GeometryConfig:
     scale_max_disagreement: float = field(default=0.25, metadata={
         "help": "non-metric predictors: depth and translation scale ratios differing by more than this "
                 "(relative) make the window inconsistent (PredictorFailure: the keyframe is re-localised)"})
+    scale_max_rel_mad: float = field(default=0.15, metadata={
+        "help": "non-metric predictors: a depth-ratio scale whose per-pixel ratios spread more than this (relative "
+                "MAD) is unreliable (the shared depth maps overlap only where one of them is wrong)"})
+    scale_motion_prior: bool = field(default=True, metadata={
+        "help": "non-metric predictors: a 2-frame (re-localisation) window whose scale the shared depth cannot fix "
+                "takes the previous step's length per frame (constant speed) instead of failing"})
     scale_min_baseline_m: float = field(default=0.05, metadata={
         "help": "non-metric predictors: shared baseline (world units) below which the translation ratio is not used"})
     shared_max_rotation_deg: float = field(default=3.0, metadata={

@@ -27,7 +27,12 @@ What we do (and where we differ)
   uses the translation ratio — it is what keeps the trajectory's step lengths consistent — when the shared
   baseline is at least ``scale_min_baseline_m``, and fails the window when the two ratios disagree by more
   than ``scale_max_disagreement`` (an inconsistent prediction; the keyframe is re-localised); 2-frame
-  windows have only the depth ratio.  ``S(E)`` scales ``E``'s translation, the depth is multiplied by ``s``.
+  windows have only the depth ratio, which is refused when the per-pixel ratios spread wider than
+  ``scale_max_rel_mad`` (measured on the synthetic scene: a re-localisation whose two depth maps overlapped
+  on 3% of the pixels, only at the edge of one's valid part, gave a ratio 4.4x off with a relative MAD of
+  0.29, where good windows stay under 0.06); such a window then takes the **motion prior**
+  (``scale_motion_prior``: the new step as long per frame as the shared keyframe's previous step,
+  ``scale_method = motion_prior``).  ``S(E)`` scales ``E``'s translation, the depth is multiplied by ``s``.
   We use Sim(3) because our predictors return calibrated-camera geometry (known or self-calibrated K), where
   SL(4) only adds degrees of freedom to fit noise.
 - **Checks of up-to-scale windows.**  The window must reproduce the stored relative rotation of its shared
@@ -35,7 +40,8 @@ What we do (and where we differ)
   the most recent shared frame (``geometry.anchor = last``), as chaining the predictor alone would; metric
   predictors keep the mean over the shared frames.  ``windows.csv`` records both scale ratios, the
   depth ratios' relative MAD and the shared-rotation error per window.
-- **ICP refinement** (for up-to-scale predictors; for metric ones only with
+- **ICP refinement** (``geometry.icp``, off by default: on mono_mvs's plane-sweep depth it made the
+  trajectory worse, see the option's help; when on, for up-to-scale predictors, for metric ones only with
   ``geometry.icp_metric_predictors``, because dense RGB-D odometry already aligns depth and colour and, on
   SUN3D, ICP on top of it made ATE worse: 3.9 cm instead of 1.5 cm).  The new keyframe's (confidence-filtered,
   voxel-downsampled) points are aligned to the shared frames' points in the world by Open3D point-to-plane
@@ -45,6 +51,12 @@ What we do (and where we differ)
   checks; otherwise the predicted pose is kept (``icp_status = rejected``, reason in ``icp_reason``; not a
   window failure).  Its thresholds are in world units, which for up-to-scale predictors are the first
   window's (about the first frame's median depth), not metres.
+- **Global refinement** (up-to-scale predictors).  After the last window each segment is handed to the
+  predictor's :meth:`~gasmap.geometry.predictor.Predictor.refine_trajectory` (``mono_mvs``: a bundle
+  adjustment of all keyframes on the feature tracks of every window, :mod:`gasmap.geometry.mono.global_ba`);
+  the refined poses replace the chained ones, each keyframe's stored depth is multiplied by the factor the
+  predictor returns (its local scale change) and the odometry edges are recomputed from the refined poses.
+  Synthetic scene (30 keyframes, stride 10, cached predictions): chain 11.3 cm -> 0.6 cm Sim(3) ATE.
 - **Duplicate removal.**  Each keyframe's depth is stored **once** — from the first window that places it —
   and the dense map is fused from the keyframe store with a TSDF and a voxel grid
   (:mod:`gasmap.geometry.fusion`), instead of stacking every window's point cloud.
@@ -136,7 +148,7 @@ def estimate_scale(ref_depths: list[np.ndarray], pred_depths: list[np.ndarray],
                    ref_poses: list[np.ndarray] | None = None, pred_cam_from_first: list[np.ndarray] | None = None,
                    min_pixels: int = 500, pred_confs: list[np.ndarray] | None = None, conf_percentile: float = 0.0,
                    source: str = "depth_ratio", min_baseline_m: float = 1e-6,
-                   max_disagreement: float = float("inf")) -> tuple[float, dict]:
+                   max_disagreement: float = float("inf"), max_rel_mad: float = float("inf")) -> tuple[float, dict]:
     """Scale ``s`` that maps a window's up-to-scale prediction onto the world: ``depth_world ≈ s · depth_pred``.
 
     ``ref_depths``: stored (world-scale, already confidence-filtered) depth of the shared frames;
@@ -144,7 +156,8 @@ def estimate_scale(ref_depths: list[np.ndarray], pred_depths: list[np.ndarray],
     confidence — pixels below the ``conf_percentile``-th percentile are not used.
 
     * depth ratio: the median of the per-pixel ratios over pixels valid (and confident) in both, with its
-      relative MAD; needs ``min_pixels`` pixels.
+      relative MAD; needs ``min_pixels`` pixels and a relative MAD of at most ``max_rel_mad`` (a wide spread
+      means the two depth maps overlap only where one of them is wrong, e.g. at the edge of its valid part).
     * translation ratio: the median ratio of relative translations between pairs of shared frames
       (``ref_poses``: world_from_cam; ``pred_cam_from_first``) whose world baseline is ``>= min_baseline_m``.
 
@@ -168,6 +181,8 @@ def estimate_scale(ref_depths: list[np.ndarray], pred_depths: list[np.ndarray],
         s_d = float(np.median(r))
         info["scale_depth"] = s_d
         info["scale_rel_mad"] = float(np.median(np.abs(r - s_d))) / max(s_d, 1e-12)
+        if info["scale_rel_mad"] > max_rel_mad:
+            s_d = None
     s_t = None
     if ref_poses is not None and pred_cam_from_first is not None and len(ref_poses) >= 2:
         got = translation_scale(ref_poses, pred_cam_from_first, min_baseline_m)
@@ -176,7 +191,9 @@ def estimate_scale(ref_depths: list[np.ndarray], pred_depths: list[np.ndarray],
             info["scale_translation"] = s_t
     if s_d is None and s_t is None:
         raise PredictorFailure(f"cannot estimate the window scale: {len(r)} shared depth pixels "
-                               f"(< geometry.scale_min_pixels = {min_pixels}) and no usable shared baseline")
+                               f"(geometry.scale_min_pixels = {min_pixels}), relative MAD of their ratios "
+                               f"{info['scale_rel_mad']:.3g} (geometry.scale_max_rel_mad = {max_rel_mad}) "
+                               f"and no usable shared baseline")
     if source == "auto" and s_d is not None and s_t is not None:
         dis = abs(s_t / s_d - 1.0)
         info["scale_disagreement"] = dis
@@ -353,6 +370,7 @@ class EngineResult:
     seconds: dict = field(default_factory=dict)
     predictor: str = ""
     metric: bool = True
+    refinement: list[dict] = field(default_factory=list)   # global refinement per segment (non-metric)
 
     @property
     def segments(self) -> int:
@@ -386,6 +404,7 @@ class TripletEngine:
         self.segment = 0
         self.dropped_in_a_row = 0
         self.seconds = {"predict": 0.0, "icp": 0.0, "store": 0.0}
+        self.refinement: list[dict] = []     # per refined segment: the predictor's statistics
         self.metric = bool(getattr(predictor, "metric", True))
 
     # --- placement ------------------------------------------------------------------------------
@@ -424,13 +443,23 @@ class TripletEngine:
             if pred.metric:
                 s, sinfo = 1.0, {"scale_method": "metric"}
             else:
-                s, sinfo = estimate_scale([lv.depth_world for lv in known], list(pred.depth_m[:m]),
-                                          [lv.rec.world_from_cam for lv in known], list(pred.cam_from_first[:m]),
-                                          self.conf.scale_min_pixels, pred_confs=list(pred.conf[:m]),
-                                          conf_percentile=self.conf.conf_percentile,
-                                          source=self.conf.scale_source,
-                                          min_baseline_m=self.conf.scale_min_baseline_m,
-                                          max_disagreement=self.conf.scale_max_disagreement)
+                try:
+                    s, sinfo = estimate_scale([lv.depth_world for lv in known], list(pred.depth_m[:m]),
+                                              [lv.rec.world_from_cam for lv in known],
+                                              list(pred.cam_from_first[:m]),
+                                              self.conf.scale_min_pixels, pred_confs=list(pred.conf[:m]),
+                                              conf_percentile=self.conf.conf_percentile,
+                                              source=self.conf.scale_source,
+                                              min_baseline_m=self.conf.scale_min_baseline_m,
+                                              max_disagreement=self.conf.scale_max_disagreement,
+                                              max_rel_mad=self.conf.scale_max_rel_mad)
+                except PredictorFailure as exc:
+                    prior = self._motion_prior_scale(frames, known, pred) if m == 1 else None
+                    if prior is None:
+                        raise
+                    s, sinfo = prior, {"scale_method": "motion_prior", "scale_depth": float("nan"),
+                                       "scale_translation": float("nan"), "scale_rel_mad": float("nan")}
+                    rec.failure = (rec.failure + "; " if rec.failure else "") + f"scale from the motion prior ({exc})"
                 if not (np.isfinite(s) and s > 0):
                     raise PredictorFailure(f"invalid window scale {s}")
                 rec.scale_depth, rec.scale_translation = sinfo["scale_depth"], sinfo["scale_translation"]
@@ -490,6 +519,24 @@ class TripletEngine:
             rec.icp_status = "off"
         return out
 
+    def _motion_prior_scale(self, frames: list[Frame], known: list[_Live], pred: WindowPrediction) -> float | None:
+        """Scale of a 2-frame window whose shared depth cannot fix it: the new step as long (per frame of the
+        sequence) as the shared keyframe's own previous step (``geometry.scale_motion_prior``).  None when
+        off, or without a previous keyframe in the segment."""
+        if not self.conf.scale_motion_prior:
+            return None
+        ref = known[0].rec
+        if ref.kf == 0 or self.keyframes[ref.kf - 1].segment != ref.segment:
+            return None
+        prev = self.keyframes[ref.kf - 1]
+        step = float(np.linalg.norm(ref.world_from_cam[:3, 3] - prev.world_from_cam[:3, 3]))
+        gap_prev = max(ref.frame_index - prev.frame_index, 1)
+        gap_new = max(frames[-1].index - ref.frame_index, 1)
+        t = float(np.linalg.norm(pred.cam_from_first[1][:3, 3]))
+        if step <= 0 or t <= 1e-12:
+            return None
+        return step * gap_new / gap_prev / t
+
     def _store(self, frame: Frame, T: np.ndarray, depth: np.ndarray, conf: np.ndarray, K: np.ndarray,
                neighbours: list[_Live]) -> _Live:
         t0 = time.perf_counter()
@@ -546,8 +593,39 @@ class TripletEngine:
                              f"({sum(1 for r in self.windows if r.failure)} failed windows; first failure: "
                              f"{next((r.failure for r in self.windows if r.failure), 'none')})",
                              fix="check the input frames (depth, overlap) or use a smaller subsample stride")
+        if not self.metric:
+            self._refine_segments()
         return EngineResult(self.keyframes, self.windows, self.edges, dict(self.seconds),
-                            self.predictor.name, self.metric)
+                            self.predictor.name, self.metric, self.refinement)
+
+    def _refine_segments(self) -> None:
+        """Global refinement of each segment by the predictor (mono: bundle adjustment on its tracks).
+
+        Poses, odometry edges and the scratch keyframes (pose, depth times the keyframe's depth factor)
+        are updated in place; a segment the predictor does not refine keeps its chained poses."""
+        from gasmap.io import read_keyframe
+
+        t0 = time.perf_counter()
+        for seg in sorted({k.segment for k in self.keyframes}):
+            recs = [k for k in self.keyframes if k.segment == seg]
+            if len(recs) < 3:
+                continue
+            before = np.stack([k.world_from_cam for k in recs])
+            ref = self.predictor.refine_trajectory([k.frame_index for k in recs], before, self.K)
+            if ref is None:
+                continue
+            self.refinement.append({"segment": seg, **ref.stats})
+            for k, T, s in zip(recs, ref.world_from_cam, ref.depth_scale):
+                k.world_from_cam = np.asarray(T, dtype=np.float64)
+                kf = read_keyframe(k.path)
+                kf.depth_m = (kf.depth_m * np.float32(s)).astype(np.float32)
+                kf.cam_from_world = invert(k.world_from_cam)
+                write_scratch_keyframe(self.store, kf)
+        if self.refinement:
+            poses = {k.kf: k.world_from_cam for k in self.keyframes}
+            for e in self.edges:
+                e["target_from_source"] = invert(poses[e["target"]]) @ poses[e["source"]]
+        self.seconds["refine"] = time.perf_counter() - t0
 
     def _start_segment(self, n_win: int) -> None:
         """First window of a segment (``self.pending``): all frames are new, the first is the anchor.

@@ -6,7 +6,9 @@ Per window of keyframes (default 3):
    OpenCV SIFT/ORB; features and matches are cached, so a window sliding by one computes one new
    extraction and two new matchings);
 2. relative pose of the first pair from the essential matrix (RANSAC), the other views by RANSAC PnP
-   against the triangulated tracks, then a bundle adjustment of poses and points over the window;
+   against the triangulated tracks, then a bundle adjustment of poses and points over the window
+   (pycolmap's Ceres BA, ``mono.window_ba = colmap``; the SciPy one in :mod:`~gasmap.geometry.mono.bundle`
+   refines the focal length of self-calibration);
 3. dense depth of each view by plane-sweep stereo (ZNCC) against the other views of the window at
    ``mono.stereo_width``, with a multi-view consistency check whose agreeing-neighbour count (times
    the ZNCC peak) is the confidence.
@@ -17,6 +19,10 @@ each window so that the **median depth of the first view's triangulated points i
 consecutive windows come out at nearly the same scale and the engine's Sim(3) chaining is well
 conditioned), or so that the first pair's baseline is 1 (``"first_baseline"``, which follows the camera
 speed instead).
+
+Every window's essential-matrix inlier matches are kept (keypoint pixels per frame, index pairs per
+pair: a few kB per keyframe) so that :meth:`MonoMVSPredictor.refine_trajectory` can bundle-adjust the whole
+chained segment on tracks that span many windows (``mono.global_ba``; :mod:`gasmap.geometry.mono.global_ba`).
 
 Degenerate windows (too few matches, textureless frames, pure rotation / zero baseline, failed PnP,
 diverged bundle adjustment) raise :class:`~gasmap.errors.PredictorFailure` with the reason.
@@ -40,11 +46,12 @@ import numpy as np
 from gasmap.core.camera import Intrinsics
 from gasmap.datasets.base import Frame
 from gasmap.errors import ConfigError, PredictorFailure
-from gasmap.geometry.mono.bundle import build_tracks, bundle_adjust
+from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
+from gasmap.geometry.mono.global_ba import MatchStore, global_bundle_adjust
 from gasmap.geometry.mono.features import Features, get_matcher
 from gasmap.geometry.mono.relpose import TooFewMatches, pnp_pose, relative_pose, triangulate
 from gasmap.geometry.mono.stereo import consistency_count, plane_sweep
-from gasmap.geometry.predictor import Predictor, WindowPrediction
+from gasmap.geometry.predictor import Predictor, TrajectoryRefinement, WindowPrediction
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +89,8 @@ class MonoMVSPredictor(Predictor):
         self._features: OrderedDict = OrderedDict()
         self._matches: OrderedDict = OrderedDict()
         self._K_est: np.ndarray | None = None
+        #: every window's inlier matches (frame keys ``(matcher, frame index)``), for refine_trajectory
+        self.match_store = MatchStore()
         self._K_est_source = ""
         #: cumulative seconds per part (features, matching, pose, stereo), for bench/bench_mono.py
         self.seconds = {"features": 0.0, "matching": 0.0, "pose": 0.0, "stereo": 0.0}
@@ -192,6 +201,11 @@ class MonoMVSPredictor(Predictor):
         else:
             raise PredictorFailure("; ".join(retried))
         info["features"] = matcher.name
+        if m.global_ba:   # the window's inlier matches, for the global adjustment after chaining
+            for (i, j), idx in info["inlier_pairs"].items():
+                self.match_store.add((matcher.name, frames[i].index), feats[i].xy,
+                                     (matcher.name, frames[j].index), feats[j].xy, idx)
+        del info["inlier_pairs"]
         if retried:
             info["retried"] = retried
 
@@ -219,6 +233,25 @@ class MonoMVSPredictor(Predictor):
                                 metric=False, info=info)
 
     # ------------------------------------------------------------------------------------------
+    def refine_trajectory(self, frame_index, world_from_cam, K) -> TrajectoryRefinement | None:
+        """Global bundle adjustment of a chained segment on every window's inlier matches
+        (:mod:`gasmap.geometry.mono.global_ba`); None when ``mono.global_ba`` is off or it cannot help."""
+        m = self.mono
+        if not m.global_ba:
+            return None
+        K = K if K is not None else self._K_est
+        if K is None:
+            return None
+        t0 = time.perf_counter()
+        res = global_bundle_adjust(np.asarray(K, np.float64), np.asarray(world_from_cam), list(frame_index),
+                                   self.match_store, max_reproj_px=m.global_ba_max_reproj_px,
+                                   loss_scale_px=m.ransac_px, max_iterations=m.global_ba_iterations,
+                                   num_threads=self.conf.colmap.num_threads)
+        self.seconds["global_ba"] = self.seconds.get("global_ba", 0.0) + time.perf_counter() - t0
+        if res is None:
+            return None
+        return TrajectoryRefinement(res.world_from_cam, res.depth_scale, res.stats)
+
     def _pair_geometry(self, frames, feats, pairs, K):
         """Essential-matrix inlier matches of every pair; consecutive pairs must pass the checks."""
         m = self.mono
@@ -292,7 +325,7 @@ class MonoMVSPredictor(Predictor):
         remap[used] = np.arange(len(used))
         o_pt = remap[o_pt]
         X = X[used]
-        info = {"pairs": stats, "tracks": int(len(used))}
+        info = {"pairs": stats, "tracks": int(len(used)), "inlier_pairs": inlier_pairs}
         if len(X) > m.ba_max_points:
             # keep the best-constrained tracks (most views), evenly spread over the rest: BA time
             # grows with the points, the pose accuracy hardly does beyond a few hundred
@@ -306,7 +339,7 @@ class MonoMVSPredictor(Predictor):
             o_view, o_pt, o_xy, X = o_view[sel], remap[o_pt[sel]], o_xy[sel], X[keep_pts]
         f_est = K[0, 0]
         if m.bundle_adjust or refine_focal:
-            res = bundle_adjust(poses, X, o_view, o_pt, o_xy, K, refine_focal=refine_focal, huber_px=m.ransac_px)
+            res = self._window_ba(poses, X, o_view, o_pt, o_xy, K, refine_focal)
             # drop gross outliers, then solve once more
             good = res.residual_px < 4.0 * max(1.0, m.ransac_px)
             counts = np.bincount(o_pt[good], minlength=len(X))
@@ -320,8 +353,7 @@ class MonoMVSPredictor(Predictor):
             Kr[0, 0] = Kr[1, 1] = res.focal if refine_focal else K[0, 0]
             if not refine_focal:
                 Kr = K
-            res2 = bundle_adjust(res.cam_from_first, res.points[used], o_view, o_pt, o_xy, Kr,
-                                 refine_focal=refine_focal, huber_px=m.ransac_px)
+            res2 = self._window_ba(res.cam_from_first, res.points[used], o_view, o_pt, o_xy, Kr, refine_focal)
             poses, X, f_est = res2.cam_from_first, res2.points, res2.focal
             info.update({"ba_rms_px_before": round(res.rms_before_px, 3), "ba_rms_px": round(res2.rms_after_px, 3),
                          "ba_observations": int(len(o_xy))})
@@ -331,6 +363,30 @@ class MonoMVSPredictor(Predictor):
         info["points"] = int(len(X))
         info["focal_px"] = float(f_est)
         return poses, X, {"view": o_view, "point": o_pt, "xy": o_xy}, info
+
+    def _window_ba(self, poses, X, o_view, o_pt, o_xy, K, refine_focal: bool) -> BAResult:
+        """Window bundle adjustment: pycolmap's (Ceres, analytic Jacobians: ~20x faster than the SciPy
+        solver with numeric differences) with ``mono.window_ba = colmap``; our SciPy one for the shared
+        focal length of self-calibration or with ``mono.window_ba = scipy``."""
+        m = self.mono
+        if refine_focal or m.window_ba == "scipy":
+            return bundle_adjust(poses, X, o_view, o_pt, o_xy, K, refine_focal=refine_focal, huber_px=m.ransac_px)
+        from gasmap.geometry import colmap
+        from gasmap.errors import InputError
+        obs = np.c_[o_view, o_pt, o_xy].astype(np.float64)
+        try:
+            res = colmap.bundle_adjust(K, poses, obs, X, loss="huber", loss_scale_px=m.ransac_px,
+                                       max_iterations=m.window_ba_iterations, num_threads=1)
+        except InputError as exc:
+            raise PredictorFailure(f"window bundle adjustment: {exc}") from None
+        T, pts = res.cam_from_world, res.points      # COLMAP's gauge holds view 0 (the identity) fixed
+        pc = np.einsum("oij,oj->oi", T[o_view, :3, :3], pts[o_pt]) + T[o_view, :3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = pc[:, :2] / pc[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
+        r = np.linalg.norm(uv - o_xy, axis=1)
+        r = np.where(np.isfinite(r), r, 1e6)
+        return BAResult(T, pts, float(K[0, 0]), float(res.stats["initial_rmse_px"]),
+                        float(np.sqrt(np.mean(r ** 2))), r)
 
     def _self_calibrate(self, frames, feats, pairs) -> tuple[np.ndarray, str]:
         """Intrinsics of an uncalibrated sequence, estimated once (on the first window) and kept.

@@ -43,6 +43,19 @@ class WindowPrediction:
     info: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass
+class TrajectoryRefinement:
+    """What :meth:`Predictor.refine_trajectory` returns for one segment of ``N`` keyframes.
+
+    ``world_from_cam``: N×4×4 refined poses in the engine's world frame and scale; ``depth_scale``: N
+    factors for each keyframe's stored depth (the local scale the refinement changed); ``stats``:
+    JSON-serialisable diagnostics."""
+
+    world_from_cam: np.ndarray
+    depth_scale: np.ndarray
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
 class Predictor(abc.ABC):
     """One geometry backend.  ``predict`` raises :class:`~gasmap.errors.PredictorFailure` when a window
     cannot be handled (no depth, too few matches, pure rotation, ...): the engine reports it and
@@ -57,6 +70,12 @@ class Predictor(abc.ABC):
     @abc.abstractmethod
     def predict(self, frames: Sequence[Frame], K: np.ndarray | None) -> WindowPrediction:
         """Predict geometry for ``frames`` (a window).  ``K``: known 3×3 intrinsics or None."""
+
+    def refine_trajectory(self, frame_index: Sequence[int], world_from_cam: np.ndarray,
+                          K: np.ndarray | None) -> TrajectoryRefinement | None:
+        """Optional global refinement of one chained segment (keyframes ``frame_index``, poses
+        ``world_from_cam`` N×4×4) from what the predictor saw in its windows; None = keep the chain."""
+        return None
 
 
 #: predictor name -> "module:class"; the class is built as ``cls(conf: GeometryConfig)``.

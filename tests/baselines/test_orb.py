@@ -99,7 +99,8 @@ def test_rgbd_stage_on_sun3d_fragment(sun3d_fragment, tmp_path):
     frames = subsample(spec.open(), tmp_path / "frames.csv", SubsampleConfig(stride=3))
     out = run(spec, frames, tmp_path / "baseline", BaselineConfig())
     m = json.loads((out / "metrics.json").read_text())
-    # measured 2026-12-12: ATE 0.016 m (SE3), 17/17 tracked, ~13k points, completion 43 % at 5 cm
+    # measured 2026-12-16: ATE 0.016 m (SE3), 17/17 tracked, 2.4k map points after ORB-SLAM's fusing and
+    # culling (12.9k before the map policy), completion 21 % at 5 cm (43 % before)
     assert m["tracking_failures"] == 0 and m["tracked_keyframes"] == 17
     assert m["ate_rmse_m"] < 0.05
     assert 0.9 < m["sim3_scale"] < 1.1
@@ -113,6 +114,8 @@ def test_rgbd_stage_on_sun3d_fragment(sun3d_fragment, tmp_path):
     assert len(stamps) == 17
     import open3d as o3d
     assert len(o3d.io.read_point_cloud(str(out / "sparse_map.ply")).points) == m["points"] > 1000
+    assert m["points_culled"] > m["points"] and m["points_fused"] > 0
+    assert 0 < m["points_pending_cull"] < m["points"]
 
 
 def test_mono_stage_initialises_and_tracks_or_reports(sun3d_fragment, tmp_path):

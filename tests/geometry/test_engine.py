@@ -187,7 +187,8 @@ def test_engine_recovers_trajectory_from_up_to_scale_windows(tmp_path):
     # with ICP on (non-metric predictor) the refinement runs on every window after the first, is accepted
     # and keeps the poses within a few millimetres (true scale) at 128×96
     frames, truth, K = _frames(8, 128, 96)
-    res_icp = TripletEngine(FakeMonoPredictor(truth, K), GeometryConfig(conf_percentile=0.0, icp_voxel_m=0.03),
+    res_icp = TripletEngine(FakeMonoPredictor(truth, K),
+                            GeometryConfig(conf_percentile=0.0, icp=True, icp_voxel_m=0.03),
                             tmp_path / "kf2", K).run(frames)
     # from exact poses a refinement may only be accepted when it lowers the residual; otherwise the
     # (exact) predicted pose is kept and the reason recorded
@@ -269,3 +270,61 @@ def test_icp_accepts_a_small_offset_and_rejects_garbage():
     bad = refine_icp(junk, target, T, conf)
     assert not bad.accepted and "fitness" in bad.reason
     assert np.array_equal(bad.world_from_cam, T)
+
+
+class RefiningFake(FakeMonoPredictor):
+    """Fake whose global refinement moves every keyframe by a known offset and doubles its depth."""
+
+    def refine_trajectory(self, frame_index, world_from_cam, K):
+        from gasmap.geometry.predictor import TrajectoryRefinement
+        self.refined = (list(frame_index), np.array(world_from_cam))
+        out = np.array(world_from_cam)
+        out[:, 0, 3] += 0.5
+        return TrajectoryRefinement(out, np.full(len(out), 2.0), {"note": "shifted"})
+
+
+def test_engine_applies_the_predictors_global_refinement(tmp_path):
+    frames, truth, K = _frames(6)
+    pred = RefiningFake(truth, K)
+    res = TripletEngine(pred, GeometryConfig(conf_percentile=0.0, icp=False), tmp_path / "kf", K).run(frames)
+    order, chained = pred.refined
+    assert order == [0, 1, 2, 3, 4, 5]
+    est = np.stack([k.world_from_cam for k in res.keyframes])
+    assert np.allclose(est[:, 0, 3], chained[:, 0, 3] + 0.5) and np.allclose(est[:, 1:3, 3], chained[:, 1:3, 3])
+    assert res.refinement == [{"segment": 0, "note": "shifted"}]
+    # the scratch store holds the refined pose and the rescaled depth: twice the chain's world-scale depth
+    s0 = np.linalg.norm(chained[1][:3, 3]) / np.linalg.norm((invert(truth[0]) @ truth[1])[:3, 3])
+    kf = read_keyframe(res.keyframes[3].path)
+    assert np.allclose(kf.cam_from_world, invert(est[3]))
+    assert np.allclose(kf.depth_m, 2.0 * s0 * frames[3].depth_m, rtol=1e-4)
+    # odometry edges follow the refined poses
+    e = next(e for e in res.edges if e["source"] == 2 and e["target"] == 3)
+    assert np.allclose(e["target_from_source"], invert(est[3]) @ est[2])
+
+
+class NoisyRelocFake(FakeMonoPredictor):
+    """2-frame windows come with depth whose per-pixel ratios are spread wide (scale unobservable)."""
+
+    def predict(self, frames, K):
+        out = super().predict(frames, K)
+        if len(frames) == 2:
+            out.depth_m = out.depth_m * self.rng.uniform(0.2, 5.0, out.depth_m.shape).astype(np.float32)
+        return out
+
+
+def test_engine_scales_an_unobservable_relocalisation_by_the_motion_prior(tmp_path):
+    frames, truth, K = _frames(8)          # constant steps: the constant-speed prior is exact here
+    conf = GeometryConfig(conf_percentile=0.0, icp=False)
+    res = TripletEngine(NoisyRelocFake(truth, K, fail_frames={4}), conf, tmp_path / "a", K).run(frames)
+    w4 = next(w for w in res.windows if w.new_frame == 4)
+    assert w4.status == "relocalised" and w4.scale_method == "motion_prior"
+    assert w4.scale_rel_mad != w4.scale_rel_mad or w4.scale_rel_mad > 0.15   # nan: the record of the prior
+    est = np.stack([k.world_from_cam for k in res.keyframes])
+    gt_rel = np.stack([invert(truth[0]) @ T for T in truth])
+    s0 = np.linalg.norm(est[1][:3, 3]) / np.linalg.norm(gt_rel[1][:3, 3])
+    assert np.abs(est[:, :3, 3] - s0 * gt_rel[:, :3, 3]).max() < 1e-4
+    # without the prior the noisy depth ratio is refused and the frame is dropped
+    conf = GeometryConfig(conf_percentile=0.0, icp=False, scale_motion_prior=False)
+    res = TripletEngine(NoisyRelocFake(truth, K, fail_frames={4}), conf, tmp_path / "b", K).run(frames)
+    w4 = next(w for w in res.windows if w.new_frame == 4)
+    assert w4.status == "dropped" and "scale_max_rel_mad" in w4.failure

@@ -77,7 +77,10 @@ properties:
         description: drop points below this confidence percentile
       icp:
         type: boolean
-        description: refine each window against the previous one by ICP
+        description: 'refine each window of an up-to-scale predictor against the previous
+          one by ICP; off by default: on mono_mvs''s plane-sweep depth it made the
+          trajectory worse (synthetic 30 kf: 1.4 cm without, 5.4 cm with; SUN3D fragment-2
+          stride 5: 0.95 vs 1.6 cm)'
       loop_closure:
         type: boolean
       tsdf_voxel_m:
@@ -246,6 +249,15 @@ properties:
           bundle_adjust:
             type: boolean
             description: bundle-adjust poses and points over the window
+          window_ba:
+            enum:
+            - colmap
+            - scipy
+            description: 'window bundle adjustment: pycolmap (Ceres) or our SciPy
+              solver (always used for self-calibration)'
+          window_ba_iterations:
+            type: integer
+            description: Ceres iterations of the window BA
           ba_max_points:
             type: integer
             description: tracks kept for the window BA (most-observed first)
@@ -257,10 +269,13 @@ properties:
               or |t(first->second)| = 1'
           stereo_width:
             type: integer
-            description: image width (px) the plane sweep runs at
+            description: 'image width (px) the plane sweep runs at (depth upsampled
+              to the colour size; 160: ~8x cheaper than 320 with 32 planes, synthetic
+              AbsRel 0.035)'
           num_planes:
             type: integer
-            description: depth planes (uniform in inverse depth)
+            description: depth planes (uniform in inverse depth; the winner is refined
+              by a parabola between planes)
           zncc_window:
             type: integer
             description: ZNCC window (px, odd, at stereo resolution)
@@ -279,6 +294,18 @@ properties:
           num_threads:
             type: integer
             description: torch CPU threads (0 = torch default)
+          global_ba:
+            type: boolean
+            description: after chaining, bundle-adjust all keyframes of a segment
+              on the windows' feature tracks (pycolmap BA) and rescale each keyframe's
+              depth to match
+          global_ba_iterations:
+            type: integer
+            description: Ceres iterations of the global BA
+          global_ba_max_reproj_px:
+            type: number
+            description: tracks whose chained-pose triangulation reprojects worse
+              than this (px) are left out of the global BA
         description: 'The monocular CPU predictor mono_mvs: features + relative pose
           + window BA + plane-sweep stereo.'
       rgbd:
@@ -485,6 +512,16 @@ properties:
         description: 'non-metric predictors: depth and translation scale ratios differing
           by more than this (relative) make the window inconsistent (PredictorFailure:
           the keyframe is re-localised)'
+      scale_max_rel_mad:
+        type: number
+        description: 'non-metric predictors: a depth-ratio scale whose per-pixel ratios
+          spread more than this (relative MAD) is unreliable (the shared depth maps
+          overlap only where one of them is wrong)'
+      scale_motion_prior:
+        type: boolean
+        description: 'non-metric predictors: a 2-frame (re-localisation) window whose
+          scale the shared depth cannot fix takes the previous step''s length per
+          frame (constant speed) instead of failing'
       scale_min_baseline_m:
         type: number
         description: 'non-metric predictors: shared baseline (world units) below which

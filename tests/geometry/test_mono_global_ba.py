@@ -1,0 +1,88 @@
+"""Global bundle adjustment of a chained monocular trajectory (gasmap/geometry/mono/global_ba.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pycolmap")
+
+from gasmap.core.transforms import invert, make_T
+from gasmap.geometry.mono.global_ba import MatchStore, global_bundle_adjust, triangulate_tracks
+from scipy.spatial.transform import Rotation
+
+K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+
+
+def _scene(n_views=8, n_points=600, seed=0, x_range=(-3.0, 4.5)):
+    """Cameras moving along x looking at +z onto points 3-6 m away; world = the first camera."""
+    rng = np.random.default_rng(seed)
+    wfc = [make_T(Rotation.from_euler("y", 2.0 * i, degrees=True).as_matrix(), [0.2 * i, 0.01 * i, 0.0])
+           for i in range(n_views)]
+    X = np.c_[rng.uniform(*x_range, n_points), rng.uniform(-2, 2, n_points), rng.uniform(3, 6, n_points)]
+    return np.stack(wfc), X
+
+
+def _store(wfc, X, window=3, noise_px=0.3, seed=1):
+    """The matches a sliding window of 3 records: pairs (i, i+1) and (i, i+2), keypoint = point id."""
+    rng = np.random.default_rng(seed)
+    store = MatchStore()
+    kp = {}
+    for v, T in enumerate(wfc):
+        pc = X @ invert(T)[:3, :3].T + invert(T)[:3, 3]
+        uv = pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        kp[v] = uv + rng.normal(0, noise_px, uv.shape)
+    for i in range(len(wfc)):
+        for j in range(i + 1, min(i + window, len(wfc))):
+            vis = np.nonzero((kp[i][:, 0] > 0) & (kp[i][:, 0] < 640) & (kp[j][:, 0] > 0) & (kp[j][:, 0] < 640))[0]
+            store.add(("sift", 10 * i), kp[i], ("sift", 10 * j), kp[j], np.c_[vis, vis])
+    return store
+
+
+def test_tracks_join_pairwise_matches_across_windows():
+    wfc, X = _scene(n_views=5, n_points=50, x_range=(0.0, 1.0))
+    store = _store(wfc, X, noise_px=0.0)
+    obs, xy = store.tracks({10 * i: i for i in range(5)})
+    track, view = obs[:, 0], obs[:, 1]
+    # every point is visible in all views here: one track per point, seen by all five views
+    assert track.max() + 1 == 50
+    assert np.all(np.bincount(track) == 5)
+    # only placed frames take part
+    obs3, _ = store.tracks({0: 0, 10: 1, 20: 2})
+    assert np.all(np.bincount(obs3[:, 0]) == 3)
+    Xt = triangulate_tracks(K, np.stack([invert(T) for T in wfc]), track, view, xy, 50)
+    # exact pixels -> exact points (the store's keypoint order is the point order within each view)
+    first = np.array([xy[(track == t) & (view == 0)][0] for t in range(50)])
+    pc = Xt
+    uv = pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+    assert np.abs(uv - first).max() < 1e-3
+
+
+def test_global_ba_removes_accumulated_chain_drift():
+    wfc, X = _scene()
+    store = _store(wfc, X)
+    # the chain: each step's rotation off by 0.3 deg about z and its length off by up to 5 %
+    rng = np.random.default_rng(2)
+    drifted = [wfc[0]]
+    for i in range(1, len(wfc)):
+        step = invert(wfc[i - 1]) @ wfc[i]
+        step[:3, 3] *= 1 + rng.uniform(-0.05, 0.05)
+        step = make_T(Rotation.from_euler("z", 0.3, degrees=True).as_matrix(), [0, 0, 0]) @ step
+        drifted.append(drifted[-1] @ step)
+    drifted = np.stack(drifted)
+    # COLMAP's gauge fixes the first pose and one coordinate of the second: compare at the refined scale
+    res = global_bundle_adjust(K, drifted, [10 * i for i in range(len(wfc))], store)
+    assert res is not None and res.stats["final_rmse_px"] < 0.6 < res.stats["initial_rmse_px"]
+    s = np.linalg.norm(res.world_from_cam[1][:3, 3]) / np.linalg.norm(wfc[1][:3, 3])
+    err_before = np.linalg.norm(drifted[:, :3, 3] - wfc[:, :3, 3], axis=1).max()
+    err_after = np.linalg.norm(res.world_from_cam[:, :3, 3] / s - wfc[:, :3, 3], axis=1).max()
+    assert err_after < 0.3 * err_before and err_after < 0.01
+    # the depth factors follow the chain's per-step length errors (a few per cent), never wild
+    assert np.all((res.depth_scale > 0.8) & (res.depth_scale < 1.25)) and res.depth_scale.std() > 1e-3
+
+
+def test_global_ba_needs_enough_keyframes_and_tracks():
+    wfc, X = _scene(n_views=2)
+    assert global_bundle_adjust(K, wfc, [0, 10], _store(wfc, X)) is None
+    wfc, X = _scene(n_views=4, n_points=20)
+    assert global_bundle_adjust(K, wfc, [0, 10, 20, 30], _store(wfc, X)) is None
