@@ -12,9 +12,9 @@ z = ``floor_height``, so a predicted floor point (x, y, 0) maps to GT (x', y', Â
   sampled every ``eval_sample_m``; a sample matches when a segment of the other set lies within
   ``eval_wall_dist_m`` and its direction within ``eval_wall_angle_deg``.
 - ``object_footprint_iou_mean``: GT and predicted footprints of the same class (COCO id when both have
-  one, else the lower-case class name) matched one-to-one by polygon IoU (Hungarian, IoU > 0); mean IoU of
-  the matched pairs.  ``object_footprint_iou_mean_all_gt`` counts unmatched GT objects as 0;
-  ``object_footprint_recall`` = matched GT / GT.
+  one, else the canonical class name, synonyms merged: couch = sofa) matched one-to-one by polygon IoU
+  (Hungarian, IoU > 0); mean IoU of the matched pairs.  ``object_footprint_iou_mean_all_gt`` counts
+  unmatched GT objects as 0; ``object_footprint_recall`` = matched GT / GT.
 - ``up_error_deg``, ``floor_height_error_m``: our gravity alignment against the GT floor.
 """
 
