@@ -31,9 +31,10 @@ In the spirit of ORB-SLAM (tracking + local mapping, no loop closure):
 
   Culling and fusing change only the map's bookkeeping, not what tracking matches against: the tracker
   keeps matching culled and fused points, which ORB-SLAM would not.  The workflow hands the baseline
-  keyframes 10 frames apart, far sparser than ORB-SLAM's own keyframes, and removing those points from
-  tracking cost 0.2–0.5 cm of ATE on the SUN3D fragments; this way the trajectory is exactly the one
-  without the map policy and the comparison can only favour the baseline's tracking.
+  keyframes 10 frames apart, far sparser than ORB-SLAM's own keyframes, and removing culled points from
+  tracking cost up to 0.5 cm of ATE on the SUN3D fragments (fragment-1, stride 10: 1.33 -> 1.80 cm);
+  this way the trajectory is exactly the one without the map policy, and the comparison can only favour
+  the baseline's tracking.
 * **Failures**: too few PnP inliers = tracking lost.  The tracker counts the event, tries to
   relocalise against the whole current map for ``relocalize_tries`` frames, then re-initialises a new
   map segment anchored at the last tracked pose.  Lost frames get no pose.  It never raises on bad
