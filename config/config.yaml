@@ -94,16 +94,20 @@ geometry:
     intensity_huber_delta: 0.1  # Huber delta of the photometric term (0..1)
     feature_init: true  # also estimate each pair from SIFT + PnP-RANSAC (wide baselines) and start odometry from it
     feature_count: 1500  # SIFT keypoints per frame of the feature pose
+    feature_scale: 0.5  # detect SIFT on images resized by this factor (0.5: 4x cheaper; dense odometry refines the pose)
     feature_ratio: 0.8  # Lowe ratio test of the SIFT matches
     pnp_px: 2.0  # PnP-RANSAC reprojection threshold (px, full resolution)
     feature_min_inliers: 20  # PnP inliers needed for a feature pose
     residual_depth_m: 0.01  # pose candidates are ranked by median depth residual / this + median grey residual / residual_intensity
     residual_intensity: 0.02  # grey scale (0..1) of the candidate ranking
+    agreement_m: 0.005  # consecutive pairs: when dense odometry from the feature pose and from the motion prior agree within this (and agreement_deg), the other starts (rest, point-to-plane) are skipped; 0 = always try all
+    agreement_deg: 0.25  # rotation tolerance of agreement_m
     direct_pairs: true  # also align the window's first frame directly with each later frame (initialised by the chain of consecutive pairs); off = chain the consecutive pairs only
     min_fitness: 0.3  # odometry fitness (inlier fraction) below this -> PredictorFailure
     max_translation_m: 0.5  # a relative motion larger than this between two keyframes -> PredictorFailure
     max_rotation_deg: 30.0  # a relative rotation larger than this between two keyframes -> PredictorFailure
     min_valid_depth: 0.1  # a frame with less than this fraction of valid depth pixels -> PredictorFailure
+    edge_floor_rel: 0.02  # relative depth jumps up to this are smooth surface (confidence 1): conf_percentile then cuts edges only
     edge_rel: 0.05  # confidence = exp(-(relative depth gradient) / edge_rel): depth edges get low confidence
   loop:
     min_gap: 15  # only keyframes at least this many keyframes apart
@@ -143,6 +147,8 @@ geometry:
   shared_max_rotation_deg: 3.0  # non-metric predictors: a window whose relative rotation between the shared frames differs from the stored one by more than this fails (re-localised)
   anchor: last  # non-metric predictors: place the new frame from the mean of the shared frames' candidates, or relative to the most recent shared frame (metric predictors always use the mean)
   tsdf_trunc_voxels: 4.0  # TSDF truncation distance in voxels
+  keyframe_compresslevel: 1  # deflate level (0-9) of the output keyframe store: 1 compresses twice as fast as 6 for files ~7% larger
+  tsdf_block_voxels: 8  # TSDF allocation block edge in voxels (Open3D volume_unit_resolution): 8 needs ~40% less memory than Open3D's 16 for the same mesh
   num_threads: 1  # OpenMP threads of Open3D (set before it is imported; on a shared 2-core box 1 is fastest)
 
 # --- semantics: Detect objects, segment each box, lift masks to 3D and fuse instances by voxel IoU (GAS).

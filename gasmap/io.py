@@ -217,16 +217,22 @@ class Keyframe:
         return invert(self.cam_from_world)
 
 
-def write_keyframe(folder: str | Path, kf: Keyframe) -> Path:
+def write_keyframe(folder: str | Path, kf: Keyframe, compresslevel: int = 6) -> Path:
+    """``folder/kf_NNNNNN.npz`` (zip-deflated .npy members, as ``np.savez_compressed`` writes them);
+    ``compresslevel`` 1 compresses about twice as fast for files ~10% larger."""
+    import zipfile
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"kf_{kf.kf:06d}.npz"
+    arrays = {"color": kf.color, "depth_m": kf.depth_m.astype(np.float32), "conf": kf.conf.astype(np.float32),
+              "K": kf.K, "cam_from_world": kf.cam_from_world,
+              "meta": np.array([kf.kf, kf.frame_index, kf.timestamp], dtype=np.float64),
+              "frame_id": np.array(kf.frame_id)}
     with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, color=kf.color, depth_m=kf.depth_m.astype(np.float32),
-                                conf=kf.conf.astype(np.float32), K=kf.K, cam_from_world=kf.cam_from_world,
-                                meta=np.array([kf.kf, kf.frame_index, kf.timestamp], dtype=np.float64),
-                                frame_id=np.array(kf.frame_id))
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=int(compresslevel)) as zf:
+            for name, arr in arrays.items():
+                with zf.open(f"{name}.npy", "w", force_zip64=True) as fh:
+                    np.lib.format.write_array(fh, np.asanyarray(arr), allow_pickle=False)
     return path
 
 

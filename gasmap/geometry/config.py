@@ -135,6 +135,8 @@ class RGBDConfig:
     feature_init: bool = field(default=True, metadata={
         "help": "also estimate each pair from SIFT + PnP-RANSAC (wide baselines) and start odometry from it"})
     feature_count: int = field(default=1500, metadata={"help": "SIFT keypoints per frame of the feature pose"})
+    feature_scale: float = field(default=0.5, metadata={
+        "help": "detect SIFT on images resized by this factor (0.5: 4x cheaper; dense odometry refines the pose)"})
     feature_ratio: float = field(default=0.8, metadata={"help": "Lowe ratio test of the SIFT matches"})
     pnp_px: float = field(default=2.0, metadata={"help": "PnP-RANSAC reprojection threshold (px, full resolution)"})
     feature_min_inliers: int = field(default=20, metadata={"help": "PnP inliers needed for a feature pose"})
@@ -142,6 +144,10 @@ class RGBDConfig:
         "help": "pose candidates are ranked by median depth residual / this + median grey residual / "
                 "residual_intensity"})
     residual_intensity: float = field(default=0.02, metadata={"help": "grey scale (0..1) of the candidate ranking"})
+    agreement_m: float = field(default=0.005, metadata={
+        "help": "consecutive pairs: when dense odometry from the feature pose and from the motion prior agree within "
+                "this (and agreement_deg), the other starts (rest, point-to-plane) are skipped; 0 = always try all"})
+    agreement_deg: float = field(default=0.25, metadata={"help": "rotation tolerance of agreement_m"})
     direct_pairs: bool = field(default=True, metadata={
         "help": "also align the window's first frame directly with each later frame (initialised by the chain "
                 "of consecutive pairs); off = chain the consecutive pairs only"})
@@ -153,12 +159,17 @@ class RGBDConfig:
         "help": "a relative rotation larger than this between two keyframes -> PredictorFailure"})
     min_valid_depth: float = field(default=0.1, metadata={
         "help": "a frame with less than this fraction of valid depth pixels -> PredictorFailure"})
+    edge_floor_rel: float = field(default=0.02, metadata={
+        "help": "relative depth jumps up to this are smooth surface (confidence 1): conf_percentile then cuts edges "
+                "only"})
     edge_rel: float = field(default=0.05, metadata={
         "help": "confidence = exp(-(relative depth gradient) / edge_rel): depth edges get low confidence"})
 
     def __post_init__(self):
         if not 0.1 <= self.odometry_scale <= 1.0:
             raise ValueError(f"rgbd.odometry_scale must be in [0.1, 1], got {self.odometry_scale}")
+        if not 0.1 <= self.feature_scale <= 1.0:
+            raise ValueError(f"rgbd.feature_scale must be in [0.1, 1], got {self.feature_scale}")
         if not self.iterations or any(i < 1 for i in self.iterations):
             raise ValueError(f"rgbd.iterations must be positive integers, got {self.iterations}")
 
@@ -267,5 +278,11 @@ class GeometryConfig:
         "help": "non-metric predictors: place the new frame from the mean of the shared frames' candidates, or "
                 "relative to the most recent shared frame (metric predictors always use the mean)"})
     tsdf_trunc_voxels: float = field(default=4.0, metadata={"help": "TSDF truncation distance in voxels"})
+    keyframe_compresslevel: int = field(default=1, metadata={
+        "help": "deflate level (0-9) of the output keyframe store: 1 compresses twice as fast as 6 for files ~7% "
+                "larger"})
+    tsdf_block_voxels: int = field(default=8, metadata={
+        "help": "TSDF allocation block edge in voxels (Open3D volume_unit_resolution): 8 needs ~40% less memory "
+                "than Open3D's 16 for the same mesh"})
     num_threads: int = field(default=1, metadata={
         "help": "OpenMP threads of Open3D (set before it is imported; on a shared 2-core box 1 is fastest)"})

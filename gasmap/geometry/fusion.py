@@ -2,8 +2,10 @@
 
 One pass over the working keyframe store (each keyframe read once, with its refined pose):
 
-1. the keyframe is written to the output store (:func:`gasmap.io.write_keyframe`, compressed, in a
-   background thread so compression overlaps with fusion) with its refined ``cam_from_world``;
+1. the keyframe is written to the output store (:func:`gasmap.io.write_keyframe`, deflate level
+   ``geometry.keyframe_compresslevel``, in a background thread so compression overlaps with fusion) with
+   its refined ``cam_from_world``; compression is the largest cost of the fusion (level 6: ~110 ms CPU per
+   640×480 keyframe, level 1: ~55 ms for files ~7% larger);
 2. its colour and confidence-filtered depth are integrated into an Open3D ``ScalableTSDFVolume``
    (``geometry.tsdf_voxel_m``, truncation ``geometry.tsdf_trunc_voxels`` voxels) -> ``mesh.ply``;
 3. its points go into a voxel grid (``geometry.map_voxel_m``) that keeps, per voxel, the mean position,
@@ -12,7 +14,11 @@ One pass over the working keyframe store (each keyframe read once, with its refi
    float ``confidence`` property, written with Open3D's tensor point cloud) and ``map.glb`` (trimesh:
    the coloured mesh, or the points when the mesh is empty).
 
-Memory: the TSDF and the voxel grid grow with the scanned surface, not with the number of keyframes.
+Memory: the TSDF and the voxel grid grow with the scanned surface, not with the number of keyframes
+(measured: 100 keyframes spread over a 1000-frame synthetic sequence peak within 3% of all 1000).  The
+TSDF dominates; it allocates blocks of ``geometry.tsdf_block_voxels``³ voxels around the surface, and
+8³ blocks (Open3D's default is 16³) waste less of each block on empty space: 40% less TSDF memory on
+that sequence for the same mesh.
 """
 
 from __future__ import annotations
@@ -32,7 +38,12 @@ log = logging.getLogger(__name__)
 
 
 class VoxelMap:
-    """Running voxel grid of coloured points with confidence (mean per voxel)."""
+    """Running voxel grid of coloured points with confidence (mean per voxel).
+
+    Each :meth:`add` first reduces its points to per-voxel sums (one keyframe at 2-px stride has a few
+    points per map voxel); the buffered sums are merged into the map when they hold as many entries as
+    the map itself (and at least ``flush_every``), so merging costs O(log) sorts per entry overall instead
+    of re-sorting the whole map every few keyframes, and the buffer stays within the map's own size."""
 
     def __init__(self, voxel_m: float, flush_every: int = 200_000):
         self.voxel = float(voxel_m)
@@ -51,30 +62,34 @@ class VoxelMap:
             raise ValueError("map extends beyond ±20 000 voxels from the origin; increase geometry.map_voxel_m")
         return (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
 
+    @staticmethod
+    def _reduce(keys, xyz, rgb, conf, cnt):
+        """Sum entries with equal keys: ``(keys, xyz, rgb, conf, count)`` with unique sorted keys."""
+        uk, inv = np.unique(keys, return_inverse=True)
+        inv = inv.reshape(-1)
+        n = len(uk)
+        return (uk, np.stack([np.bincount(inv, weights=xyz[:, c], minlength=n) for c in range(3)], 1),
+                np.stack([np.bincount(inv, weights=rgb[:, c], minlength=n) for c in range(3)], 1),
+                np.bincount(inv, weights=conf, minlength=n),
+                np.bincount(inv, weights=cnt, minlength=n).astype(np.int64))
+
     def add(self, pts: np.ndarray, rgb: np.ndarray, conf: np.ndarray) -> None:
         if len(pts) == 0:
             return
-        self._buf.append((self._key(pts), pts.astype(np.float64), rgb.astype(np.float64), conf.astype(np.float64)))
-        self._buf_n += len(pts)
-        if self._buf_n >= self.flush_every:
+        entry = self._reduce(self._key(pts), pts.astype(np.float64), rgb.astype(np.float64),
+                             conf.astype(np.float64), np.ones(len(pts)))
+        self._buf.append(entry)
+        self._buf_n += len(entry[0])
+        if self._buf_n >= max(self.flush_every, len(self.keys)):
             self._flush()
 
     def _flush(self) -> None:
         if not self._buf:
             return
-        keys = np.concatenate([self.keys] + [b[0] for b in self._buf])
-        xyz = np.concatenate([self.sum_xyz] + [b[1] for b in self._buf])
-        rgb = np.concatenate([self.sum_rgb] + [b[2] for b in self._buf])
-        conf = np.concatenate([self.sum_conf] + [b[3] for b in self._buf])
-        cnt = np.concatenate([self.count, np.ones(self._buf_n, np.int64)])
+        parts = [(self.keys, self.sum_xyz, self.sum_rgb, self.sum_conf, self.count)] + self._buf
         self._buf, self._buf_n = [], 0
-        uk, inv = np.unique(keys, return_inverse=True)
-        inv = inv.reshape(-1)
-        self.keys = uk
-        self.count = np.bincount(inv, weights=cnt, minlength=len(uk)).astype(np.int64)
-        self.sum_conf = np.bincount(inv, weights=conf, minlength=len(uk))
-        self.sum_xyz = np.stack([np.bincount(inv, weights=xyz[:, c], minlength=len(uk)) for c in range(3)], 1)
-        self.sum_rgb = np.stack([np.bincount(inv, weights=rgb[:, c], minlength=len(uk)) for c in range(3)], 1)
+        self.keys, self.sum_xyz, self.sum_rgb, self.sum_conf, self.count = self._reduce(
+            *(np.concatenate([p[i] for p in parts]) for i in range(5)))
 
     def result(self, min_count: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(xyz M×3 float64, rgb M×3 uint8, confidence M float32, count M)`` of voxels seen >= min_count times."""
@@ -154,7 +169,8 @@ def fuse(scratch_paths: list[Path], world_from_cam: np.ndarray, out: Path, conf)
     kf_dir.mkdir(parents=True, exist_ok=True)
     vol = o3d.pipelines.integration.ScalableTSDFVolume(
         voxel_length=conf.tsdf_voxel_m, sdf_trunc=conf.tsdf_voxel_m * conf.tsdf_trunc_voxels,
-        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
+        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8,
+        volume_unit_resolution=int(conf.tsdf_block_voxels))
     vmap = VoxelMap(conf.map_voxel_m)
     written: list[Path] = []
     pending = []
@@ -162,7 +178,7 @@ def fuse(scratch_paths: list[Path], world_from_cam: np.ndarray, out: Path, conf)
         for path, T in progress(list(zip(scratch_paths, world_from_cam)), desc="fusion"):
             kf = read_keyframe(path)
             kf.cam_from_world = invert(np.asarray(T, dtype=np.float64))
-            pending.append(pool.submit(write_keyframe, kf_dir, kf))
+            pending.append(pool.submit(write_keyframe, kf_dir, kf, conf.keyframe_compresslevel))
             if len(pending) > 4:
                 written.append(pending.pop(0).result())
             H, W = kf.depth_m.shape

@@ -25,9 +25,13 @@ so odometry with source ``f0`` and target ``fj`` is exactly ``cam_j_from_cam_0``
   a valid correspondence) >= ``rgbd.min_fitness``, and motion within ``rgbd.max_translation_m`` /
   ``rgbd.max_rotation_deg``; a failed check raises :class:`~gasmap.errors.PredictorFailure` with the reason.
 - Depth is the sensor depth (metres, beyond ``geometry.max_depth_m`` set to 0), so ``metric = True``.
-- Confidence: 0 where depth is invalid, otherwise ``exp(-g / rgbd.edge_rel)`` with ``g`` the largest
-  relative depth jump to a 4-neighbour (an invalid neighbour counts as a jump of 1): depth edges and
-  mixed pixels at object boundaries get low confidence and are dropped first by ``conf_percentile``.
+- Confidence: 0 where depth is invalid, otherwise ``exp(-max(g - rgbd.edge_floor_rel, 0) / rgbd.edge_rel)``
+  with ``g`` the largest relative depth jump to a 4-neighbour (an invalid neighbour counts as a jump of 1):
+  depth edges and mixed pixels at object boundaries get low confidence and are dropped first by
+  ``conf_percentile``.  Smooth surfaces (``g`` within the floor: 99.5% of synthetic and ~95% of SUN3D
+  pixels) tie at confidence 1, so the percentile cut removes edges only; without the floor it ranked
+  smooth pixels by their slope and always removed 20% of the surface (synthetic completion at 5 cm:
+  88.6%, 99.0% without the cut).
 
 Odometry runs at ``rgbd.odometry_scale`` of the image size (default 0.5): on SUN3D it is as accurate as
 full resolution and about six times faster.
@@ -42,7 +46,7 @@ from typing import Sequence
 import numpy as np
 
 from gasmap.core.camera import Intrinsics
-from gasmap.core.transforms import is_rigid, rotation_angle_deg
+from gasmap.core.transforms import invert, is_rigid, rotation_angle_deg
 from gasmap.datasets.base import Frame
 from gasmap.errors import PredictorFailure
 from gasmap.geometry.predictor import Predictor, WindowPrediction
@@ -50,8 +54,9 @@ from gasmap.geometry.predictor import Predictor, WindowPrediction
 log = logging.getLogger(__name__)
 
 
-def depth_confidence(depth_m: np.ndarray, edge_rel: float) -> np.ndarray:
-    """Per-pixel confidence in [0, 1] from depth validity and depth edges (see the module docstring)."""
+def depth_confidence(depth_m: np.ndarray, edge_rel: float, floor_rel: float = 0.0) -> np.ndarray:
+    """Per-pixel confidence in [0, 1] from depth validity and depth edges (see the module docstring):
+    ``exp(-max(g - floor_rel, 0) / edge_rel)``, so smooth surfaces (``g <= floor_rel``) tie at 1."""
     d = depth_m.astype(np.float32)
     valid = d > 0
     pad = np.pad(d, 1, mode="edge")
@@ -61,7 +66,7 @@ def depth_confidence(depth_m: np.ndarray, edge_rel: float) -> np.ndarray:
         nb = pad[dy:dy + d.shape[0], dx:dx + d.shape[1]]
         rel = np.where(nb > 0, np.abs(nb - d) / centre, 1.0)
         jump = np.maximum(jump, rel)
-    conf = np.exp(-jump / np.float32(edge_rel)).astype(np.float32)
+    conf = np.exp(-np.maximum(jump - np.float32(floor_rel), 0) / np.float32(edge_rel)).astype(np.float32)
     conf[~valid] = 0.0
     return conf
 
@@ -146,22 +151,30 @@ def alignment_residual(depth_s: np.ndarray, gray_s: np.ndarray, depth_t: np.ndar
     return geo, photo
 
 
-def sift_features(color: np.ndarray, n: int):
-    """SIFT keypoints of an RGB image: ``(uv K×2 float64 pixels, descriptors K×128 float32)``."""
+def sift_features(color: np.ndarray, n: int, scale: float = 1.0):
+    """SIFT keypoints of an RGB image detected on the image resized by ``scale``: ``(uv K×2 float64 pixels of
+    the full-resolution image, descriptors K×128 float32)``."""
     import cv2
     g = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY) if color.ndim == 3 else color
+    if scale != 1.0:
+        H, W = g.shape
+        g = cv2.resize(g, (int(round(W * scale)), int(round(H * scale))), interpolation=cv2.INTER_AREA)
     kps, des = cv2.SIFT_create(nfeatures=int(n)).detectAndCompute(g, None)
     if des is None or not kps:
         return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
-    return np.array([k.pt for k in kps], dtype=np.float64), des.astype(np.float32)
+    uv = np.array([k.pt for k in kps], dtype=np.float64)
+    if scale != 1.0:   # pixel centres: u_full + 0.5 = (u_small + 0.5) / scale
+        uv[:, 0] = (uv[:, 0] + 0.5) * (W / g.shape[1]) - 0.5
+        uv[:, 1] = (uv[:, 1] + 0.5) * (H / g.shape[0]) - 0.5
+    return uv, des.astype(np.float32)
 
 
 def feature_pose(feat_s, depth_s: np.ndarray, feat_t, K: np.ndarray, rconf,
                  seed: int = 0) -> tuple[np.ndarray | None, int, str]:
     """Wide-baseline relative pose ``cam_t_from_cam_s`` from features: SIFT matches (Lowe ratio test,
     mutual best), source keypoints lifted to 3D with the source depth, PnP-RANSAC against the target
-    pixels (``cv2.solvePnPRansac``, threshold ``rgbd.pnp_px``), Levenberg-Marquardt refinement on the
-    inliers.  2D-3D rather than 3D-3D: a pixel is far more precise than a sensor depth, so only one depth
+    pixels (``cv2.solvePnPRansac`` with USAC / MAGSAC++, threshold ``rgbd.pnp_px``), Levenberg-Marquardt
+    refinement on the inliers.  2D-3D rather than 3D-3D: a pixel is far more precise than a sensor depth, so only one depth
     enters each residual.  Returns ``(T, inliers, "")`` or ``(None, inliers, reason)``."""
     import cv2
     (uv_s, des_s), (uv_t, des_t) = feat_s, feat_t
@@ -183,10 +196,20 @@ def feature_pose(feat_s, depth_s: np.ndarray, feat_t, K: np.ndarray, rconf,
         return None, 0, f"{len(pairs)} SIFT matches with depth < rgbd.feature_min_inliers {need}"
     obj = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
     img = uv_t[pairs[:, 1]]
-    cv2.setRNGSeed(seed)   # reproducible RANSAC
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=2000,
-                                             reprojectionError=float(rconf.pnp_px), confidence=0.9999,
-                                             flags=cv2.SOLVEPNP_EPNP)
+    # USAC with MAGSAC++ scoring and local optimisation: as accurate as classic EPnP-RANSAC here and about
+    # ten times faster (the classic loop ran its 2000 iterations at SUN3D's ~45% inlier ratio)
+    params = cv2.UsacParams()
+    params.threshold = float(rconf.pnp_px)
+    params.confidence = 0.9999
+    params.maxIterations = 2000
+    params.sampler = cv2.SAMPLING_UNIFORM
+    params.score = cv2.SCORE_METHOD_MAGSAC
+    params.loMethod = cv2.LOCAL_OPTIM_INNER_LO
+    params.loIterations = 5
+    params.loSampleSize = 14
+    params.isParallel = False
+    params.randomGeneratorState = int(seed)   # reproducible RANSAC
+    ok, _, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, params=params)
     n_inl = 0 if inl is None else len(inl)
     if not ok or n_inl < need:
         return None, n_inl, f"{n_inl} PnP inliers < rgbd.feature_min_inliers {need}"
@@ -221,7 +244,10 @@ class RGBDPredictor(Predictor):
         self.rconf = conf.rgbd
         self._pairs: OrderedDict[tuple[int, int], tuple[np.ndarray, float]] = OrderedDict()
         self._images: OrderedDict[int, object] = OrderedDict()
-        self._feats: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        # per frame index: (the frame's depth array, value): SIFT features, clean depth, confidence
+        self._feats: OrderedDict[int, tuple] = OrderedDict()
+        self._depths: OrderedDict[int, tuple] = OrderedDict()
+        self._confs: OrderedDict[int, tuple] = OrderedDict()
         self.last_candidates: list = []
         # bounded caches keep memory flat in sequence length
         self._max_pairs = 4 * max(conf.window, 2) + 8
@@ -230,7 +256,29 @@ class RGBDPredictor(Predictor):
         self._last_motion: np.ndarray | None = None
 
     # --- helpers ------------------------------------------------------------------------------
+    def _cached(self, cache: OrderedDict, frame: Frame, make):
+        """Per-frame cache (each frame is in up to ``window`` windows), bounded like the image cache; keyed by
+        the frame index and valid only for the same depth array (a frame rebuilt with other data recomputes)."""
+        hit = cache.get(frame.index)
+        if hit is not None and hit[0] is frame.depth_m:
+            cache.move_to_end(frame.index)
+            return hit[1]
+        value = make()
+        cache[frame.index] = (frame.depth_m, value)
+        cache.move_to_end(frame.index)
+        while len(cache) > self._max_images:
+            cache.popitem(last=False)
+        return value
+
     def _depth(self, frame: Frame) -> np.ndarray:
+        """Sensor depth (m) with invalid and too-far pixels set to 0 (cached per frame; read-only)."""
+        return self._cached(self._depths, frame, lambda: self._make_depth(frame))
+
+    def _confidence(self, frame: Frame) -> np.ndarray:
+        return self._cached(self._confs, frame, lambda: depth_confidence(self._depth(frame), self.rconf.edge_rel,
+                                                                          self.rconf.edge_floor_rel))
+
+    def _make_depth(self, frame: Frame) -> np.ndarray:
         if frame.depth_m is None:
             raise PredictorFailure(f"frame {frame.frame_id} has no depth (the rgbd predictor needs RGB-D input; "
                                    "use modality mono for colour-only sequences)")
@@ -244,6 +292,7 @@ class RGBDPredictor(Predictor):
         if valid < self.rconf.min_valid_depth:
             raise PredictorFailure(f"frame {frame.frame_id}: only {valid:.0%} valid depth pixels "
                                    f"(rgbd.min_valid_depth = {self.rconf.min_valid_depth:.0%})")
+        d.flags.writeable = False
         return d
 
     def _odometry_K(self, K: np.ndarray, frame: Frame) -> np.ndarray:
@@ -268,15 +317,9 @@ class RGBDPredictor(Predictor):
         return np.ascontiguousarray(gray, dtype=np.float32), img.depth.as_tensor().numpy()[..., 0]
 
     def _features(self, frame: Frame):
-        """SIFT features of a frame at full resolution (cached per frame index)."""
-        if frame.index in self._feats:
-            self._feats.move_to_end(frame.index)
-            return self._feats[frame.index]
-        f = sift_features(frame.color, self.rconf.feature_count)
-        self._feats[frame.index] = f
-        while len(self._feats) > self._max_images:
-            self._feats.popitem(last=False)
-        return f
+        """SIFT features of a frame, detected at ``rgbd.feature_scale`` (cached per frame)."""
+        return self._cached(self._feats, frame, lambda: sift_features(frame.color, self.rconf.feature_count,
+                                                                        self.rconf.feature_scale))
 
     def pair(self, src: Frame, dst: Frame, K: np.ndarray, init: np.ndarray | None = None) -> tuple[np.ndarray, float]:
         """``(cam_dst_from_cam_src 4×4, fitness)`` (cached by frame index).
@@ -313,22 +356,30 @@ class RGBDPredictor(Predictor):
             return T_
 
         if init is None:
-            dense("rest", np.eye(4))
-            if self._last_motion is not None:
-                dense("constant velocity", self._last_motion)
-            T_g = dense("point-to-plane", np.eye(4), method="point_to_plane")
-            if T_g is not None:
-                dense("point-to-plane + hybrid", T_g)
-        else:
+            # two independent starts first: the feature pose and the motion prior (constant velocity, else
+            # rest).  When dense odometry from both lands on the same pose it is the basin both lead to and
+            # the remaining starts (rest, point-to-plane) are skipped; otherwise they all compete.
+            T_fh = None
+            if self.rconf.feature_init:
+                T_f, n_inl, reason = feature_pose(self._features(src), depth_s, self._features(dst), K, self.rconf)
+                if T_f is None:
+                    errors.append(f"feature pose: {reason}")
+                else:
+                    cands.append(("features", T_f, None))
+                    T_fh = dense("features + hybrid", T_f)
+            prior = self._last_motion is not None
+            T_m = dense("constant velocity" if prior else "rest", self._last_motion if prior else np.eye(4))
+            if T_fh is not None and T_m is not None and self._agree(T_fh, T_m):
+                self.stats["pairs_early_exit"] = self.stats.get("pairs_early_exit", 0) + 1
+            else:
+                if prior:
+                    dense("rest", np.eye(4))
+                T_g = dense("point-to-plane", np.eye(4), method="point_to_plane")
+                if T_g is not None:
+                    dense("point-to-plane + hybrid", T_g)
+        else:   # a direct pair starts from the feature-backed chain
             cands.append(("init", np.asarray(init, np.float64), None))
             dense("from init", np.asarray(init, np.float64))
-        if self.rconf.feature_init and init is None:   # a direct pair starts from the feature-backed chain
-            T_f, n_inl, reason = feature_pose(self._features(src), depth_s, self._features(dst), K, self.rconf)
-            if T_f is None:
-                errors.append(f"feature pose: {reason}")
-            else:
-                cands.append(("features", T_f, None))
-                dense("features + hybrid", T_f)
         scored = []
         for name, T_, f_ in cands:
             geo, photo = alignment_residual(ds, gs, dd, gd, Ko, T_)
@@ -361,6 +412,12 @@ class RGBDPredictor(Predictor):
         while len(self._pairs) > self._max_pairs:
             self._pairs.popitem(last=False)
         return T, fitness
+
+    def _agree(self, T_a: np.ndarray, T_b: np.ndarray) -> bool:
+        """Two poses within ``rgbd.agreement_m`` / ``rgbd.agreement_deg`` of each other."""
+        D = invert(T_a) @ T_b
+        return (float(np.linalg.norm(D[:3, 3])) <= self.rconf.agreement_m
+                and rotation_angle_deg(D[:3, :3]) <= self.rconf.agreement_deg)
 
     def _score(self, geo_m: float, photo: float) -> float:
         """Lower is better: median depth disagreement plus median grey disagreement, each over its scale
@@ -416,7 +473,7 @@ class RGBDPredictor(Predictor):
                 log.debug("direct pair failed (%s); using the chained consecutive pairs", exc)
                 fitness[f"0-{j}"] = None
                 cam_from_first[j] = chained
-        confs = np.stack([depth_confidence(d, self.rconf.edge_rel) for d in depths])
+        confs = np.stack([self._confidence(f) for f in frames])
         return WindowPrediction(cam_from_first=cam_from_first, K=np.tile(K, (n, 1, 1)),
                                 depth_m=np.stack(depths), conf=confs, metric=True,
                                 info={"odometry_fitness": fitness})

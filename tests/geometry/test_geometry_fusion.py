@@ -64,3 +64,37 @@ def test_fuse_plane_keyframes(tmp_path):
     import trimesh
     scene = trimesh.load(res.glb_path)
     assert sum(len(g.vertices) for g in scene.geometry.values()) == res.mesh_vertices
+
+
+def test_voxel_map_incremental_merge_equals_one_batch():
+    """Many small adds (per-add reduction, merges when the buffer reaches the map's size) give exactly the
+    per-voxel means of one big add."""
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-1, 1, (3000, 3))
+    rgb = rng.integers(0, 255, (3000, 3))
+    conf = rng.uniform(size=3000)
+    one = VoxelMap(0.2, flush_every=10**9)
+    one.add(pts, rgb, conf)
+    many = VoxelMap(0.2, flush_every=50)
+    for s in range(0, 3000, 100):
+        many.add(pts[s:s + 100], rgb[s:s + 100], conf[s:s + 100])
+    a, b = one.result(), many.result()
+    oa, ob = np.lexsort(a[0].T), np.lexsort(b[0].T)
+    assert len(a[0]) == len(b[0]) > 900           # 10^3 voxels of 0.2 m in the 2 m cube
+    assert np.allclose(a[0][oa], b[0][ob]) and np.array_equal(a[1][oa], b[1][ob])
+    assert np.allclose(a[2][oa], b[2][ob]) and np.array_equal(a[3][oa], b[3][ob]) and a[3].sum() == 3000
+
+
+def test_keyframe_store_compression_levels_round_trip(tmp_path):
+    from gasmap.io import write_keyframe
+    rng = np.random.default_rng(2)
+    kf = Keyframe(kf=7, frame_index=70, frame_id="f70", timestamp=7.5,
+                  color=rng.integers(0, 255, (12, 16, 3), dtype=np.uint8),
+                  depth_m=rng.uniform(0.5, 4, (12, 16)).astype(np.float32),
+                  conf=rng.uniform(size=(12, 16)).astype(np.float32), K=np.eye(3),
+                  cam_from_world=make_T(np.eye(3), [1, 2, 3]))
+    for level in (1, 6):
+        back = read_keyframe(write_keyframe(tmp_path / str(level), kf, level))
+        assert (back.kf, back.frame_index, back.frame_id, back.timestamp) == (7, 70, "f70", 7.5)
+        for name in ("color", "depth_m", "conf", "K", "cam_from_world"):
+            assert np.array_equal(getattr(back, name), getattr(kf, name)), name

@@ -28,6 +28,12 @@ def test_depth_confidence_hand_computed():
     assert c[0, 0] == pytest.approx(1.0)                      # flat neighbourhood
     assert c[1, 1] == pytest.approx(np.exp(-0.5 / 0.05))      # 2 -> 3 m jump: 0.5 relative
     assert c[0, 2] == pytest.approx(np.exp(-1 / 0.05))        # invalid neighbour counts as a jump of 1
+    # with a floor, jumps up to it are smooth (confidence 1); larger ones lose only the excess
+    d2 = np.array([[2.0, 2.1, 3.0]], np.float32)               # jumps 0.05 (2 -> 2.1) and 0.3 / 0.43
+    cf = depth_confidence(d2, edge_rel=0.05, floor_rel=0.06)
+    assert cf[0, 0] == pytest.approx(1.0)
+    assert cf[0, 1] == pytest.approx(np.exp(-(0.9 / 2.1 - 0.06) / 0.05), rel=1e-5)
+    assert cf[0, 2] == pytest.approx(np.exp(-(0.9 / 3.0 - 0.06) / 0.05), rel=1e-5)
 
 
 def test_rgbd_window_matches_gt_relative_poses(seq):
@@ -104,6 +110,38 @@ def test_feature_pose_alone_wide_baseline(seq):
     T, inliers, reason = feature_pose(sift_features(a.color, rconf.feature_count), a.depth_m,
                                       sift_features(blank, rconf.feature_count), seq.intrinsics.K, rconf)
     assert T is None and "SIFT" in reason
+
+
+def test_sift_at_reduced_scale_reports_full_resolution_pixels(seq):
+    """Keypoints of an image upsampled 2x and detected at scale 0.5 land where the original's keypoints are,
+    mapped to the upsampled pixel grid (u_up = 2 u + 0.5: pixel centres)."""
+    import cv2
+
+    from gasmap.geometry.rgbd import sift_features
+    img = seq[0].color
+    up = cv2.resize(img, (img.shape[1] * 2, img.shape[0] * 2), interpolation=cv2.INTER_LINEAR)
+    uv, des = sift_features(img, 1000)
+    uv_up, des_up = sift_features(up, 1000, scale=0.5)
+    m = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(des, des_up)
+    d = np.array([uv_up[x.trainIdx] - (2 * uv[x.queryIdx] + 0.5) for x in m])
+    close = np.linalg.norm(d, axis=1) < 2.0
+    assert close.sum() > 300
+    assert np.all(np.abs(np.median(d[close], axis=0)) < 0.15), np.median(d[close], axis=0)
+
+
+def test_early_exit_when_two_starts_agree(seq):
+    """Consecutive pairs skip the remaining dense starts when the feature start and the motion prior agree;
+    with ``agreement_m = 0`` every start competes.  Both stay on the GT pose (frames 2 apart: dense odometry
+    from rest converges)."""
+    a, b = seq[0], seq[2]
+    for agreement_m, skipped in ((0.005, True), (0.0, False)):
+        rconf = dataclasses.replace(GeometryConfig().rgbd, agreement_m=agreement_m)
+        pred = get_predictor("rgbd", GeometryConfig(rgbd=rconf))
+        T, _ = pred.pair(a, b, seq.intrinsics.K)
+        names = [c[0] for c in pred.last_candidates]
+        dt, dr, _ = _pair_error(T, a, b)
+        assert dt < 0.03 and dr < 1.0, f"{dt:.3f} m, {dr:.2f} deg"
+        assert ("point-to-plane + hybrid" not in names) == skipped == (pred.stats.get("pairs_early_exit", 0) == 1)
 
 
 def test_alignment_residual_hand_computed():

@@ -339,6 +339,10 @@ properties:
           feature_count:
             type: integer
             description: SIFT keypoints per frame of the feature pose
+          feature_scale:
+            type: number
+            description: 'detect SIFT on images resized by this factor (0.5: 4x cheaper;
+              dense odometry refines the pose)'
           feature_ratio:
             type: number
             description: Lowe ratio test of the SIFT matches
@@ -355,6 +359,15 @@ properties:
           residual_intensity:
             type: number
             description: grey scale (0..1) of the candidate ranking
+          agreement_m:
+            type: number
+            description: 'consecutive pairs: when dense odometry from the feature
+              pose and from the motion prior agree within this (and agreement_deg),
+              the other starts (rest, point-to-plane) are skipped; 0 = always try
+              all'
+          agreement_deg:
+            type: number
+            description: rotation tolerance of agreement_m
           direct_pairs:
             type: boolean
             description: also align the window's first frame directly with each later
@@ -375,6 +388,10 @@ properties:
             type: number
             description: a frame with less than this fraction of valid depth pixels
               -> PredictorFailure
+          edge_floor_rel:
+            type: number
+            description: 'relative depth jumps up to this are smooth surface (confidence
+              1): conf_percentile then cuts edges only'
           edge_rel:
             type: number
             description: 'confidence = exp(-(relative depth gradient) / edge_rel):
@@ -540,6 +557,14 @@ properties:
       tsdf_trunc_voxels:
         type: number
         description: TSDF truncation distance in voxels
+      keyframe_compresslevel:
+        type: integer
+        description: 'deflate level (0-9) of the output keyframe store: 1 compresses
+          twice as fast as 6 for files ~7% larger'
+      tsdf_block_voxels:
+        type: integer
+        description: 'TSDF allocation block edge in voxels (Open3D volume_unit_resolution):
+          8 needs ~40% less memory than Open3D''s 16 for the same mesh'
       num_threads:
         type: integer
         description: OpenMP threads of Open3D (set before it is imported; on a shared
