@@ -2,7 +2,7 @@
 
 ``python -m gasmap.report.summary REPORT_METRICS_JSON... -o OUT_DIR`` reads the ``report/metrics.json``
 of every scene and writes ``OUT_DIR/summary.csv`` (one row per scene and method, the compared metrics of
-:data:`gasmap.report.stage.COMPARED_KEYS`, plus a ``mean`` row per method over the scenes where the value
+:data:`gasmap.report.stage.COMPARED_KEYS` (for COLMAP its Sim(3) ATE and map metrics), plus a ``mean`` row per method over the scenes where the value
 exists, with the count) and ``OUT_DIR/summary.html`` (the same table, the completion-ratio bar chart
 per scene, and the gasmap/ORB completion ratio factor per scene).
 """
@@ -28,6 +28,8 @@ SUMMARY_METHODS = ("gasmap", "orb_baseline", "colmap")
 #: the COLMAP columns that share a name with the compared metrics
 COLMAP_SHARED = ("recon_accuracy_m", "recon_completion_m", "recon_completion_ratio_5cm", "points",
                  "map_density_pts_per_m2")
+#: compared metrics that COLMAP's report section holds under another name
+COLMAP_RENAMED = {"ate_sim3_rmse_m": "colmap_ate_sim3_rmse_m"}
 
 
 def read_report_metrics(path: str | Path) -> dict:
@@ -48,9 +50,12 @@ def summarize(reports: list[dict]) -> list[dict]:
     for rep in reports:
         for m in SUMMARY_METHODS:
             vals = rep.get(m) or {}
-            keys = COMPARED_KEYS if m != "colmap" else COLMAP_SHARED
-            rows.append({"scene": rep["scene"], "method": m, **{k: vals.get(k) if k in keys else None
-                                                                for k in COMPARED_KEYS}})
+            if m == "colmap":
+                row = {k: vals.get(COLMAP_RENAMED.get(k, k)) if k in COLMAP_SHARED or k in COLMAP_RENAMED
+                       else None for k in COMPARED_KEYS}
+            else:
+                row = {k: vals.get(k) for k in COMPARED_KEYS}
+            rows.append({"scene": rep["scene"], "method": m, **row})
     for m in SUMMARY_METHODS:
         mean = {"scene": "mean", "method": m}
         for k in COMPARED_KEYS:

@@ -150,6 +150,9 @@ def test_summary_across_two_scenes(tmp_path):
     means = {r["method"]: r for r in rows if r["scene"] == "mean"}
     vals = [float(r["ate_rmse_m"]) for r in rows if r["method"] == "gasmap" and r["scene"] != "mean"]
     assert float(means["gasmap"]["ate_rmse_m"]) == pytest.approx(np.mean(vals))
+    colmap_a = next(r for r in rows if r["method"] == "colmap")
+    assert float(colmap_a["ate_sim3_rmse_m"]) == pytest.approx(0.02)     # colmap_ate_sim3_rmse_m of the fixture
+    assert colmap_a["ate_rmse_m"] == ""                                 # COLMAP has no SE(3) ATE (arbitrary scale)
     html = (out / "summary.html").read_text()
     assert "scene_b" in html and html.count("data:image/png;base64,") == 1
     # malformed input: a file that is not a report metrics.json
