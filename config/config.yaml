@@ -231,7 +231,7 @@ floorplan:
   split_neck_width_m: 1.0  # split free space where it narrows below this width (0 = never)
   room_simplify_m: 0.05  # Douglas-Peucker tolerance of room outlines
   min_object_points: 20  # objects with fewer points get no footprint
-  footprint_threshold: 0.1  # footprint cells: smoothed density >= this fraction of the object's 95th percentile
+  footprint_threshold: 0.02  # footprint cells: smoothed density >= this fraction of the object's 95th percentile (low: the semantics stage already removed outliers, and a chair's sparse legs and back belong to its footprint)
   eval_wall_dist_m: 0.15  # a wall point matches a wall within this distance
   eval_wall_angle_deg: 10.0  # and within this angle
   eval_sample_m: 0.05  # wall segments are sampled at this step for P/R

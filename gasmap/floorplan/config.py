@@ -78,7 +78,9 @@ class FloorplanConfig:
     # --- object footprints
     min_object_points: int = field(default=20, metadata={"help": "objects with fewer points get no footprint"})
     footprint_threshold: float = field(
-        default=0.1, metadata={"help": "footprint cells: smoothed density >= this fraction of the object's 95th percentile"})
+        default=0.02, metadata={"help": "footprint cells: smoothed density >= this fraction of the object's 95th "
+                                        "percentile (low: the semantics stage already removed outliers, and a "
+                                        "chair's sparse legs and back belong to its footprint)"})
 
     # --- evaluation against synthetic ground truth
     eval_wall_dist_m: float = field(

@@ -22,8 +22,20 @@ def test_footprint_ignores_stray_points():
     rng = np.random.default_rng(0)
     pts = box_points(0.0, 0.5, 0.0, 0.5, 0.0, 0.45)
     stray = np.c_[rng.uniform(1.5, 1.6, (5, 2)), rng.uniform(0, 1, 5)]
-    poly = footprint_polygon(np.vstack([pts, stray]), 0.05, 0.05, 0.1)
-    assert poly.bounds == pytest.approx((0.0, 0.0, 0.5, 0.5), abs=1e-9)
+    for threshold in (0.1, FloorplanConfig().footprint_threshold):
+        poly = footprint_polygon(np.vstack([pts, stray]), 0.05, 0.05, threshold)
+        assert poly.bounds == pytest.approx((0.0, 0.0, 0.5, 0.5), abs=1e-9)
+
+
+def test_sparse_legs_stay_in_the_footprint():
+    """A chair seen mostly from the seat: 40 points on each leg against 4000 on the seat and back; the
+    legs' corners still bound the footprint at the default threshold."""
+    rng = np.random.default_rng(1)
+    seat = np.c_[rng.uniform(0.05, 0.45, (4000, 2)), rng.uniform(0.45, 0.9, 4000)]
+    legs = np.concatenate([np.c_[rng.uniform(x, x + 0.04, (40, 1)), rng.uniform(y, y + 0.04, (40, 1)),
+                                 rng.uniform(0, 0.45, 40)] for x in (0.0, 0.46) for y in (0.0, 0.46)])
+    poly = footprint_polygon(np.vstack([seat, legs]), 0.05, 0.05, FloorplanConfig().footprint_threshold)
+    assert poly.bounds == pytest.approx((0.0, 0.0, 0.5, 0.5), abs=0.01)
 
 
 def test_degenerate_objects():

@@ -863,7 +863,8 @@ properties:
       footprint_threshold:
         type: number
         description: 'footprint cells: smoothed density >= this fraction of the object''s
-          95th percentile'
+          95th percentile (low: the semantics stage already removed outliers, and
+          a chair''s sparse legs and back belong to its footprint)'
       eval_wall_dist_m:
         type: number
         description: a wall point matches a wall within this distance
