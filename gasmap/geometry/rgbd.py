@@ -173,8 +173,8 @@ def feature_pose(feat_s, depth_s: np.ndarray, feat_t, K: np.ndarray, rconf,
                  seed: int = 0) -> tuple[np.ndarray | None, int, str]:
     """Wide-baseline relative pose ``cam_t_from_cam_s`` from features: SIFT matches (Lowe ratio test,
     mutual best), source keypoints lifted to 3D with the source depth, PnP-RANSAC against the target
-    pixels (``cv2.solvePnPRansac`` with USAC / MAGSAC++, threshold ``rgbd.pnp_px``), Levenberg-Marquardt
-    refinement on the inliers.  2D-3D rather than 3D-3D: a pixel is far more precise than a sensor depth, so only one depth
+    pixels (``cv2.solvePnPRansac``, threshold ``rgbd.pnp_px``), Levenberg-Marquardt refinement on the
+    inliers.  2D-3D rather than 3D-3D: a pixel is far more precise than a sensor depth, so only one depth
     enters each residual.  Returns ``(T, inliers, "")`` or ``(None, inliers, reason)``."""
     import cv2
     (uv_s, des_s), (uv_t, des_t) = feat_s, feat_t
@@ -196,20 +196,12 @@ def feature_pose(feat_s, depth_s: np.ndarray, feat_t, K: np.ndarray, rconf,
         return None, 0, f"{len(pairs)} SIFT matches with depth < rgbd.feature_min_inliers {need}"
     obj = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
     img = uv_t[pairs[:, 1]]
-    # USAC with MAGSAC++ scoring and local optimisation: as accurate as classic EPnP-RANSAC here and about
-    # ten times faster (the classic loop ran its 2000 iterations at SUN3D's ~45% inlier ratio)
-    params = cv2.UsacParams()
-    params.threshold = float(rconf.pnp_px)
-    params.confidence = 0.9999
-    params.maxIterations = 2000
-    params.sampler = cv2.SAMPLING_UNIFORM
-    params.score = cv2.SCORE_METHOD_MAGSAC
-    params.loMethod = cv2.LOCAL_OPTIM_INNER_LO
-    params.loIterations = 5
-    params.loSampleSize = 14
-    params.isParallel = False
-    params.randomGeneratorState = int(seed)   # reproducible RANSAC
-    ok, _, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, params=params)
+    # classic RANSAC on purpose: USAC/MAGSAC++ was ~8x faster on SUN3D (24 vs 190 ms a pair) but its result
+    # depends on the seed (fragment-1 ATE 4.1-5.7 cm over seeds 0-3, against 4.60 cm for every seed here)
+    cv2.setRNGSeed(seed)   # reproducible RANSAC
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=2000,
+                                             reprojectionError=float(rconf.pnp_px), confidence=0.9999,
+                                             flags=cv2.SOLVEPNP_EPNP)
     n_inl = 0 if inl is None else len(inl)
     if not ok or n_inl < need:
         return None, n_inl, f"{n_inl} PnP inliers < rgbd.feature_min_inliers {need}"
