@@ -88,6 +88,7 @@ class MonoMVSPredictor(Predictor):
         self._retry_matcher = None      # False once it failed to load
         self._features: OrderedDict = OrderedDict()
         self._matches: OrderedDict = OrderedDict()
+        self._pair_cache: OrderedDict = OrderedDict()   # relative_pose result (or failure) per pair
         self._K_est: np.ndarray | None = None
         #: every window's inlier matches (frame keys ``(matcher, frame index)``), for refine_trajectory
         self.match_store = MatchStore()
@@ -257,14 +258,24 @@ class MonoMVSPredictor(Predictor):
         m = self.mono
         inlier_pairs, rel, stats = {}, {}, {}
         for (i, j), idx in pairs.items():
-            xa, xb = feats[i].xy[idx[:, 0]], feats[j].xy[idx[:, 1]]
             what = f"frames {frames[i].frame_id}->{frames[j].frame_id}"
-            try:
-                r = relative_pose(xa, xb, K, ransac_px=m.ransac_px, min_matches=m.min_matches,
-                                  min_inliers=m.min_inliers, min_parallax_px=m.min_parallax_px, what=what)
-            except PredictorFailure:
+            # a pair recurs in the next windows (a window of 3 slides by one): its RANSAC result is cached
+            key = (frames[i].index, frames[i].frame_id, frames[j].index, frames[j].frame_id,
+                   hash(idx.tobytes()), hash(feats[i].xy.tobytes()), np.asarray(K).tobytes())
+            if key not in self._pair_cache:
+                xa, xb = feats[i].xy[idx[:, 0]], feats[j].xy[idx[:, 1]]
+                try:
+                    self._pair_cache[key] = relative_pose(xa, xb, K, ransac_px=m.ransac_px, min_matches=m.min_matches,
+                                                          min_inliers=m.min_inliers,
+                                                          min_parallax_px=m.min_parallax_px, what=what)
+                except PredictorFailure as exc:
+                    self._pair_cache[key] = exc
+                while len(self._pair_cache) > 2 * _CACHE:
+                    self._pair_cache.popitem(last=False)
+            r = self._pair_cache[key]
+            if isinstance(r, PredictorFailure):
                 if j == i + 1:
-                    raise
+                    raise r
                 continue   # a non-consecutive pair only adds tracks; skip it when it fails
             inlier_pairs[(i, j)] = idx[r.inliers]
             rel[(i, j)] = r

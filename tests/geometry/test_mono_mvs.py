@@ -285,3 +285,23 @@ def test_too_few_matches_retries_with_the_second_matcher(sun3d_fragment):
     none = _predictor(features="orb", max_keypoints=40, retry_features="none", min_matches=30, min_inliers=20)
     with pytest.raises(PredictorFailure, match="orb: .*too few matches"):
         none.predict(frames, K)
+
+
+def test_recover_pose_and_batched_dlt_match_opencv():
+    from gasmap.geometry.mono.relpose import recover_pose, triangulate_dlt
+    rng = np.random.default_rng(3)
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    X = np.c_[rng.uniform(-2, 2, 300), rng.uniform(-1.5, 1.5, 300), rng.uniform(3, 8, 300)]
+    T = make_T(cv2.Rodrigues(np.array([0.02, -0.1, 0.01]))[0], [0.3, 0.02, 0.05])
+    xa = X[:, :2] / X[:, 2:] * 500 + [320, 240]
+    Xb = X @ T[:3, :3].T + T[:3, 3]
+    xb = Xb[:, :2] / Xb[:, 2:] * 500 + [320, 240]
+    Xd = triangulate_dlt(K @ np.eye(3, 4), K @ T[:3], xa, xb)
+    assert np.abs(Xd - X).max() < 1e-6
+    E, mask = cv2.findEssentialMat(xa, xb, K, method=cv2.RANSAC, prob=0.9999, threshold=1.0)
+    R, t, inl = recover_pose(E, xa, xb, K, mask.ravel().astype(bool))
+    _, R_cv, t_cv, m_cv = cv2.recoverPose(E, xa, xb, K, mask=mask.copy())
+    assert np.allclose(R, R_cv, atol=1e-9) and np.allclose(t, t_cv.ravel(), atol=1e-9)
+    assert inl.sum() == int((m_cv.ravel() > 0).sum()) > 250
+    assert rotation_angle_deg(R.T @ T[:3, :3]) < 0.05
+    assert np.degrees(np.arccos(t @ T[:3, 3] / np.linalg.norm(T[:3, 3]))) < 0.5

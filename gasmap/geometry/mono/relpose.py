@@ -65,6 +65,44 @@ def _check_rotation_only(xa, xb, K, ransac_px: float, min_parallax_px: float, wh
                                f"< {min_parallax_px} px after removing the best rotation)")
 
 
+def triangulate_dlt(Pa: np.ndarray, Pb: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    """Two-view linear (DLT) triangulation, batched: N×3 points from 3×4 projections and N×2 pixels.
+
+    The same linear system as ``cv2.triangulatePoints`` (rows normalised), solved by one batched SVD of
+    N 4×4 matrices instead of a per-point loop (about 20x faster here)."""
+    xa, xb = np.asarray(xa, np.float64), np.asarray(xb, np.float64)
+    A = np.stack([xa[:, :1] * Pa[2] - Pa[0], xa[:, 1:2] * Pa[2] - Pa[1],
+                  xb[:, :1] * Pb[2] - Pb[0], xb[:, 1:2] * Pb[2] - Pb[1]], axis=1)       # N×4×4
+    A /= np.linalg.norm(A, axis=2, keepdims=True) + 1e-12
+    h = np.linalg.svd(A)[2][:, -1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return h[:, :3] / h[:, 3:4]
+
+
+def recover_pose(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, K: np.ndarray, mask: np.ndarray,
+                 max_depth: float = 50.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (R, t) of the four decompositions of ``E`` that puts most ``mask`` inliers in front of both
+    cameras, closer than ``max_depth`` baselines; returns ``(R, t (3,), inliers)``.
+
+    What ``cv2.recoverPose`` does, at a fraction of its cost (it measured 80 ms CPU per pair on 550
+    matches, its per-point triangulation most of it; here a batched DLT per candidate on the inliers)."""
+    R1, R2, t = cv2.decomposeEssentialMat(E)
+    t = t.ravel()
+    sel = np.nonzero(mask)[0]
+    Pa = K @ np.eye(3, 4)
+    best = None
+    for R, tt in ((R1, t), (R1, -t), (R2, t), (R2, -t)):
+        X = triangulate_dlt(Pa, K @ np.c_[R, tt], xa[sel], xb[sel])
+        zb = X @ R[2] + tt[2]
+        good = np.isfinite(X).all(1) & (X[:, 2] > 0) & (zb > 0) & (X[:, 2] < max_depth) & (zb < max_depth)
+        if best is None or good.sum() > best[2].sum():
+            best = (R, tt, good)
+    R, tt, good = best
+    inl = np.zeros(len(xa), bool)
+    inl[sel[good]] = True
+    return R, tt, inl
+
+
 def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: float = 1.0,
                   min_matches: int = 40, min_inliers: int = 30, min_parallax_px: float = 2.0,
                   what: str = "pair") -> TwoViewResult:
@@ -85,8 +123,7 @@ def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: f
     if E is None or E.shape != (3, 3):
         raise PredictorFailure(f"{what}: essential matrix estimation failed ({n} matches)")
     mask = mask.ravel().astype(bool)
-    n_good, R, t, mask_pose = cv2.recoverPose(E, xa, xb, K, mask=mask.astype(np.uint8).copy())
-    inl = mask_pose.ravel().astype(bool)
+    R, t, inl = recover_pose(E, xa, xb, K, mask)
     if int(inl.sum()) < min_inliers:
         raise TooFewMatches(f"{what}: too few essential-matrix inliers ({int(inl.sum())} of {n} < {min_inliers})")
     par = float(np.median(rotation_compensated_flow(xa[inl], xb[inl], K, K, R)))
@@ -98,16 +135,14 @@ def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: f
 
 def triangulate(cam_a_from_first: np.ndarray, cam_b_from_first: np.ndarray, xa: np.ndarray, xb: np.ndarray,
                 K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Linear triangulation (OpenCV DLT) of matched pixels into the first camera's frame.
+    """Linear (DLT, :func:`triangulate_dlt`) triangulation of matched pixels into the first camera's frame.
 
     Returns ``(points N×3, ok N bool)``; ``ok`` is False for points behind either camera or with a
     triangulation angle under 0.5 degrees (too poorly constrained to seed anything).
     """
     Pa = K @ cam_a_from_first[:3]
     Pb = K @ cam_b_from_first[:3]
-    Xh = cv2.triangulatePoints(Pa, Pb, xa.T.astype(np.float64), xb.T.astype(np.float64))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        X = (Xh[:3] / Xh[3]).T
+    X = triangulate_dlt(Pa, Pb, xa, xb) if len(xa) else np.zeros((0, 3))
     ok = np.all(np.isfinite(X), axis=1)
     za = X @ cam_a_from_first[:3, :3].T + cam_a_from_first[:3, 3]
     zb = X @ cam_b_from_first[:3, :3].T + cam_b_from_first[:3, 3]

@@ -1,5 +1,5 @@
-"""Multi-view plane-sweep stereo (CPU: OpenCV remap/box filters, fused numexpr algebra, torch grid_sample
-for the check) and a multi-view consistency check.
+"""Multi-view plane-sweep stereo (CPU: OpenCV remap/box filters, fused numexpr algebra; OpenCV remap
+for the check too) and a multi-view consistency check.
 
 For a reference view and its window neighbours, fronto-parallel planes are swept at depths sampled
 uniformly in inverse depth; every source image is warped onto each plane by the plane-induced
@@ -139,14 +139,19 @@ def consistency_count(depths: list[np.ndarray], K: np.ndarray, cam_from_first: n
     A pixel of view r agrees with view s when its 3D point, projected into s, lands inside s at a pixel
     whose depth (bilinear, both neighbours valid) matches the point's z in s within ``rel_tol``.
     """
-    import torch
-    import torch.nn.functional as F
-
     n = len(depths)
     H, W = depths[0].shape
     Kinv = np.linalg.inv(K)
     vs, us = np.mgrid[0:H, 0:W].astype(np.float64)
     rays = np.stack([us, vs, np.ones_like(us)], -1).reshape(-1, 3) @ Kinv.T
+    # inverse depth (smoother across plane steps) and validity of every view, sampled bilinearly below
+    # with cv2.remap (zero outside the image; a validity of 1 means all four neighbours are valid)
+    inv_depth, valid = [], []
+    for dm in depths:
+        dm = np.asarray(dm, np.float32)
+        with np.errstate(divide="ignore"):
+            inv_depth.append(np.where(dm > 0, 1.0 / np.maximum(dm, 1e-12), 0.0).astype(np.float32))
+        valid.append((dm > 0).astype(np.float32))
     out = []
     for r in range(n):
         d = depths[r].reshape(-1).astype(np.float64)
@@ -160,15 +165,13 @@ def consistency_count(depths: list[np.ndarray], K: np.ndarray, cam_from_first: n
             with np.errstate(divide="ignore", invalid="ignore"):
                 u = K[0, 0] * Xs[:, 0] / Xs[:, 2] + K[0, 2]
                 v = K[1, 1] * Xs[:, 1] / Xs[:, 2] + K[1, 2]
-            grid = torch.from_numpy(np.stack([2 * u / (W - 1) - 1, 2 * v / (H - 1) - 1], -1)).float()
-            grid = torch.nan_to_num(grid, nan=-2.0).reshape(1, H, W, 2)
-            ds = torch.from_numpy(depths[s].astype(np.float32))[None, None]
-            inv_s = torch.where(ds > 0, 1.0 / ds.clamp_min(1e-12), torch.zeros_like(ds))
-            # sample inverse depth (smoother across plane steps) and a validity fraction
-            samp = F.grid_sample(inv_s, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-            vfrac = F.grid_sample((ds > 0).float(), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-            samp = samp.reshape(-1).numpy().astype(np.float64)
-            vfrac = vfrac.reshape(-1).numpy()
+            bad = ~(np.isfinite(u) & np.isfinite(v)) | (np.abs(u) > 4 * W) | (np.abs(v) > 4 * H)
+            mu = np.where(bad, -10.0, u).astype(np.float32).reshape(H, W)
+            mv = np.where(bad, -10.0, v).astype(np.float32).reshape(H, W)
+            samp = cv2.remap(inv_depth[s], mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                             borderValue=0).reshape(-1).astype(np.float64)
+            vfrac = cv2.remap(valid[s], mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                              borderValue=0).reshape(-1)
             with np.errstate(divide="ignore", invalid="ignore"):
                 zs = np.where(samp > 0, 1.0 / samp, 0.0)
                 agree = (d > 0) & (Xs[:, 2] > 0) & (vfrac > 0.999) & (np.abs(zs - Xs[:, 2]) < rel_tol * Xs[:, 2])
