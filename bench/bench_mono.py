@@ -157,6 +157,7 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
 
     t_all = time.perf_counter()
     cpu_all = time.process_time()
+    engine_poses: dict = {}
     if args.no_engine:
         for w0 in range(0, len(frames) - n + 1):
             try:
@@ -185,6 +186,7 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
             try:
                 res = TripletEngine(Scored(), conf, Path(tmp), K).run(iter(frames), total=len(frames))
                 placed = {k.frame_index: k.world_from_cam for k in res.keyframes}
+                engine_poses.update(placed)
                 keep = [i for i, f in enumerate(frames) if f.index in placed]
                 est = np.stack([placed[frames[i].index] for i in keep])
                 engine = {**sim3_ate(est, gt_T[keep]), "placed": len(keep), "segments": res.segments,
@@ -246,6 +248,11 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
                         est = np.stack([invert(T) for T in sfm.cam_from_world[reg]])
                         summary["sfm"] = {**sim3_ate(est, gt_T[reg]), "registered": int(reg.sum()),
                                           "seconds": time.perf_counter() - t0}
+                        # ours on the same keyframes (pycolmap may register only part of the sequence)
+                        both = [i for i in np.nonzero(reg)[0] if frames[i].index in engine_poses]
+                        if len(both) >= 3:
+                            summary["engine_on_sfm_keyframes"] = sim3_ate(
+                                np.stack([engine_poses[frames[i].index] for i in both]), gt_T[both])
                     else:
                         summary["sfm"] = {"registered": int(reg.sum()), "failure": sfm.stats.get("failure")}
                 except GasmapError as exc:
