@@ -14,10 +14,9 @@ model), ``windows.csv`` (per-window diagnostics), ``alignment.json`` (with GT: `
 and Sim(3)), ``metrics.json``, ``config.json`` (the resolved geometry config), and for diagnosis
 ``trajectory_before_loop.tum`` and ``loops.json`` (verified loop edges).
 
-Sequence rate: the RGB-D front end expects neighbouring keyframes to overlap strongly (SUN3D at 30 Hz:
-every frame; the synthetic scenes, 2.9 cm / 1.2° per frame: every frame).  With the GAS default
-``subsample.stride: 10`` the odometry fails its checks on both and the run ends in dropped frames and
-segments (reported, never silently wrong); use ``subsample.stride: 1``–``2`` for geometry.
+Sequence rate: the RGB-D front end handles the GAS default ``subsample.stride: 10`` (SUN3D 10-30 cm and up
+to ~12 deg between keyframes) through its SIFT + PnP candidate pose (:mod:`gasmap.geometry.rgbd`); a
+pair it cannot place is reported as a dropped frame or a new segment, never silently wrong.
 
 Timing (metrics.json): ``seconds`` (wall) and ``cpu_seconds`` (process CPU, all threads) per part;
 ``keyframes_per_s`` is over the stage's wall time (front end, loop closure, fusion, COLMAP export, including
