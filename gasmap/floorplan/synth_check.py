@@ -94,7 +94,7 @@ def build_oracle_inputs(scene_dir: Path, out: Path, stride: int = 3, tilt_deg: f
     _write_ply(geo / "map.ply", _voxel(np.concatenate(chunks), map_voxel_m))
     np.savez(geo / "cam_from_world.npz", cam_from_world=np.array(cams),
              timestamps=np.arange(len(cams), dtype=float), frame_index=np.arange(0, len(seq), stride))
-    write_json(geo / "alignment.json", {"gt_from_world": invert(world_from_gt),
+    write_json(geo / "alignment.json", {"gt_from_world_se3": invert(world_from_gt), "metric": True,
                                         "note": "oracle inputs from GT (gasmap.floorplan.synth_check)"})
     records = []
     for k, (oid, parts) in enumerate(sorted(obj_chunks.items())):
