@@ -13,6 +13,7 @@ import importlib
 import logging
 import os
 import sys
+from pathlib import Path
 from typing import Callable, Sequence
 
 from gasmap.errors import GasmapError
@@ -75,6 +76,25 @@ def main(argv: Sequence[str] | None = None) -> None:
         sys.exit(1)
     module_name, func = COMMANDS[command][0].split(":")
     entry(getattr(importlib.import_module(module_name), func), argv[1:], prog=f"gasmap {command}")
+
+
+SCENE_HELP = "scene spec as JSON text or a JSON file (scene, path, layout, modality, intrinsics)"
+
+
+def stage_args(argv: Sequence[str] | None, prog: str, doc: str, section: str,
+               inputs: dict[str, str], output_help: str = "output folder", scene_required: bool = True):
+    """The command line every workflow stage shares, parsed: ``--scene``, the stage's input paths
+    (``inputs``: flag -> help; a help ending in "(optional)" makes the flag optional), ``-o/--output``
+    and ``--conf``/``--set`` for its own config section.  Returns ``(args, conf)``; input paths and the
+    output are :class:`~pathlib.Path` objects (``None`` for an omitted optional input)."""
+    parser = argparse.ArgumentParser(prog=prog, description=doc.strip().splitlines()[0])
+    parser.add_argument("--scene", required=scene_required, help=SCENE_HELP)
+    for flag, help_text in inputs.items():
+        parser.add_argument(flag, type=Path, required=not help_text.endswith("(optional)"), help=help_text)
+    parser.add_argument("-o", "--output", "--out", dest="output", required=True, type=Path, help=output_help)
+    add_conf_argument(parser, section)
+    args = parser.parse_args(argv)
+    return args, conf_from_args(args, section)
 
 
 def add_conf_argument(parser: argparse.ArgumentParser, section: str) -> None:

@@ -9,13 +9,12 @@ Only the dataset index is read (no image is decoded), so this is fast on any seq
 
 from __future__ import annotations
 
-import argparse
 import csv
 import logging
 from pathlib import Path
 from typing import Sequence as Seq
 
-from gasmap.cli import add_conf_argument, conf_from_args
+from gasmap.cli import stage_args
 from gasmap.core.transforms import relative_motion
 from gasmap.datasets.base import FrameInfo, Sequence
 from gasmap.errors import ConfigError, InputError
@@ -90,14 +89,8 @@ def run(sequence: Sequence, out_csv: str | Path, conf: SubsampleConfig) -> Path:
 
 
 def main(argv: Seq[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="gasmap subsample", description=__doc__.splitlines()[0])
-    parser.add_argument("--scene", required=True, help="scene spec as JSON (scene, path, layout, modality, intrinsics)")
-    parser.add_argument("-o", "--output", required=True, type=Path, help="frames.csv to write")
-    add_conf_argument(parser, "subsample")
-    args = parser.parse_args(argv)
-    conf = conf_from_args(args, "subsample")
-    spec = SceneSpec.from_json(args.scene)
-    run(spec.open(), args.output, conf)
+    args, conf = stage_args(argv, "gasmap subsample", __doc__, "subsample", {}, output_help="frames.csv to write")
+    run(SceneSpec.from_json(args.scene).open(), args.output, conf)
     return 0
 
 

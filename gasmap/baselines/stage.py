@@ -21,7 +21,6 @@ for RGB-D, ``gt_from_world_sim3_pose`` for monocular, whose scale is arbitrary),
 
 from __future__ import annotations
 
-import argparse
 import logging
 import time
 from pathlib import Path
@@ -30,7 +29,7 @@ from typing import Sequence as Seq
 import numpy as np
 
 from gasmap.baselines.orb import Tracker
-from gasmap.cli import add_conf_argument, conf_from_args
+from gasmap.cli import stage_args
 from gasmap.core.transforms import invert, transform_points
 from gasmap.errors import InputError
 from gasmap.io import atomic_path, staged_dir, write_json, write_tum
@@ -190,12 +189,7 @@ def _recon_eval(seq, indices, xyz, gt_from_world, metrics, na) -> None:
 
 
 def main(argv: Seq[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="gasmap baseline", description=__doc__.splitlines()[0])
-    parser.add_argument("--scene", required=True, help="scene spec as JSON (scene, path, layout, modality, intrinsics)")
-    parser.add_argument("--frames", required=True, type=Path, help="frames.csv of the subsample stage")
-    parser.add_argument("-o", "--output", required=True, type=Path, help="output folder (baseline/)")
-    add_conf_argument(parser, "baseline")
-    args = parser.parse_args(argv)
-    conf = conf_from_args(args, "baseline")
+    args, conf = stage_args(argv, "gasmap baseline", __doc__, "baseline",
+                            {"--frames": "frames.csv of the subsample stage"}, output_help="output folder (baseline/)")
     run(SceneSpec.from_json(args.scene), args.frames, args.output, conf)
     return 0

@@ -12,7 +12,6 @@ Outputs (``OUT/``, written through a staged folder): ``floorplan.json``, ``floor
 
 from __future__ import annotations
 
-import argparse
 import logging
 import time
 from pathlib import Path
@@ -20,7 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
-from gasmap.cli import add_conf_argument, conf_from_args
+from gasmap.cli import stage_args
 from gasmap.config import to_dict
 from gasmap.core.transforms import invert, transform_points
 from gasmap.errors import InputError
@@ -258,14 +257,10 @@ def _fmt(v) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="gasmap floorplan", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--scene", help="the scene as JSON (a SceneSpec), or a file holding it")
-    parser.add_argument("--geometry", required=True, help="geometry stage output folder")
-    parser.add_argument("--semantics", help="semantics stage output folder (omit for a plan without objects)")
-    parser.add_argument("-o", "--out", required=True, help="output folder")
-    add_conf_argument(parser, "floorplan")
-    args = parser.parse_args(argv)
-    conf = conf_from_args(args, "floorplan")
+    args, conf = stage_args(argv, "gasmap floorplan", __doc__, "floorplan",
+                            {"--geometry": "geometry stage output folder",
+                             "--semantics": "semantics stage output folder; omit it for a plan without objects "
+                                            "(optional)"}, scene_required=False)
     scene = SceneSpec.from_json(args.scene) if args.scene else None
-    run(scene, args.geometry, args.semantics, args.out, conf)
+    run(scene, args.geometry, args.semantics, args.output, conf)
     return 0

@@ -896,20 +896,13 @@ def run(spec, frames_csv: str | Path, geometry_dir: str | Path, out: str | Path,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    import argparse
-
-    from gasmap.cli import add_conf_argument, conf_from_args
+    from gasmap.cli import stage_args
     from gasmap.scenes import SceneSpec
 
-    parser = argparse.ArgumentParser(prog="gasmap colmap",
-                                     description="pycolmap SfM check of the geometry stage's keyframes.")
-    parser.add_argument("--scene", required=True, help="scene spec as JSON (scene, path, layout, modality, intrinsics)")
-    parser.add_argument("--frames", required=True, type=Path, help="frames.csv of the subsample stage")
-    parser.add_argument("--geometry", required=True, type=Path, help="the geometry stage's output folder")
-    parser.add_argument("-o", "--output", required=True, type=Path, help="output folder (metrics.json, sfm/)")
-    add_conf_argument(parser, "geometry")
-    args = parser.parse_args(argv)
-    conf = conf_from_args(args, "geometry")
+    args, conf = stage_args(argv, "gasmap colmap", "pycolmap SfM check of the geometry stage's keyframes.",
+                            "geometry", {"--frames": "frames.csv of the subsample stage",
+                                         "--geometry": "the geometry stage's output folder"},
+                            output_help="output folder (metrics.json, sfm/)")
     run(SceneSpec.from_json(args.scene), args.frames, args.geometry, args.output, conf)
     return 0
 

@@ -32,7 +32,6 @@ keyframes; ``recon_reference`` names which.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import shutil
@@ -322,16 +321,10 @@ def _write_colmap(folder: Path, seq, infos, keyframes, cam_from_world, fused, K)
 
 
 def main(argv: Seq[str] | None = None) -> int:
-    from gasmap.cli import add_conf_argument, conf_from_args
+    from gasmap.cli import stage_args
 
-    parser = argparse.ArgumentParser(prog="gasmap geometry", description=__doc__.splitlines()[0])
-    parser.add_argument("--scene", required=True, help="scene spec as JSON (scene, path, layout, modality, intrinsics)")
-    parser.add_argument("--frames", required=True, type=Path, help="frames.csv from the subsample stage")
-    parser.add_argument("-o", "--output", required=True, type=Path, help="output folder")
-    add_conf_argument(parser, "geometry")
-    args = parser.parse_args(argv)
-    spec = SceneSpec.from_json(args.scene)
-    conf = conf_from_args(args, "geometry")
+    args, conf = stage_args(argv, "gasmap geometry", __doc__, "geometry",
+                            {"--frames": "frames.csv from the subsample stage"})
     set_threads(conf.num_threads)
-    run(spec, args.frames, args.output, conf)
+    run(SceneSpec.from_json(args.scene), args.frames, args.output, conf)
     return 0

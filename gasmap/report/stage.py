@@ -25,7 +25,6 @@ file) becomes "n/a" with its reason; it never stops the report.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import logging
 import time
@@ -35,7 +34,7 @@ from typing import Sequence as Seq
 
 import numpy as np
 
-from gasmap.cli import add_conf_argument, conf_from_args
+from gasmap.cli import stage_args
 from gasmap.core.transforms import invert, transform_points
 from gasmap.errors import GasmapError, InputError
 from gasmap.io import atomic_path, read_json, read_tum, staged_dir, write_json
@@ -652,12 +651,7 @@ def _html_page(spec, m, table, na, figs, fig_reason, results, objs, objs_reason,
 
 
 def main(argv: Seq[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="gasmap report", description=__doc__.splitlines()[0])
-    parser.add_argument("--scene", required=True, help="scene spec as JSON (scene, path, layout, modality, intrinsics)")
-    parser.add_argument("--results", required=True, type=Path, help="results/{scene} folder")
-    parser.add_argument("-o", "--output", required=True, type=Path, help="output folder (report/)")
-    add_conf_argument(parser, "report")
-    args = parser.parse_args(argv)
-    conf = conf_from_args(args, "report")
+    args, conf = stage_args(argv, "gasmap report", __doc__, "report", {"--results": "results/{scene} folder"},
+                            output_help="output folder (report/)")
     run(SceneSpec.from_json(args.scene), args.results, args.output, conf)
     return 0

@@ -23,7 +23,6 @@ is an occluder's pixels segmented in an occluded neighbour's box.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import time
 from collections import Counter
@@ -406,13 +405,8 @@ def _write_objects(tmp: Path, imap: InstanceMap, up: np.ndarray, det_name: str, 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from gasmap.cli import add_conf_argument, conf_from_args
-    parser = argparse.ArgumentParser(prog="gasmap semantics", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--scene", required=True, help="scene spec as JSON text or a JSON file")
-    parser.add_argument("--geometry", required=True, type=Path, help="geometry stage output folder")
-    parser.add_argument("-o", "--out", required=True, type=Path, help="output folder")
-    add_conf_argument(parser, "semantics")
-    args = parser.parse_args(argv)
-    conf = conf_from_args(args, "semantics")
-    run(SceneSpec.from_json(args.scene), args.geometry, args.out, conf)
+    from gasmap.cli import stage_args
+    args, conf = stage_args(argv, "gasmap semantics", __doc__, "semantics",
+                            {"--geometry": "geometry stage output folder"})
+    run(SceneSpec.from_json(args.scene), args.geometry, args.output, conf)
     return 0
