@@ -97,7 +97,10 @@ def main(argv: Seq[str] | None = None) -> int:
     log.info("running: %s", " ".join(cmd))
     proc = subprocess.run(cmd, env=env)
     if proc.returncode != 0:
-        raise GasmapError(f"workflow failed (exit {proc.returncode}); see the logs in {args.output}/logs/")
+        logs = args.output / "logs"
+        where = (f"the logs in {logs}/" if logs.is_dir() else
+                 f"Snakemake's message above (no job ran; its log is in {work}/.snakemake/log/)")
+        raise GasmapError(f"workflow failed (exit {proc.returncode}); see {where}")
     if not args.dry_run:
         print(f"done: {target}")
     return 0
