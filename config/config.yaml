@@ -103,6 +103,10 @@ geometry:
     agreement_m: 0.005  # consecutive pairs: when dense odometry from the feature pose and from the motion prior agree within this (and agreement_deg), the other starts (rest, point-to-plane) are skipped; 0 = always try all
     agreement_deg: 0.25  # rotation tolerance of agreement_m
     direct_pairs: true  # also align the window's first frame directly with each later frame (initialised by the chain of consecutive pairs); off = chain the consecutive pairs only
+    window_refine: true  # bundle-adjust each window on the SIFT tracks of all its frame pairs (reprojection + depth residuals, robust) and use the result where it contradicts the odometry (window_refine_gate_px)
+    window_refine_px: 1.0  # window_refine: keypoint pixel noise (sigma, px at full resolution)
+    window_refine_gate_px: 3.0  # window_refine: the odometry poses are kept unless the bundle-adjusted poses move the tracked points' projections by more than this (median px, any frame); then the adjusted poses replace them
+    depth_sigma_rel2: 0.003  # window_refine: sensor depth noise sigma_z = this * z^2 (1/m; structured-light sensors ~0.003)
     min_fitness: 0.3  # odometry fitness (inlier fraction) below this -> PredictorFailure
     max_translation_m: 0.5  # a relative motion larger than this between two keyframes -> PredictorFailure
     max_rotation_deg: 30.0  # a relative rotation larger than this between two keyframes -> PredictorFailure

@@ -151,6 +151,16 @@ class RGBDConfig:
     direct_pairs: bool = field(default=True, metadata={
         "help": "also align the window's first frame directly with each later frame (initialised by the chain "
                 "of consecutive pairs); off = chain the consecutive pairs only"})
+    window_refine: bool = field(default=True, metadata={
+        "help": "bundle-adjust each window on the SIFT tracks of all its frame pairs (reprojection + depth "
+                "residuals, robust) and use the result where it contradicts the odometry (window_refine_gate_px)"})
+    window_refine_px: float = field(default=1.0, metadata={
+        "help": "window_refine: keypoint pixel noise (sigma, px at full resolution)"})
+    window_refine_gate_px: float = field(default=3.0, metadata={
+        "help": "window_refine: the odometry poses are kept unless the bundle-adjusted poses move the tracked "
+                "points' projections by more than this (median px, any frame); then the adjusted poses replace them"})
+    depth_sigma_rel2: float = field(default=0.003, metadata={
+        "help": "window_refine: sensor depth noise sigma_z = this * z^2 (1/m; structured-light sensors ~0.003)"})
     min_fitness: float = field(default=0.3, metadata={
         "help": "odometry fitness (inlier fraction) below this -> PredictorFailure"})
     max_translation_m: float = field(default=0.5, metadata={
@@ -172,6 +182,11 @@ class RGBDConfig:
             raise ValueError(f"rgbd.feature_scale must be in [0.1, 1], got {self.feature_scale}")
         if not self.iterations or any(i < 1 for i in self.iterations):
             raise ValueError(f"rgbd.iterations must be positive integers, got {self.iterations}")
+        for key in ("window_refine_px", "depth_sigma_rel2"):
+            if not getattr(self, key) > 0:
+                raise ValueError(f"rgbd.{key} must be positive, got {getattr(self, key)}")
+        if self.window_refine_gate_px < 0:
+            raise ValueError(f"rgbd.window_refine_gate_px must be >= 0, got {self.window_refine_gate_px}")
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,17 @@ so odometry with source ``f0`` and target ``fj`` is exactly ``cam_j_from_cam_0``
   last pair with the previous one); their composition initialises the direct pair ``(f0, fj)``, which is
   what the window reports (a wider baseline than chaining, so less accumulated drift); the direct pair
   keeps the chain itself when odometry from it does not lower the residual.
+- Each window of three or more frames is then bundle-adjusted (:func:`window_bundle_adjust`, ``rgbd.window_refine``):
+  the SIFT matches of all its frame pairs joined into tracks, one 3D point per track, reprojection residuals in
+  pixels plus depth residuals weighted by the sensor noise model ``sigma_z = rgbd.depth_sigma_rel2 * z^2``,
+  Cauchy loss.  The odometry poses stay unless the adjusted poses move the tracked points' projections by more
+  than ``rgbd.window_refine_gate_px`` (median, any frame; :func:`reprojection_shift_px`): then dense odometry
+  has left the basin the features define and the adjusted poses replace it.  Why: at stride 10 the direct
+  pair decides where a new keyframe goes, and at SUN3D's depth noise (median depth 3.4 m) the alignment
+  residual cannot rank its candidates (fragment 1, frames 0-20: odometry 10.1 cm from GT beats the chain's
+  3.6 cm, 4.3 px of track disagreement; adjusted: 3.1 cm).  Where odometry and tracks agree (within ~1-2 px:
+  fragment 2, synthetic) the dense result is kept, being the more precise one there (fragment 2 ATE 0.83 cm
+  kept vs 1.18 cm with the adjusted poses everywhere).  ``info["pose_source"]`` says which was used.
 - Each pair is checked: Open3D's success flag, a finite rigid result, fitness (the fraction of pixels with
   a valid correspondence) >= ``rgbd.min_fitness``, and motion within ``rgbd.max_translation_m`` /
   ``rgbd.max_rotation_deg``; a failed check raises :class:`~gasmap.errors.PredictorFailure` with the reason.
@@ -169,32 +180,49 @@ def sift_features(color: np.ndarray, n: int, scale: float = 1.0):
     return uv, des.astype(np.float32)
 
 
-def feature_pose(feat_s, depth_s: np.ndarray, feat_t, K: np.ndarray, rconf,
-                 seed: int = 0) -> tuple[np.ndarray | None, int, str]:
-    """Wide-baseline relative pose ``cam_t_from_cam_s`` from features: SIFT matches (Lowe ratio test,
-    mutual best), source keypoints lifted to 3D with the source depth, PnP-RANSAC against the target
-    pixels (``cv2.solvePnPRansac``, threshold ``rgbd.pnp_px``), Levenberg-Marquardt refinement on the
-    inliers.  2D-3D rather than 3D-3D: a pixel is far more precise than a sensor depth, so only one depth
-    enters each residual.  Returns ``(T, inliers, "")`` or ``(None, inliers, reason)``."""
+def match_features(feat_s, feat_t, ratio: float) -> np.ndarray:
+    """SIFT matches ``(i_s, i_t)`` (M×2 int64): Lowe ratio test and mutual best match."""
     import cv2
     (uv_s, des_s), (uv_t, des_t) = feat_s, feat_t
-    need = rconf.feature_min_inliers
-    if len(uv_s) < need or len(uv_t) < need:
-        return None, 0, f"too few SIFT features ({len(uv_s)}, {len(uv_t)})"
+    if len(uv_s) < 2 or len(uv_t) < 2:
+        return np.zeros((0, 2), np.int64)
     matcher = cv2.BFMatcher(cv2.NORM_L2)
     knn = matcher.knnMatch(des_s, des_t, k=2)
     back = {m[0].queryIdx: m[0].trainIdx for m in matcher.knnMatch(des_t, des_s, k=1) if m}
-    pairs = np.array([(m[0].queryIdx, m[0].trainIdx) for m in knn
-                      if len(m) == 2 and m[0].distance < rconf.feature_ratio * m[1].distance
-                      and back.get(m[0].trainIdx) == m[0].queryIdx], dtype=np.int64).reshape(-1, 2)
-    H, W = depth_s.shape
-    if len(pairs):
-        uv = uv_s[pairs[:, 0]]
-        z = depth_s[np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1), np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)]
-        pairs, uv, z = pairs[z > 0], uv[z > 0], z[z > 0].astype(np.float64)
+    return np.array([(m[0].queryIdx, m[0].trainIdx) for m in knn
+                     if len(m) == 2 and m[0].distance < ratio * m[1].distance
+                     and back.get(m[0].trainIdx) == m[0].queryIdx], dtype=np.int64).reshape(-1, 2)
+
+
+def lift_keypoints(uv: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Keypoints (M×2 pixels) lifted to camera points (M×3, metres) with the depth at their nearest pixel;
+    rows with no depth are NaN."""
+    H, W = depth_m.shape
+    z = depth_m[np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1),
+                np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)].astype(np.float64)
+    z = np.where(z > 0, z, np.nan)
+    return np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
+
+
+def feature_pose(feat_s, depth_s: np.ndarray, feat_t, K: np.ndarray, rconf,
+                 seed: int = 0, pairs: np.ndarray | None = None) -> tuple[np.ndarray | None, int, str]:
+    """Wide-baseline relative pose ``cam_t_from_cam_s`` from features: SIFT matches (:func:`match_features`,
+    or ``pairs`` when given), source keypoints lifted to 3D with the source depth, PnP-RANSAC against the
+    target pixels (``cv2.solvePnPRansac``, threshold ``rgbd.pnp_px``), Levenberg-Marquardt refinement on the
+    inliers.  2D-3D rather than 3D-3D: a pixel is far more precise than a sensor depth, so only one depth
+    enters each residual.  Returns ``(T, inliers, "")`` or ``(None, inliers, reason)``."""
+    import cv2
+    (uv_s, _), (uv_t, _) = feat_s, feat_t
+    need = rconf.feature_min_inliers
+    if len(uv_s) < need or len(uv_t) < need:
+        return None, 0, f"too few SIFT features ({len(uv_s)}, {len(uv_t)})"
+    if pairs is None:
+        pairs = match_features(feat_s, feat_t, rconf.feature_ratio)
+    obj = lift_keypoints(uv_s[pairs[:, 0]], depth_s, K)
+    has = np.isfinite(obj[:, 2])
+    pairs, obj = pairs[has], obj[has]
     if len(pairs) < need:
         return None, 0, f"{len(pairs)} SIFT matches with depth < rgbd.feature_min_inliers {need}"
-    obj = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
     img = uv_t[pairs[:, 1]]
     # classic RANSAC on purpose: USAC/MAGSAC++ was ~8x faster on SUN3D (24 vs 190 ms a pair) but its result
     # depends on the seed (fragment-1 ATE 4.1-5.7 cm over seeds 0-3, against 4.60 cm for every seed here)
@@ -213,6 +241,193 @@ def feature_pose(feat_s, depth_s: np.ndarray, feat_t, K: np.ndarray, rconf,
     if not is_rigid(T, tol=1e-4):
         return None, n_inl, "PnP result is not a finite rigid transform"
     return T, n_inl, ""
+
+
+def _pose_exp(x: np.ndarray) -> np.ndarray:
+    """4×4 rigid transform of a 6-vector (rotation vector, translation)."""
+    import cv2
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(x[:3], np.float64))[0]
+    T[:3, 3] = x[3:]
+    return T
+
+
+def feature_tracks(matches: dict[tuple[int, int], np.ndarray], n_keypoints: Sequence[int]
+                   ) -> list[list[tuple[int, int]]]:
+    """Tracks ``[(frame, keypoint), ...]`` (sorted) from pairwise matches ``{(a, b): M×2 (i_a, i_b)}`` by
+    union-find; ``n_keypoints[f]`` is frame f's keypoint count.  A track that sees one frame twice
+    (inconsistent matches) is dropped."""
+    offset = np.concatenate([[0], np.cumsum(n_keypoints)]).astype(np.int64)
+    parent = np.arange(int(offset[-1]))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for (a, b), m in matches.items():
+        for i, j in m:
+            ra, rb = find(offset[a] + i), find(offset[b] + j)
+            if ra != rb:
+                parent[rb] = ra
+    groups: dict[int, list[tuple[int, int]]] = {}
+    for (a, b), m in matches.items():
+        for f, col in ((a, 0), (b, 1)):
+            for k in np.unique(m[:, col]):
+                groups.setdefault(find(offset[f] + k), []).append((f, int(k)))
+    tracks = []
+    for obs in groups.values():
+        obs = sorted(set(obs))
+        if len(obs) >= 2 and len({f for f, _ in obs}) == len(obs):
+            tracks.append(obs)
+    return tracks
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices of M×3 vectors: M×3×3."""
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return S
+
+
+def window_bundle_adjust(tracks: list[list[tuple[int, int]]], uv: Sequence[np.ndarray], z: Sequence[np.ndarray],
+                         K: np.ndarray, cam_from_first: np.ndarray, sigma_px: float, sigma_z_rel2: float,
+                         loss_scale: float = 2.0, iterations: int = 30, optimise_poses: bool = True,
+                         ) -> tuple[np.ndarray, np.ndarray, dict]:
+    """RGB-D bundle adjustment of one window: poses of frames 1..n-1 (frame 0 fixed) and one 3D point per
+    feature track.  Each observation gives a reprojection residual (pixels / ``sigma_px``) and, where the
+    frame has depth at the keypoint, a depth residual ``(z_pred - z_meas) / (sigma_z_rel2 * z_meas^2)``: the
+    sensor depth noise grows as z^2, so a far point's depth is trusted less than a near one's, and pixels
+    (precise) constrain what depth (noisy) does not.  Cauchy loss of scale ``loss_scale`` (in sigmas).
+
+    Solved by Levenberg-Marquardt on iteratively reweighted normal equations with the points eliminated
+    (Schur complement, 3×3 blocks), written here because a window is tiny (6 (n-1) pose unknowns) and
+    scipy's sparse trust-region solver converged too slowly along the rotation/translation valley.
+
+    ``uv[f]`` keypoint pixels (N_f×2) and ``z[f]`` their depths (N_f, NaN = none) of frame ``f``; tracks from
+    :func:`feature_tracks`; only tracks with depth somewhere are used (they are initialised from it).
+    ``optimise_poses=False`` keeps the poses and refines the points only (the cost of given poses).
+    Returns ``(refined cam_from_first n×4×4, points P×3 in the first camera's frame, info)``; info has the
+    track and observation counts, the mean robust cost (``log(1 + (r / loss_scale)^2)`` per residual) before
+    and after, and ``total_after`` (sum of ``loss_scale^2 log(1 + (r / loss_scale)^2)``, ~ chi-square)."""
+    n = len(cam_from_first)
+    C = np.asarray(cam_from_first, np.float64).copy()
+    first_from = [invert(T) for T in C]
+    X, o_pt, o_f, o_uv, o_z = [], [], [], [], []
+    for obs in tracks:
+        with_z = [(f, k) for f, k in obs if np.isfinite(z[f][k])]
+        if not with_z:
+            continue
+        f, k = with_z[0]
+        p_cam = np.array([(uv[f][k, 0] - K[0, 2]) / K[0, 0], (uv[f][k, 1] - K[1, 2]) / K[1, 1], 1.0]) * z[f][k]
+        pid = len(X)
+        X.append(first_from[f][:3, :3] @ p_cam + first_from[f][:3, 3])
+        for f, k in obs:
+            o_pt.append(pid)
+            o_f.append(f)
+            o_uv.append(uv[f][k])
+            o_z.append(z[f][k])
+    info: dict = {"tracks": len(X), "observations": len(o_pt)}
+    if len(X) < 6 or n < 2:
+        return C, np.asarray(X, np.float64).reshape(-1, 3), info
+    X = np.asarray(X)
+    o_pt, o_f, o_uv, o_z = np.asarray(o_pt), np.asarray(o_f), np.asarray(o_uv), np.asarray(o_z)
+    P, m = len(X), len(o_pt)
+    valid = np.ones((m, 3))
+    valid[:, 2] = np.isfinite(o_z)
+    zm = np.where(np.isfinite(o_z), o_z, 1.0)
+    sig = np.stack([np.full(m, sigma_px), np.full(m, sigma_px), sigma_z_rel2 * zm ** 2], 1)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    from scipy.sparse import csr_matrix
+    sum_pt = csr_matrix((np.ones(m), (o_pt, np.arange(m))), shape=(P, m))     # sums observations per point
+    sum_f = csr_matrix((np.ones(m), (o_f, np.arange(m))), shape=(n, m))       # ... per frame
+
+    def evaluate(C, X):
+        Q = np.matmul(C[o_f, :3, :3], X[o_pt][:, :, None])[:, :, 0] + C[o_f, :3, 3]
+        zq = np.maximum(Q[:, 2], 1e-6)
+        pred = np.stack([fx * Q[:, 0] / zq + cx, fy * Q[:, 1] / zq + cy, Q[:, 2]], 1)
+        meas = np.concatenate([o_uv, zm[:, None]], 1)
+        return (pred - meas) / sig * valid, Q
+
+    def cost(r):
+        return float(np.sum(np.log1p((r / loss_scale) ** 2) * valid) / valid.sum())
+
+    r, Q = evaluate(C, X)
+    info["cost_before"] = c_now = cost(r)
+    lam = 1e-3
+    for _ in range(iterations):
+        w = valid / (1.0 + (r / loss_scale) ** 2)                      # IRLS weights of the Cauchy loss
+        zq = np.maximum(Q[:, 2], 1e-6)
+        JQ = np.zeros((m, 3, 3))                                        # d residual / d Q
+        JQ[:, 0, 0], JQ[:, 0, 2] = fx / zq, -fx * Q[:, 0] / zq ** 2
+        JQ[:, 1, 1], JQ[:, 1, 2] = fy / zq, -fy * Q[:, 1] / zq ** 2
+        JQ[:, 2, 2] = 1.0
+        JQ /= sig[:, :, None]
+        JX = JQ @ C[o_f, :3, :3]
+        Jxi = np.concatenate([-JQ @ _skew(Q), JQ], 2)                   # left perturbation exp(xi) C_f
+        WJxi, WJX = w[:, :, None] * Jxi, w[:, :, None] * JX
+        JxiT, JXT = Jxi.transpose(0, 2, 1), JX.transpose(0, 2, 1)
+        A_o, B_o, Hx_o = JxiT @ WJxi, JxiT @ WJX, JXT @ WJX
+        gxi_o = (WJxi.transpose(0, 2, 1) @ r[:, :, None])[:, :, 0]
+        gX_o = (WJX.transpose(0, 2, 1) @ r[:, :, None])[:, :, 0]
+        Hpp = (sum_f @ A_o.reshape(m, 36)).reshape(n, 6, 6)
+        gp = sum_f @ gxi_o
+        HX = (sum_pt @ Hx_o.reshape(m, 9)).reshape(P, 3, 3)
+        gX = sum_pt @ gX_o
+        Bp = np.zeros((P, n, 6, 3))
+        Bp[o_pt, o_f] = B_o
+        Bp, Hpp, gp = Bp[:, 1:], Hpp[1:], gp[1:]                       # frame 0 is the gauge
+        improved = False
+        for _try in range(8):
+            HXd = HX + lam * (np.einsum("pii->pi", HX)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3))
+            HXi = np.linalg.inv(HXd)
+            S = np.zeros((6 * (n - 1), 6 * (n - 1)))
+            for f in range(n - 1):
+                S[6 * f:6 * f + 6, 6 * f:6 * f + 6] = Hpp[f] + lam * np.diag(np.diag(Hpp[f]) + 1e-9)
+            Bf = Bp.reshape(P, 6 * (n - 1), 3)                            # per point: all pose rows
+            BH = Bf @ HXi
+            S -= np.sum(BH @ Bf.transpose(0, 2, 1), axis=0)
+            rhs = -gp.reshape(-1) + np.sum(BH @ gX[:, :, None], axis=0)[:, 0]
+            try:
+                dxi = np.linalg.solve(S, rhs).reshape(n - 1, 6) if optimise_poses else np.zeros((n - 1, 6))
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            dX = -(HXi @ (gX + (Bf.transpose(0, 2, 1) @ dxi.reshape(-1)))[:, :, None])[:, :, 0]
+            C_new = C.copy()
+            for f in range(1, n):
+                C_new[f] = _pose_exp(dxi[f - 1]) @ C[f]
+            X_new = X + dX
+            r_new, Q_new = evaluate(C_new, X_new)
+            c_new = cost(r_new)
+            if np.isfinite(c_new) and c_new < c_now:
+                improved = True
+                rel = (c_now - c_new) / max(c_now, 1e-12)
+                C, X, r, Q, c_now = C_new, X_new, r_new, Q_new, c_new
+                lam = max(lam / 3, 1e-7)
+                break
+            lam *= 5
+        if not improved or rel < 1e-4:
+            break
+    info["cost_after"] = c_now
+    info["total_after"] = float(np.sum(loss_scale ** 2 * np.log1p((r / loss_scale) ** 2) * valid))
+    return C, X, info
+
+
+def reprojection_shift_px(points: np.ndarray, K: np.ndarray, cam_from_a: np.ndarray, cam_from_b: np.ndarray
+                          ) -> float:
+    """Median image distance (pixels) between the projections of ``points`` (P×3) by two poses of one
+    camera (4×4 each); points behind either camera are left out (inf when none is left)."""
+    qa = points @ cam_from_a[:3, :3].T + cam_from_a[:3, 3]
+    qb = points @ cam_from_b[:3, :3].T + cam_from_b[:3, 3]
+    ok = (qa[:, 2] > 1e-6) & (qb[:, 2] > 1e-6)
+    if not ok.any():
+        return float("inf")
+    ua = qa[ok, :2] / qa[ok, 2:3] * [K[0, 0], K[1, 1]]
+    ub = qb[ok, :2] / qb[ok, 2:3] * [K[0, 0], K[1, 1]]
+    return float(np.median(np.linalg.norm(ua - ub, axis=1)))
 
 
 def scaled_K(K: np.ndarray, width: int, height: int, scale: float) -> np.ndarray:
@@ -240,6 +455,7 @@ class RGBDPredictor(Predictor):
         self._feats: OrderedDict[int, tuple] = OrderedDict()
         self._depths: OrderedDict[int, tuple] = OrderedDict()
         self._confs: OrderedDict[int, tuple] = OrderedDict()
+        self._matches: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
         self.last_candidates: list = []
         # bounded caches keep memory flat in sequence length
         self._max_pairs = 4 * max(conf.window, 2) + 8
@@ -353,7 +569,8 @@ class RGBDPredictor(Predictor):
             # the remaining starts (rest, point-to-plane) are skipped; otherwise they all compete.
             T_fh = None
             if self.rconf.feature_init:
-                T_f, n_inl, reason = feature_pose(self._features(src), depth_s, self._features(dst), K, self.rconf)
+                T_f, n_inl, reason = feature_pose(self._features(src), depth_s, self._features(dst), K, self.rconf,
+                                                  pairs=self._pair_matches(src, dst))
                 if T_f is None:
                     errors.append(f"feature pose: {reason}")
                 else:
@@ -434,6 +651,26 @@ class RGBDPredictor(Predictor):
             raise PredictorFailure(f"{where}: fitness {fit:.2f} < rgbd.min_fitness {self.rconf.min_fitness}")
         return fit
 
+    def _pair_matches(self, a: Frame, b: Frame) -> np.ndarray:
+        """SIFT matches of two frames (cached by frame index pair, bounded like the pair cache)."""
+        key = (a.index, b.index)
+        if key not in self._matches:
+            self._matches[key] = match_features(self._features(a), self._features(b), self.rconf.feature_ratio)
+            while len(self._matches) > self._max_pairs:
+                self._matches.popitem(last=False)
+        return self._matches[key]
+
+    def _window_refine(self, frames, depths, K, cam_from_first, **kw):
+        """:func:`window_bundle_adjust` on the SIFT tracks of all frame pairs of the window."""
+        n = len(frames)
+        feats = [self._features(f) for f in frames]
+        matches = {(a, b): self._pair_matches(frames[a], frames[b]) for a in range(n) for b in range(a + 1, n)}
+        tracks = feature_tracks(matches, [len(f[0]) for f in feats])
+        uv = [f[0] for f in feats]
+        z = [lift_keypoints(u, d, K)[:, 2] for u, d in zip(uv, depths)]
+        return window_bundle_adjust(tracks, uv, z, K, cam_from_first, self.rconf.window_refine_px,
+                                    self.rconf.depth_sigma_rel2, **kw)
+
     # --- the Predictor interface --------------------------------------------------------------
     def predict(self, frames: Sequence[Frame], K: np.ndarray | None) -> WindowPrediction:
         if len(frames) < 2:
@@ -465,7 +702,17 @@ class RGBDPredictor(Predictor):
                 log.debug("direct pair failed (%s); using the chained consecutive pairs", exc)
                 fitness[f"0-{j}"] = None
                 cam_from_first[j] = chained
+        source, ba = "odometry", {}
+        if self.rconf.window_refine and n > 2:
+            # the window's tracks against its odometry poses: kept unless they disagree (module docstring)
+            refined, points, ba = self._window_refine(frames, depths, K, cam_from_first)
+            shift = max((reprojection_shift_px(points, K, cam_from_first[j], refined[j]) for j in range(1, n)),
+                        default=0.0) if len(points) else 0.0
+            if shift > self.rconf.window_refine_gate_px:
+                cam_from_first, source = refined, "bundle adjustment"
+            self.stats[f"window_{source}"] = self.stats.get(f"window_{source}", 0) + 1
+            ba["shift_px"] = shift
         confs = np.stack([self._confidence(f) for f in frames])
         return WindowPrediction(cam_from_first=cam_from_first, K=np.tile(K, (n, 1, 1)),
                                 depth_m=np.stack(depths), conf=confs, metric=True,
-                                info={"odometry_fitness": fitness})
+                                info={"odometry_fitness": fitness, "pose_source": source, "bundle_adjustment": ba})

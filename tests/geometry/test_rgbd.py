@@ -1,4 +1,5 @@
-"""RGB-D predictor on real SUN3D frames against their GT relative pose; failure checks; pair cache."""
+"""RGB-D predictor on real SUN3D frames against their GT relative pose; failure checks; pair cache; the
+window bundle adjustment on exact synthetic tracks and its gate on SUN3D."""
 
 from __future__ import annotations
 
@@ -18,6 +19,15 @@ from gasmap.geometry.rgbd import depth_confidence
 def seq(sun3d_fragment):
     from gasmap.datasets import open_sequence
     return open_sequence(sun3d_fragment)
+
+
+@pytest.fixture(scope="module")
+def seq_f1(shared_data):
+    from gasmap.datasets import open_sequence
+    path = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-1-rgbd-frames"
+    if not path.is_dir():
+        pytest.skip(f"{path} not found")
+    return open_sequence(path)
 
 
 def test_depth_confidence_hand_computed():
@@ -157,3 +167,98 @@ def test_alignment_residual_hand_computed():
     T = np.eye(4)
     T[0, 3] = 10.0
     assert alignment_residual(depth, gray, depth, gray, K, T, stride=1) == (float("inf"), float("inf"))
+
+
+def test_feature_tracks_join_pairs_and_drop_inconsistent():
+    from gasmap.geometry.rgbd import feature_tracks
+    matches = {(0, 1): np.array([[0, 5], [1, 6], [2, 7]]),
+               (1, 2): np.array([[5, 3], [7, 4]]),
+               (0, 2): np.array([[0, 3], [2, 8]])}   # (2, 8) joins keypoints 4 and 8 of frame 2 into one track
+    tracks = sorted(feature_tracks(matches, [3, 8, 9]))
+    assert tracks == [[(0, 0), (1, 5), (2, 3)], [(0, 1), (1, 6)]]
+
+
+def test_reprojection_shift_hand_computed():
+    from gasmap.geometry.rgbd import reprojection_shift_px
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    pts = np.array([[0.0, 0, 2], [0.5, 0.2, 4], [-1, 0.3, 4]])
+    T = np.eye(4)
+    T[0, 3] = 0.04                                      # 4 cm sideways: f t / z = 10 px at 2 m, 5 px at 4 m
+    assert reprojection_shift_px(pts, K, np.eye(4), T) == pytest.approx(5.0)
+    assert reprojection_shift_px(pts, K, T, T) == 0.0
+
+
+def _synthetic_window(rng, K, n_pts=150):
+    """Three cameras looking at points 2-5 m away; their exact pixels and depths."""
+    from gasmap.core.transforms import make_T
+    from scipy.spatial.transform import Rotation
+    X = np.column_stack([rng.uniform(-2, 2, n_pts), rng.uniform(-1.5, 1.5, n_pts), rng.uniform(2, 5, n_pts)])
+    C = np.stack([np.eye(4),
+                  make_T(Rotation.from_euler("xyz", [1, 4, 0.5], degrees=True).as_matrix(), [-0.15, 0.02, 0.05]),
+                  make_T(Rotation.from_euler("xyz", [2, 9, -1], degrees=True).as_matrix(), [-0.3, 0.03, 0.08])])
+    uv, z = [], []
+    for c in C:
+        Q = X @ c[:3, :3].T + c[:3, 3]
+        uv.append(np.column_stack([K[0, 0] * Q[:, 0] / Q[:, 2] + K[0, 2], K[1, 1] * Q[:, 1] / Q[:, 2] + K[1, 2]]))
+        z.append(Q[:, 2].copy())
+    return C, uv, z
+
+
+def test_window_bundle_adjust_recovers_poses_from_a_wrong_start():
+    """Exact pixels and depths, every point seen in all three frames: from poses 8 cm / 1.5 deg off, the
+    adjustment returns the true poses; a quarter of the depths missing and a few gross outlier matches
+    (robust loss) change that by under a millimetre."""
+    from scipy.spatial.transform import Rotation
+
+    from gasmap.core.transforms import make_T
+    from gasmap.geometry.rgbd import reprojection_shift_px, window_bundle_adjust
+    rng = np.random.default_rng(0)
+    K = np.array([[570.0, 0, 320], [0, 570.0, 240], [0, 0, 1]])
+    C, uv, z = _synthetic_window(rng, K)
+    tracks = [[(f, i) for f in range(3)] for i in range(len(z[0]))]
+    off = make_T(Rotation.from_rotvec([0.0, 0.026, 0.0]).as_matrix(), [0.08, 0.0, 0.0])
+    start = C.copy()
+    start[1], start[2] = off @ C[1], off @ C[2]
+    for holes in (False, True):
+        if holes:
+            for f in range(3):
+                z[f][rng.random(len(z[f])) < 0.25] = np.nan
+            uv[2][:8] += rng.uniform(30, 60, (8, 2))                 # 8 wrong matches in frame 2
+        out, X, info = window_bundle_adjust(tracks, uv, z, K, start, sigma_px=1.0, sigma_z_rel2=0.003)
+        with_depth = int(np.isfinite(np.stack(z)).any(axis=0).sum())     # a track without any depth is left out
+        assert info["tracks"] == with_depth and info["cost_after"] < info["cost_before"]
+        for j in (1, 2):
+            err = invert(C[j]) @ out[j]
+            assert np.linalg.norm(err[:3, 3]) < (1e-3 if holes else 1e-5)
+            assert rotation_angle_deg(err[:3, :3]) < (0.02 if holes else 1e-3)
+        assert reprojection_shift_px(X, K, start[2], out[2]) > 3.0      # the start was visibly off
+    # poses held: only the points move, the poses stay where they were
+    held, _, _ = window_bundle_adjust(tracks, uv, z, K, start, 1.0, 0.003, optimise_poses=False)
+    assert np.allclose(held, start)
+
+
+def test_rgbd_stride_ten_window_feature_gate(seq_f1):
+    """SUN3D fragment 1 at stride 10, window of frames 0, 10, 20: dense odometry of the direct pair 0-20
+    lands 10.1 cm from the SUN3D pose although its alignment residual is the lowest; the depth-backed SIFT
+    tracks of the window disagree with it by ~4 px and the bundle-adjusted poses replace it (measured
+    3.1 cm).  Frames 20, 30, 40 of fragment 2, where odometry and tracks agree, keep the odometry poses."""
+    pred = get_predictor("rgbd", GeometryConfig())
+    frames = [seq_f1[0], seq_f1[10], seq_f1[20]]
+    out = pred.predict(frames, seq_f1.intrinsics.K)
+    assert out.info["pose_source"] == "bundle adjustment"
+    assert out.info["bundle_adjustment"]["shift_px"] > GeometryConfig().rgbd.window_refine_gate_px
+    gt = invert(frames[2].world_from_cam) @ frames[0].world_from_cam
+    err = invert(gt) @ out.cam_from_first[2]
+    assert np.linalg.norm(err[:3, 3]) < 0.05, f"{np.linalg.norm(err[:3, 3]):.3f} m"
+
+
+def test_rgbd_window_keeps_odometry_when_tracks_agree(seq):
+    pred = get_predictor("rgbd", GeometryConfig())
+    frames = [seq[20], seq[30], seq[40]]
+    out = pred.predict(frames, seq.intrinsics.K)
+    assert out.info["pose_source"] == "odometry"
+    assert out.info["bundle_adjustment"]["shift_px"] <= GeometryConfig().rgbd.window_refine_gate_px
+    for j in (1, 2):
+        gt = invert(frames[j].world_from_cam) @ frames[0].world_from_cam
+        err = invert(gt) @ out.cam_from_first[j]
+        assert np.linalg.norm(err[:3, 3]) < 0.03 and rotation_angle_deg(err[:3, :3]) < 1.0

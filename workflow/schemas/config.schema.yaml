@@ -373,6 +373,23 @@ properties:
             description: also align the window's first frame directly with each later
               frame (initialised by the chain of consecutive pairs); off = chain the
               consecutive pairs only
+          window_refine:
+            type: boolean
+            description: bundle-adjust each window on the SIFT tracks of all its frame
+              pairs (reprojection + depth residuals, robust) and use the result where
+              it contradicts the odometry (window_refine_gate_px)
+          window_refine_px:
+            type: number
+            description: 'window_refine: keypoint pixel noise (sigma, px at full resolution)'
+          window_refine_gate_px:
+            type: number
+            description: 'window_refine: the odometry poses are kept unless the bundle-adjusted
+              poses move the tracked points'' projections by more than this (median
+              px, any frame); then the adjusted poses replace them'
+          depth_sigma_rel2:
+            type: number
+            description: 'window_refine: sensor depth noise sigma_z = this * z^2 (1/m;
+              structured-light sensors ~0.003)'
           min_fitness:
             type: number
             description: odometry fitness (inlier fraction) below this -> PredictorFailure
