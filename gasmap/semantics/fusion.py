@@ -38,11 +38,15 @@ def voxel_indices(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
     return np.floor(np.asarray(points, dtype=np.float64) / voxel_size_m).astype(np.int64)
 
 
-def pack_keys(ijk: np.ndarray) -> np.ndarray:
-    """Pack N×3 voxel indices into int64 keys (each index in [-2^20, 2^20))."""
+def pack_keys(ijk: np.ndarray, lo: np.ndarray | None = None, hi: np.ndarray | None = None) -> np.ndarray:
+    """Pack N×3 voxel indices into int64 keys (each index in [-2^20, 2^20)); ``lo``/``hi``: the
+    indices' per-axis bounds when the caller has them already."""
     ijk = np.asarray(ijk, dtype=np.int64)
-    if ijk.size and (ijk.min() < -_OFFSET or ijk.max() >= _OFFSET):
-        raise ValueError(f"voxel index outside ±{_OFFSET}: points too far from the origin for this voxel size")
+    if ijk.size:
+        lo = ijk.min(0) if lo is None else lo
+        hi = ijk.max(0) if hi is None else hi
+        if lo.min() < -_OFFSET or hi.max() >= _OFFSET:
+            raise ValueError(f"voxel index outside ±{_OFFSET}: points too far from the origin for this voxel size")
     u = ijk + _OFFSET
     return (u[:, 0] << (2 * _BITS)) | (u[:, 1] << _BITS) | u[:, 2]
 
@@ -53,11 +57,33 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
     return np.stack([(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK], axis=1) - _OFFSET
 
 
+def sorted_unique(keys: np.ndarray) -> np.ndarray:
+    """``np.unique`` of an int64 array by sort + neighbour difference (several times faster than
+    ``np.unique`` on the few thousand keys of one observation)."""
+    keys = np.sort(keys)
+    if len(keys) < 2:
+        return keys
+    keep = np.empty(len(keys), dtype=bool)
+    keep[0] = True
+    np.not_equal(keys[1:], keys[:-1], out=keep[1:])
+    return keys[keep]
+
+
+def voxelise(points: np.ndarray, voxel_size_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(keys, lo, hi)``: sorted unique int64 keys of the voxels occupied by N×3 ``points`` and the
+    voxel-index bounding box (each 3 int64)."""
+    if len(points) == 0:
+        z = np.zeros(3, dtype=np.int64)
+        return np.zeros(0, dtype=np.int64), z, z
+    ijk = voxel_indices(points, voxel_size_m)
+    cols = np.ascontiguousarray(ijk.T)           # axis-0 reductions of an N×3 array are ~6x slower
+    lo, hi = cols.min(1), cols.max(1)
+    return sorted_unique(pack_keys(ijk, lo, hi)), lo, hi
+
+
 def voxel_keys(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
     """Sorted unique int64 keys of the voxels occupied by N×3 ``points``."""
-    if len(points) == 0:
-        return np.zeros(0, dtype=np.int64)
-    return np.unique(pack_keys(voxel_indices(points, voxel_size_m)))
+    return voxelise(points, voxel_size_m)[0]
 
 
 def intersection_count(a: np.ndarray, b: np.ndarray) -> int:
@@ -125,6 +151,14 @@ class Observation:
     coco_id: int
     score: float
     kf: int = -1
+    _voxels: tuple | None = field(default=None, repr=False, compare=False)
+
+    def voxels(self, voxel_size_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:func:`voxelise` of the points, computed once per voxel size (an observation is tested
+        against the map before it is added)."""
+        if self._voxels is None or self._voxels[0] != voxel_size_m:
+            self._voxels = (voxel_size_m, *voxelise(self.points, voxel_size_m))
+        return self._voxels[1:]
 
 
 @dataclass(eq=False)
@@ -212,15 +246,15 @@ class InstanceMap:
     def best_match(self, obs: Observation) -> tuple[Instance | None, float]:
         """The same-class instance ``obs`` would be fused into (None: it would start a new one) and the
         score, without changing the map."""
-        keys = voxel_keys(obs.points, self.voxel_size_m)
+        keys, lo, hi = obs.voxels(self.voxel_size_m)
         if len(keys) == 0:
             raise ValueError("observation without points")
-        return self._best(keys, obs.class_name)
+        return self._best(keys, lo, hi, obs.class_name)
 
     def overlapping(self, obs: Observation, ids: set[int]) -> Instance | None:
         """The instance among ``ids`` (any class) whose score with ``obs`` is highest above the
         threshold, or None; the map is not changed."""
-        keys = voxel_keys(obs.points, self.voxel_size_m)
+        keys = obs.voxels(self.voxel_size_m)[0]
         best, best_s = None, self.threshold
         for inst in self.instances:
             if inst.id in ids:
@@ -229,10 +263,10 @@ class InstanceMap:
                     best, best_s = inst, s
         return best
 
-    def _best(self, keys: np.ndarray, class_name: str) -> tuple[Instance | None, float]:
-        ijk = unpack_keys(keys)
+    def _best(self, keys: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+              class_name: str) -> tuple[Instance | None, float]:
         best, best_s = None, 0.0
-        for inst in self._candidates(ijk.min(0), ijk.max(0), class_name):
+        for inst in self._candidates(lo, hi, class_name):
             s = self.score(keys, inst.keys)
             if s > best_s:
                 best, best_s = inst, s
@@ -240,15 +274,13 @@ class InstanceMap:
 
     def add(self, obs: Observation) -> tuple[int, float]:
         """Fuse one observation; returns ``(instance id, best score)`` (score 0 for a new instance)."""
-        keys = voxel_keys(obs.points, self.voxel_size_m)
+        keys, lo, hi = obs.voxels(self.voxel_size_m)
         if len(keys) == 0:
             raise ValueError("observation without points")
-        ijk = unpack_keys(keys)
-        lo, hi = ijk.min(0), ijk.max(0)
-        best, best_s = self._best(keys, obs.class_name)
+        best, best_s = self._best(keys, lo, hi, obs.class_name)
         if best is not None:
             self._absorb(best, keys, obs.points, {obs.class_name: obs.score}, {obs.class_name: obs.coco_id},
-                         [obs.score], [obs.kf])
+                         [obs.score], [obs.kf], lo, hi)
             return best.id, best_s
         inst = Instance(self._next_id, keys, [np.asarray(obs.points, np.float32)], {obs.class_name: obs.score},
                         {obs.class_name: obs.coco_id}, [obs.score], [obs.kf], lo, hi, self.voxel_size_m / 4)
@@ -256,7 +288,8 @@ class InstanceMap:
         self.instances.append(inst)
         return inst.id, 0.0
 
-    def _absorb(self, inst: Instance, keys, points, class_scores, class_ids, scores, kfs) -> None:
+    def _absorb(self, inst: Instance, keys, points, class_scores, class_ids, scores, kfs,
+                lo: np.ndarray | None = None, hi: np.ndarray | None = None) -> None:
         # incremental unions: search the new keys in the instance's sorted keys and insert the missing
         # ones (no re-sort of the instance, which only grows)
         inst.keys = merge_sorted(inst.keys, keys[~in_sorted(keys, inst.keys)])
@@ -270,8 +303,10 @@ class InstanceMap:
         inst.scores.extend(scores)
         inst.keyframes.extend(kfs)
         if len(keys):
-            ijk = unpack_keys(keys)
-            inst.lo, inst.hi = np.minimum(inst.lo, ijk.min(0)), np.maximum(inst.hi, ijk.max(0))
+            if lo is None:                       # bounds of the absorbed keys (an instance: its own)
+                ijk = unpack_keys(keys)
+                lo, hi = ijk.min(0), ijk.max(0)
+            inst.lo, inst.hi = np.minimum(inst.lo, lo), np.maximum(inst.hi, hi)
 
     def _should_merge(self, a: Instance, b: Instance) -> bool:
         if self.score(a.keys, b.keys) > self.threshold:
@@ -295,7 +330,8 @@ class InstanceMap:
                     if b is a:
                         continue
                     if self._should_merge(a, b):
-                        self._absorb(a, b.keys, b.points, b.class_scores, b.class_ids, b.scores, b.keyframes)
+                        self._absorb(a, b.keys, b.points, b.class_scores, b.class_ids, b.scores, b.keyframes,
+                                     b.lo, b.hi)
                         self.instances.remove(b)
                         merges += 1
                         changed = True

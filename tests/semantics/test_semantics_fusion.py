@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from gasmap.semantics.fusion import (InstanceMap, Observation, contact_count, dilate_keys, intersection_count,
-                                     overlap_ratio, pack_keys, unpack_keys, voxel_iou, voxel_keys)
+                                     overlap_ratio, pack_keys, sorted_unique, unpack_keys, voxel_iou, voxel_keys,
+                                     voxelise)
 
 V = 0.05
 
@@ -138,3 +139,18 @@ def test_overlapping_looks_at_the_given_instances_of_any_class():
     assert imap.overlapping(piece, {tid, cid}).id == tid
     assert imap.overlapping(piece, {cid}) is None
     assert imap.overlapping(piece, set()) is None
+
+
+def test_voxelise_matches_numpy_unique_and_bounds():
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-2.0, 3.0, (5000, 3)).astype(np.float32)
+    keys, lo, hi = voxelise(pts, 0.05)
+    ijk = np.floor(pts.astype(np.float64) / 0.05).astype(np.int64)
+    np.testing.assert_array_equal(keys, np.unique(pack_keys(ijk)))
+    np.testing.assert_array_equal(lo, ijk.min(0))
+    np.testing.assert_array_equal(hi, ijk.max(0))
+    np.testing.assert_array_equal(sorted_unique(np.array([5, 1, 5, 3, 1], np.int64)), [1, 3, 5])
+    assert len(voxelise(np.zeros((0, 3)), 0.05)[0]) == 0
+    obs = Observation(pts, "chair", 62, 0.9)
+    assert obs.voxels(0.05)[0] is obs.voxels(0.05)[0]          # computed once per voxel size
+    assert len(obs.voxels(0.1)[0]) < len(keys)
