@@ -311,7 +311,8 @@ def window_bundle_adjust(tracks: list[list[tuple[int, int]]], uv: Sequence[np.nd
     ``optimise_poses=False`` keeps the poses and refines the points only (the cost of given poses).
     Returns ``(refined cam_from_first n×4×4, points P×3 in the first camera's frame, info)``; info has the
     track and observation counts, the mean robust cost (``log(1 + (r / loss_scale)^2)`` per residual) before
-    and after, and ``total_after`` (sum of ``loss_scale^2 log(1 + (r / loss_scale)^2)``, ~ chi-square)."""
+    and after, ``total_after`` (sum of ``loss_scale^2 log(1 + (r / loss_scale)^2)``, ~ chi-square) and
+    ``residual_px`` (median reprojection error after, pixels)."""
     n = len(cam_from_first)
     C = np.asarray(cam_from_first, np.float64).copy()
     first_from = [invert(T) for T in C]
@@ -413,6 +414,7 @@ def window_bundle_adjust(tracks: list[list[tuple[int, int]]], uv: Sequence[np.nd
             break
     info["cost_after"] = c_now
     info["total_after"] = float(np.sum(loss_scale ** 2 * np.log1p((r / loss_scale) ** 2) * valid))
+    info["residual_px"] = float(np.median(np.hypot(r[:, 0], r[:, 1]))) * sigma_px   # median reprojection error
     return C, X, info
 
 
