@@ -57,6 +57,7 @@ from typing import Sequence
 import numpy as np
 
 from gasmap.core.camera import Intrinsics
+from gasmap.core.graph import components
 from gasmap.core.transforms import invert, is_rigid, rotation_angle_deg
 from gasmap.datasets.base import Frame
 from gasmap.errors import PredictorFailure
@@ -258,29 +259,22 @@ def feature_tracks(matches: dict[tuple[int, int], np.ndarray], n_keypoints: Sequ
     union-find; ``n_keypoints[f]`` is frame f's keypoint count.  A track that sees one frame twice
     (inconsistent matches) is dropped."""
     offset = np.concatenate([[0], np.cumsum(n_keypoints)]).astype(np.int64)
-    parent = np.arange(int(offset[-1]))
-
-    def find(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for (a, b), m in matches.items():
-        for i, j in m:
-            ra, rb = find(offset[a] + i), find(offset[b] + j)
-            if ra != rb:
-                parent[rb] = ra
-    groups: dict[int, list[tuple[int, int]]] = {}
-    for (a, b), m in matches.items():
-        for f, col in ((a, 0), (b, 1)):
-            for k in np.unique(m[:, col]):
-                groups.setdefault(find(offset[f] + k), []).append((f, int(k)))
+    pairs = [(a, b, m) for (a, b), m in matches.items() if len(m)]
+    if not pairs:
+        return []
+    ia = np.concatenate([offset[a] + m[:, 0] for a, _, m in pairs])
+    ib = np.concatenate([offset[b] + m[:, 1] for _, b, m in pairs])
+    nodes = np.unique(np.r_[ia, ib]).astype(np.int64)
+    label = components(int(offset[-1]), ia, ib)[nodes]
+    frame = np.searchsorted(offset, nodes, side="right") - 1
+    kp = nodes - offset[frame]
+    order = np.argsort(label, kind="stable")            # nodes are sorted, so each track comes out sorted
+    bounds = np.flatnonzero(np.diff(label[order])) + 1
     tracks = []
-    for obs in groups.values():
-        obs = sorted(set(obs))
-        if len(obs) >= 2 and len({f for f, _ in obs}) == len(obs):
-            tracks.append(obs)
+    for sel in np.split(order, bounds):
+        f = frame[sel]
+        if len(sel) >= 2 and len(np.unique(f)) == len(sel):
+            tracks.append([(int(a), int(k)) for a, k in zip(f, kp[sel])])
     return tracks
 
 

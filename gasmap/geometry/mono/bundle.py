@@ -18,6 +18,7 @@ from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix
 from scipy.spatial.transform import Rotation
 
+from gasmap.core.graph import components
 from gasmap.core.transforms import make_T
 
 
@@ -39,24 +40,11 @@ def build_tracks(n_views: int, n_kp: list[int], pair_matches: dict[tuple[int, in
     single observations.
     """
     offsets = np.concatenate([[0], np.cumsum(n_kp)]).astype(np.int64)
-    parent = np.arange(offsets[-1])
-
-    def find(a):
-        root = a
-        while parent[root] != root:
-            root = parent[root]
-        while parent[a] != root:
-            parent[a], a = root, parent[a]
-        return root
-
-    for (i, j), m in pair_matches.items():
-        for a, b in zip(m[:, 0] + offsets[i], m[:, 1] + offsets[j]):
-            ra, rb = find(int(a)), find(int(b))
-            if ra != rb:
-                parent[max(ra, rb)] = min(ra, rb)
-    nodes = np.unique(np.concatenate([np.r_[m[:, 0] + offsets[i], m[:, 1] + offsets[j]]
-                                      for (i, j), m in pair_matches.items()] or [np.zeros(0, np.int64)]))
-    roots = np.array([find(int(a)) for a in nodes], dtype=np.int64)
+    ends = [(m[:, 0] + offsets[i], m[:, 1] + offsets[j]) for (i, j), m in pair_matches.items()]
+    a = np.concatenate([e[0] for e in ends] or [np.zeros(0, np.int64)])
+    b = np.concatenate([e[1] for e in ends] or [np.zeros(0, np.int64)])
+    nodes = np.unique(np.r_[a, b]).astype(np.int64)
+    roots = components(int(offsets[-1]), a, b)[nodes]
     views = np.searchsorted(offsets, nodes, side="right") - 1
     kps = nodes - offsets[views]
     obs = []

@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gasmap.core.graph import components
+
 log = logging.getLogger(__name__)
 
 
@@ -51,31 +53,17 @@ class MatchStore:
         for k in keys:
             offset[k] = n
             n += len(self.keypoints[k])
-        parent = np.arange(n)
-
-        def find(a):
-            root = a
-            while parent[root] != root:
-                root = parent[root]
-            while parent[a] != root:
-                parent[a], a = root, parent[a]
-            return root
-
-        used = []
+        used_a, used_b = [], []
         for (ka, kb), idx in self.pairs.items():
             if ka[1] not in views or kb[1] not in views or not len(idx):
                 continue
-            a, b = idx[:, 0] + offset[ka], idx[:, 1] + offset[kb]
-            used.append(a)
-            used.append(b)
-            for u, v in zip(a.tolist(), b.tolist()):
-                ru, rv = find(u), find(v)
-                if ru != rv:
-                    parent[max(ru, rv)] = min(ru, rv)
-        if not used:
+            used_a.append(idx[:, 0] + offset[ka])
+            used_b.append(idx[:, 1] + offset[kb])
+        if not used_a:
             return np.zeros((0, 3), np.int64), np.zeros((0, 2))
-        nodes = np.unique(np.concatenate(used))
-        roots = np.array([find(int(a)) for a in nodes], dtype=np.int64)
+        a, b = np.concatenate(used_a), np.concatenate(used_b)
+        nodes = np.unique(np.r_[a, b]).astype(np.int64)
+        roots = components(n, a, b)[nodes]
         starts = np.array([offset[k] for k in keys])
         key_of = np.searchsorted(starts, nodes, side="right") - 1
         view = np.array([views[keys[i][1]] for i in key_of], dtype=np.int64)
