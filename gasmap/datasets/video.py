@@ -67,7 +67,6 @@ class VideoSequence(IndexedSequence):
     def __init__(self, root: Path, intrinsics: Intrinsics | None = None, stride: int = 1,
                  fps: float | None = None):
         super().__init__(root, intrinsics)
-        import cv2
         if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
             raise InputError(f"stride must be an integer >= 1, got {stride!r}", self.root)
         if fps is not None and not fps > 0:

@@ -293,8 +293,6 @@ def close_loops(keyframes, odometry_edges: list[dict], descriptors: np.ndarray, 
     then optimise the pose graph.  Returns ``(world_from_cam N×4×4 refined, info)``.
 
     Odometry edges get information matrices from their point clouds (computed here, from the store)."""
-    import open3d as o3d
-    reg = o3d.pipelines.registration
     poses = np.stack([k.world_from_cam for k in keyframes])
     segments = np.array([k.segment for k in keyframes])
     info = {"loop_candidates": 0, "loop_verified": 0, "loop_kept": 0, "loop_rejections": {}}

@@ -167,7 +167,6 @@ class MonoMVSPredictor(Predictor):
             if tex < m.min_texture:
                 raise PredictorFailure(f"frame {f.frame_id}: textureless image (gradient level {tex:.2f} "
                                        f"< geometry.mono.min_texture={m.min_texture})")
-        t0 = time.perf_counter()
         K_source = "given"
         if K is None and frames[0].intrinsics is not None:
             K, K_source = frames[0].intrinsics.K, "dataset"

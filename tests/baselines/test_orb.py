@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from gasmap.baselines.orb import Tracker, extract_features, solve_pnp, triangulate
-from gasmap.core.transforms import invert, make_T
+from gasmap.core.transforms import make_T
 from gasmap.io import read_tum
 from gasmap.report.config import BaselineConfig
 from gasmap.scenes import SceneSpec

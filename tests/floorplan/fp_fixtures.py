@@ -5,7 +5,6 @@ so expectations can be worked out by hand."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from gasmap.core.transforms import invert, make_T
 

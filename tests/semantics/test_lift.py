@@ -1,7 +1,6 @@
 """Back-projection of known pixels into the world, erosion at depth edges, skip reasons."""
 
 import numpy as np
-import pytest
 
 from gasmap.core.camera import backproject
 from gasmap.core.transforms import make_T, transform_points

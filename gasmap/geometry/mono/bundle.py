@@ -81,7 +81,6 @@ def bundle_adjust(cam_from_first: np.ndarray, points: np.ndarray, obs_view: np.n
     """
     n, P, O = len(cam_from_first), len(points), len(obs_xy)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    nf = 1 if refine_focal else 0
     s0 = float(np.linalg.norm(cam_from_first[1][:3, 3])) if n > 1 else 1.0
     x0 = [np.r_[Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]] for T in cam_from_first[1:]]
     x0 = np.concatenate(x0 + [points.ravel(), [fx] if refine_focal else []])
