@@ -191,7 +191,7 @@ semantics:
   overlays: 6  # write overlay PNGs for this many keyframes
   frcnn_weights: null  # local torchvision Faster R-CNN weights
   sam_checkpoint: null  # local Segment Anything checkpoint
-  sam_model_type: vit_h  # Segment Anything model type (vit_h/l/b)
+  sam_model_type: vit_h  # Segment Anything model type (default = vit_h); must match the checkpoint (checked on load)
   device: cpu  # torch device for frcnn/sam
 
 # --- floorplan: Gravity-aligned top-down semantic floorplan.

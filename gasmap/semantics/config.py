@@ -92,7 +92,8 @@ class SemanticsConfig:
     overlays: int = field(default=6, metadata={"help": "write overlay PNGs for this many keyframes"})
     frcnn_weights: str | None = field(default=None, metadata={"help": "local torchvision Faster R-CNN weights"})
     sam_checkpoint: str | None = field(default=None, metadata={"help": "local Segment Anything checkpoint"})
-    sam_model_type: str = field(default="vit_h", metadata={"help": "Segment Anything model type (vit_h/l/b)"})
+    sam_model_type: Literal["vit_h", "vit_l", "vit_b", "default"] = field(default="vit_h", metadata={
+        "help": "Segment Anything model type (default = vit_h); must match the checkpoint (checked on load)"})
     device: str = field(default="cpu", metadata={"help": "torch device for frcnn/sam"})
 
     def __post_init__(self):

@@ -736,8 +736,13 @@ properties:
         - type: 'null'
         description: local Segment Anything checkpoint
       sam_model_type:
-        type: string
-        description: Segment Anything model type (vit_h/l/b)
+        enum:
+        - vit_h
+        - vit_l
+        - vit_b
+        - default
+        description: Segment Anything model type (default = vit_h); must match the
+          checkpoint (checked on load)
       device:
         type: string
         description: torch device for frcnn/sam
