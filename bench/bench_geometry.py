@@ -3,6 +3,7 @@
     .venv/bin/python bench/bench_geometry.py                       # SUN3D fragments (+ synthetic if given)
     .venv/bin/python bench/bench_geometry.py --synth /tmp/synth1000 --lengths 100 300 1000
     .venv/bin/python bench/bench_geometry.py --synth /tmp/synth1000 --no-loop --no-sun3d
+    .venv/bin/python bench/bench_geometry.py --stride 10 --threads 1     # Open3D threads (default: all cores)
 
 Every run is a fresh subprocess (``--child``) calling :func:`gasmap.geometry.stage.run`, so its peak RSS
 (``ru_maxrss``) is its own.  The table prints keyframes/s over the whole stage (front end + loop
@@ -29,7 +30,6 @@ DATA = Path(os.environ.get("GASMAP_SHARED_DATA", REPO.parent / "shared" / "data"
 
 
 def child(scene_json: str, n: int, stride: int, out: str, conf_json: str) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     from gasmap import config
     from gasmap.geometry.stage import run
     from gasmap.scenes import SceneSpec
@@ -48,7 +48,9 @@ def child(scene_json: str, n: int, stride: int, out: str, conf_json: str) -> Non
 def bench(name: str, scene: dict, n: int, stride: int, conf: dict) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_geometry_") as tmp:
         cmd = [sys.executable, __file__, "--child", json.dumps(scene), str(n), str(stride), tmp, json.dumps(conf)]
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+        # the stage sets Open3D's threads from geometry.num_threads (only before Open3D is imported)
+        env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
         line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
         if proc.returncode or line is None:
             print(f"{name}: failed\n{proc.stderr[-2000:]}", file=sys.stderr)
@@ -98,8 +100,11 @@ def main() -> None:
     ap.add_argument("--stride", type=int, default=1, help="keyframe stride on all sequences")
     ap.add_argument("--no-loop", action="store_true", help="geometry.loop_closure = false")
     ap.add_argument("--no-sun3d", action="store_true", help="skip the SUN3D fragments")
+    ap.add_argument("--threads", type=int, default=None, help="geometry.num_threads (Open3D OpenMP threads)")
     args = ap.parse_args()
     conf = {"loop_closure": not args.no_loop}
+    if args.threads is not None:
+        conf["num_threads"] = args.threads
     rows = []
     if not args.no_sun3d:
         for frag in (1, 2):

@@ -153,7 +153,7 @@ geometry:
   tsdf_trunc_voxels: 4.0  # TSDF truncation distance in voxels
   keyframe_compresslevel: 1  # deflate level (0-9) of the output keyframe store: 1 compresses twice as fast as 6 for files ~7% larger
   tsdf_block_voxels: 8  # TSDF allocation block edge in voxels (Open3D volume_unit_resolution): 8 needs ~40% less memory than Open3D's 16 for the same mesh
-  num_threads: 1  # OpenMP threads of Open3D (set before it is imported; on a shared 2-core box 1 is fastest)
+  num_threads: 0  # OpenMP threads of Open3D; 0 = the job's threads (OMP_NUM_THREADS, which Snakemake sets from the rule's threads: 2), else all cores. Idle 2-core box, 100 keyframes: 2 threads 3.2 kf/s, 1 thread 2.7
 
 # --- semantics: Detect objects, segment each box, lift masks to 3D and fuse instances by voxel IoU (GAS).
 semantics:

@@ -299,5 +299,6 @@ class GeometryConfig:
     tsdf_block_voxels: int = field(default=8, metadata={
         "help": "TSDF allocation block edge in voxels (Open3D volume_unit_resolution): 8 needs ~40% less memory "
                 "than Open3D's 16 for the same mesh"})
-    num_threads: int = field(default=1, metadata={
-        "help": "OpenMP threads of Open3D (set before it is imported; on a shared 2-core box 1 is fastest)"})
+    num_threads: int = field(default=0, metadata={
+        "help": "OpenMP threads of Open3D; 0 = the job's threads (OMP_NUM_THREADS, which Snakemake sets from the "
+                "rule's threads: 2), else all cores. Idle 2-core box, 100 keyframes: 2 threads 3.2 kf/s, 1 thread 2.7"})

@@ -51,10 +51,15 @@ log = logging.getLogger(__name__)
 
 
 def set_threads(n: int) -> None:
-    """OpenMP threads of Open3D: only effective before Open3D is first imported."""
+    """OpenMP threads of Open3D (``geometry.num_threads``): ``n > 0`` forces them; 0 keeps
+    ``OMP_NUM_THREADS`` (Snakemake sets it to the rule's ``threads``), else Open3D's default (all cores).
+    Only effective before Open3D is first imported."""
     if "open3d" in sys.modules:
+        if n > 0 and os.environ.get("OMP_NUM_THREADS") != str(n):
+            log.warning("geometry.num_threads=%d ignored: Open3D was imported already", n)
         return
-    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, int(n))))
+    if n > 0:
+        os.environ["OMP_NUM_THREADS"] = str(int(n))
 
 
 def _peak_rss_mb() -> float:

@@ -584,8 +584,9 @@ properties:
           8 needs ~40% less memory than Open3D''s 16 for the same mesh'
       num_threads:
         type: integer
-        description: OpenMP threads of Open3D (set before it is imported; on a shared
-          2-core box 1 is fastest)
+        description: 'OpenMP threads of Open3D; 0 = the job''s threads (OMP_NUM_THREADS,
+          which Snakemake sets from the rule''s threads: 2), else all cores. Idle
+          2-core box, 100 keyframes: 2 threads 3.2 kf/s, 1 thread 2.7'
     description: 'Triplet SLAM: windows of keyframes, a predictor per window, chaining,
       ICP, loop closure, fusion.'
   semantics:
