@@ -227,6 +227,18 @@ def torch_device(torch, name: str):
     return device
 
 
+def local_checkpoint(value: str | None, key: str, who: str, what: str, filename: str) -> Path:
+    """The local file that config key ``key`` names, for ``who`` ("detector frcnn", ...): ``what`` is
+    what the file holds, ``filename`` the official file to get.  A missing key or file is a one-line
+    :class:`DependencyError`; nothing is downloaded."""
+    if not value:
+        raise DependencyError(f"{who} needs {key} (a local {filename}, see {TORCH_EXTRAS_DOC}); nothing is downloaded")
+    path = Path(value)
+    if not path.is_file():
+        raise DependencyError(f"{path}: {what} not found (set {key} to a local {filename}, see {TORCH_EXTRAS_DOC})")
+    return path
+
+
 def load_state_dict_file(torch, path: Path, key: str) -> dict:
     """A checkpoint's tensors, read with ``weights_only=True`` onto the CPU (a checkpoint saved on a GPU
     loads on a CPU-only machine).  ``{"model": ...}`` / ``{"state_dict": ...}`` wrappers are unwrapped.
@@ -284,13 +296,8 @@ class FasterRCNNDetector(Detector):
                                   f"project's torch: see {TORCH_EXTRAS_DOC}, or use semantics.detector="
                                   "ssd_coco") from None
         self.torch = torch
-        if not conf.frcnn_weights:
-            raise DependencyError(f"detector frcnn needs semantics.frcnn_weights (a local {FRCNN_WEIGHTS_FILE}, "
-                                  f"see {TORCH_EXTRAS_DOC}); nothing is downloaded")
-        path = Path(conf.frcnn_weights)
-        if not path.is_file():
-            raise DependencyError(f"{path}: Faster R-CNN weights not found (set semantics.frcnn_weights to "
-                                  f"a local {FRCNN_WEIGHTS_FILE}, see {TORCH_EXTRAS_DOC})")
+        path = local_checkpoint(conf.frcnn_weights, "semantics.frcnn_weights", "detector frcnn",
+                                "Faster R-CNN weights", FRCNN_WEIGHTS_FILE)
         self.device = torch_device(torch, conf.device)
         # torchvision drops boxes below box_score_thresh (default 0.05) before its NMS and keeps the
         # best 100: use the stage's own threshold so min_score < 0.05 is not silently raised

@@ -18,7 +18,6 @@ from __future__ import annotations
 import abc
 import importlib
 import logging
-from pathlib import Path
 
 import numpy as np
 
@@ -318,7 +317,7 @@ class SAMSegmenter(Segmenter):
     def __init__(self, conf: SemanticsConfig):
         super().__init__(conf)
         from gasmap.semantics.detectors import (TORCH_EXTRAS_DOC, load_state_dict_file, load_weights,
-                                                torch_device)
+                                                local_checkpoint, torch_device)
         try:
             import torch
             from segment_anything import SamPredictor, sam_model_registry
@@ -330,13 +329,8 @@ class SAMSegmenter(Segmenter):
         if model_type not in SAM_CHECKPOINTS:
             raise ConfigError(f"semantics.sam_model_type: {conf.sam_model_type!r} is not one of "
                               f"{', '.join(SAM_CHECKPOINTS)}")
-        if not conf.sam_checkpoint:
-            raise DependencyError(f"segmenter sam needs semantics.sam_checkpoint (a local "
-                                  f"{SAM_CHECKPOINTS[model_type]}, see {TORCH_EXTRAS_DOC}); nothing is downloaded")
-        path = Path(conf.sam_checkpoint)
-        if not path.is_file():
-            raise DependencyError(f"{path}: SAM checkpoint not found (set semantics.sam_checkpoint to a local "
-                                  f"{SAM_CHECKPOINTS[model_type]}, see {TORCH_EXTRAS_DOC})")
+        path = local_checkpoint(conf.sam_checkpoint, "semantics.sam_checkpoint", "segmenter sam", "SAM checkpoint",
+                                SAM_CHECKPOINTS[model_type])
         self.torch = torch
         device = torch_device(torch, conf.device)
         # segment_anything's own loader calls torch.load without map_location; load the tensors here
