@@ -61,6 +61,16 @@ def backproject(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray | None = No
     return pts, (vs[valid] * W + us[valid]).astype(np.int64)
 
 
+def lift_keypoints(uv: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Keypoints (M×2 pixels) lifted to camera points (M×3, metres) with the depth at their nearest pixel;
+    rows without depth (0) are NaN."""
+    H, W = depth_m.shape
+    z = depth_m[np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1),
+                np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)].astype(np.float64)
+    z = np.where(z > 0, z, np.nan)
+    return np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
+
+
 def project(points_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Project camera-frame N×3 points to pixels; returns ``(uv N×2, depth N)``."""
     z = points_cam[:, 2]

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gasmap.core.camera import backproject
+from gasmap.core.camera import backproject, lift_keypoints
 from gasmap.core.transforms import invert
 from gasmap.io import read_keyframe
 
@@ -79,15 +79,9 @@ def _orb(color: np.ndarray, n: int):
 
 def _lift(kps, depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """3D points (camera frame) of keypoints with valid depth; returns (points M×3, keypoint index M)."""
-    H, W = depth.shape
-    uv = np.array([k.pt for k in kps], dtype=np.float64).reshape(-1, 2)
-    u = np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)
-    v = np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1)
-    z = depth[v, u].astype(np.float64)
-    ok = z > 0
-    x = (uv[:, 0] - K[0, 2]) / K[0, 0] * z
-    y = (uv[:, 1] - K[1, 2]) / K[1, 1] * z
-    return np.stack([x, y, z], 1)[ok], np.flatnonzero(ok)
+    pts = lift_keypoints(np.array([k.pt for k in kps], dtype=np.float64).reshape(-1, 2), depth, K)
+    ok = np.isfinite(pts[:, 2])
+    return pts[ok], np.flatnonzero(ok)
 
 
 def _cloud(depth, K, voxel):

@@ -56,7 +56,7 @@ from typing import Sequence
 
 import numpy as np
 
-from gasmap.core.camera import Intrinsics
+from gasmap.core.camera import Intrinsics, lift_keypoints
 from gasmap.core.graph import components
 from gasmap.core.transforms import invert, is_rigid, rotation_angle_deg
 from gasmap.datasets.base import Frame
@@ -193,16 +193,6 @@ def match_features(feat_s, feat_t, ratio: float) -> np.ndarray:
     return np.array([(m[0].queryIdx, m[0].trainIdx) for m in knn
                      if len(m) == 2 and m[0].distance < ratio * m[1].distance
                      and back.get(m[0].trainIdx) == m[0].queryIdx], dtype=np.int64).reshape(-1, 2)
-
-
-def lift_keypoints(uv: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Keypoints (M×2 pixels) lifted to camera points (M×3, metres) with the depth at their nearest pixel;
-    rows with no depth are NaN."""
-    H, W = depth_m.shape
-    z = depth_m[np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1),
-                np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)].astype(np.float64)
-    z = np.where(z > 0, z, np.nan)
-    return np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
 
 
 def feature_pose(feat_s, depth_s: np.ndarray, feat_t, K: np.ndarray, rconf,

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gasmap.core.camera import Intrinsics, backproject, project
+from gasmap.core.camera import Intrinsics, backproject, lift_keypoints, project
 from gasmap.core.transforms import (R_to_quat_wxyz, invert, invert_sim3, is_rigid, make_T, quat_wxyz_to_R,
                                     relative_motion, sim3_matrix, transform_points, umeyama)
 
@@ -79,3 +79,18 @@ def test_intrinsics_scaling_keeps_pixel_centres():
     half = intr.scaled(320, 240)
     assert half.fx == 250 and half.cx == pytest.approx(159.5) and half.cy == pytest.approx(119.5)
     np.testing.assert_allclose(Intrinsics.from_K(intr.K, 640, 480).K, intr.K)
+
+
+def test_lift_keypoints_by_hand():
+    K = np.array([[100.0, 0, 10], [0, 100.0, 5], [0, 0, 1]])
+    depth = np.zeros((12, 22), np.float32)
+    depth[5, 10] = 2.0      # the principal point
+    depth[7, 20] = 4.0
+    uv = np.array([[10.2, 4.8], [19.6, 7.4], [0.0, 0.0]])      # nearest pixels (10, 5), (20, 7), (0, 0)
+    pts = lift_keypoints(uv, depth, K)
+    np.testing.assert_allclose(pts[0], [0.2 / 100 * 2, -0.2 / 100 * 2, 2.0])
+    np.testing.assert_allclose(pts[1], [9.6 / 100 * 4, 2.4 / 100 * 4, 4.0])
+    assert np.all(np.isnan(pts[2]))                          # no depth there
+    uv_back, z = project(pts[:2], K)
+    np.testing.assert_allclose(uv_back, uv[:2])
+    np.testing.assert_allclose(z, [2.0, 4.0])
