@@ -57,6 +57,7 @@ from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix
 from scipy.spatial.transform import Rotation
 
+from gasmap.core.camera import project
 from gasmap.core.transforms import invert, make_T
 from gasmap.report.config import BaselineConfig
 
@@ -258,10 +259,7 @@ def _rt_to_T(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
 
 def reprojection_errors(cam_from_world: np.ndarray, xyz: np.ndarray, uv: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Pixel distances between the projections of ``xyz`` (world, N×3) and ``uv`` (N×2); inf behind the camera."""
-    pc = xyz @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    z = pc[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        proj = np.stack([K[0, 0] * pc[:, 0] / z + K[0, 2], K[1, 1] * pc[:, 1] / z + K[1, 2]], 1)
+    proj, z = project(xyz @ cam_from_world[:3, :3].T + cam_from_world[:3, 3], K)
     err = np.linalg.norm(proj - uv, axis=1)
     err[~(z > 1e-6)] = np.inf
     return err
@@ -645,9 +643,8 @@ class Tracker:
         W_est = 2 * self.K[0, 2] + 1
         pc = self.map.xyz[cand] @ T[:3, :3].T + T[:3, 3]
         front = pc[:, 2] > 1e-3
-        cand, pc = cand[front], pc[front]
-        uv = np.stack([self.K[0, 0] * pc[:, 0] / pc[:, 2] + self.K[0, 2],
-                       self.K[1, 1] * pc[:, 1] / pc[:, 2] + self.K[1, 2]], 1)
+        cand = cand[front]
+        uv, _ = project(pc[front], self.K)
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < W_est) & (uv[:, 1] >= 0) & (uv[:, 1] < H_est)
         cand, uv = cand[inside], uv[inside]
         if len(cand) == 0:
@@ -718,13 +715,9 @@ class Tracker:
                        kf_id: int) -> None:
         """ORB-SLAM's IncreaseVisible / IncreaseFound: the local-map ``candidates`` that project into the
         image of the tracked pose were visible, the ``found`` ones were matched."""
-        pc = self.map.xyz[candidates] @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-        z = pc[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = self.K[0, 0] * pc[:, 0] / z + self.K[0, 2]
-            v = self.K[1, 1] * pc[:, 1] / z + self.K[1, 2]
+        uv, z = project(self.map.xyz[candidates] @ cam_from_world[:3, :3].T + cam_from_world[:3, 3], self.K)
         W, H = self._image_size
-        inside = (z > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
         if self.mode == "rgbd":
             inside &= (z >= self.conf.min_depth_m) & (z <= self.conf.max_depth_m)
         seen = np.zeros(len(self.map), bool)
@@ -780,11 +773,7 @@ class Tracker:
         for nb in neighbours:
             if len(nb.feats.uv) == 0:
                 continue
-            pc = m.xyz[new] @ nb.cam_from_world[:3, :3].T + nb.cam_from_world[:3, 3]
-            z = pc[:, 2]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                uv = np.stack([self.K[0, 0] * pc[:, 0] / z + self.K[0, 2],
-                               self.K[1, 1] * pc[:, 1] / z + self.K[1, 2]], 1)
+            uv, z = project(m.xyz[new] @ nb.cam_from_world[:3, :3].T + nb.cam_from_world[:3, 3], self.K)
             ok = np.flatnonzero((z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H))
             if len(ok) == 0:
                 continue

@@ -47,7 +47,7 @@ from gasmap.core.camera import Intrinsics
 from gasmap.datasets.base import Frame
 from gasmap.errors import ConfigError, PredictorFailure
 from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
-from gasmap.geometry.mono.global_ba import MatchStore, global_bundle_adjust
+from gasmap.geometry.mono.global_ba import MatchStore, global_bundle_adjust, project_observations
 from gasmap.geometry.mono.features import Features, get_matcher
 from gasmap.geometry.mono.relpose import TooFewMatches, pnp_pose, relative_pose, triangulate
 from gasmap.geometry.mono.stereo import consistency_count, plane_sweep
@@ -390,9 +390,7 @@ class MonoMVSPredictor(Predictor):
         except InputError as exc:
             raise PredictorFailure(f"window bundle adjustment: {exc}") from None
         T, pts = res.cam_from_world, res.points      # COLMAP's gauge holds view 0 (the identity) fixed
-        pc = np.einsum("oij,oj->oi", T[o_view, :3, :3], pts[o_pt]) + T[o_view, :3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = pc[:, :2] / pc[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
+        uv, _ = project_observations(K, T, pts, o_view, o_pt)
         r = np.linalg.norm(uv - o_xy, axis=1)
         r = np.where(np.isfinite(r), r, 1e6)
         return BAResult(T, pts, float(K[0, 0]), float(res.stats["initial_rmse_px"]),

@@ -56,9 +56,9 @@ from typing import Sequence
 
 import numpy as np
 
-from gasmap.core.camera import Intrinsics, lift_keypoints
+from gasmap.core.camera import Intrinsics, backproject, lift_keypoints, project
 from gasmap.core.graph import components
-from gasmap.core.transforms import invert, is_rigid, rotation_angle_deg
+from gasmap.core.transforms import invert, is_rigid, rotation_angle_deg, transform_points
 from gasmap.datasets.base import Frame
 from gasmap.errors import PredictorFailure
 from gasmap.geometry.predictor import Predictor, WindowPrediction
@@ -142,8 +142,6 @@ def alignment_residual(depth_s: np.ndarray, gray_s: np.ndarray, depth_t: np.ndar
     (``cam_t_from_cam_s``): |z_t(projected) - z_projected| and |I_t(projected) - I_s| (grey in [0, 1]);
     ``(inf, inf)`` when under 10% of the sampled pixels land on valid target depth.  All images at one
     resolution matching ``K``."""
-    from gasmap.core.camera import backproject, project
-    from gasmap.core.transforms import transform_points
     pts, pix = backproject(depth_s, K, stride=stride)
     if len(pts) == 0:
         return float("inf"), float("inf")
@@ -411,8 +409,7 @@ def reprojection_shift_px(points: np.ndarray, K: np.ndarray, cam_from_a: np.ndar
     ok = (qa[:, 2] > 1e-6) & (qb[:, 2] > 1e-6)
     if not ok.any():
         return float("inf")
-    ua = qa[ok, :2] / qa[ok, 2:3] * [K[0, 0], K[1, 1]]
-    ub = qb[ok, :2] / qb[ok, 2:3] * [K[0, 0], K[1, 1]]
+    (ua, _), (ub, _) = project(qa[ok], K), project(qb[ok], K)
     return float(np.median(np.linalg.norm(ua - ub, axis=1)))
 
 
@@ -622,8 +619,6 @@ class RGBDPredictor(Predictor):
     def _fitness(self, img_s, img_d, Ko, T, where: str) -> float:
         """Fraction of source pixels with a depth correspondence within ``rgbd.depth_outlier_trunc_m`` at
         ``T``; below ``rgbd.min_fitness`` -> PredictorFailure."""
-        from gasmap.core.camera import backproject, project
-        from gasmap.core.transforms import transform_points
         _, ds = self._gray_depth(img_s)
         _, dd = self._gray_depth(img_d)
         pts, _ = backproject(ds, Ko, stride=2)

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gasmap.core.camera import project
 from gasmap.core.graph import components
 
 log = logging.getLogger(__name__)
@@ -109,12 +110,11 @@ def triangulate_tracks(K: np.ndarray, cam_from_world: np.ndarray, track: np.ndar
     return X
 
 
-def project(K: np.ndarray, cam_from_world: np.ndarray, X: np.ndarray, view: np.ndarray, track: np.ndarray):
-    """Pixels and depth of points ``X[track]`` in views ``view``."""
+def project_observations(K: np.ndarray, cam_from_world: np.ndarray, X: np.ndarray, view: np.ndarray,
+                         track: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels and depth of points ``X[track]`` in views ``view`` (one row per observation)."""
     pc = np.einsum("nij,nj->ni", cam_from_world[view, :3, :3], X[track]) + cam_from_world[view, :3, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = pc[:, :2] / pc[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
-    return uv, pc[:, 2]
+    return project(pc, K)
 
 
 @dataclass
@@ -144,7 +144,7 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     n_tracks = int(track.max()) + 1
     cfw = np.stack([np.linalg.inv(T) for T in world_from_cam])
     X = triangulate_tracks(K, cfw, track, view, xy, n_tracks)
-    uv, z = project(K, cfw, X, view, track)
+    uv, z = project_observations(K, cfw, X, view, track)
     err = np.linalg.norm(uv - xy, axis=1)
     ok_obs = np.isfinite(err) & (err < max_reproj_px) & (z > 0)
     # a point must keep two good observations and a triangulation angle of at least min_angle_deg
@@ -177,7 +177,7 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     res = colmap.bundle_adjust(K, cfw, o, X_k, loss="cauchy", loss_scale_px=loss_scale_px,
                                max_iterations=max_iterations, num_threads=num_threads)
     # second pass without the gross outliers the first one exposed
-    uv1, z1 = project(K, res.cam_from_world, res.points, view_k, track_k)
+    uv1, z1 = project_observations(K, res.cam_from_world, res.points, view_k, track_k)
     e1 = np.linalg.norm(uv1 - xy_k, axis=1)
     inl = (e1 < max(2.0, 2.5 * loss_scale_px)) & (z1 > 0)
     cnt = np.bincount(track_k[inl], minlength=len(X_k))
@@ -192,8 +192,8 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
         log.warning("global BA not usable (%s): chained poses kept", res.stats["termination"])
         return None
     # per-keyframe depth factor: point depth after / before, median over the keyframe's inlier tracks
-    _, z_before = project(K, cfw, X_k, view_k, track_k)
-    _, z_after = project(K, res.cam_from_world, res.points, view_k, track_k)
+    _, z_before = project_observations(K, cfw, X_k, view_k, track_k)
+    _, z_after = project_observations(K, res.cam_from_world, res.points, view_k, track_k)
     ratio = z_after / np.where(z_before > 0, z_before, np.nan)
     scale = np.ones(N)
     for v in range(N):
