@@ -25,6 +25,7 @@ import numpy as np
 
 from gasmap.core.camera import project
 from gasmap.core.graph import components
+from gasmap.geometry.mono.relpose import triangulate_views
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +91,8 @@ class MatchStore:
 
 def triangulate_tracks(K: np.ndarray, cam_from_world: np.ndarray, track: np.ndarray, view: np.ndarray,
                        xy: np.ndarray, n_tracks: int) -> np.ndarray:
-    """Linear multi-view (DLT) triangulation of every track, batched by track length.  Returns P×3."""
+    """Linear multi-view (DLT) triangulation of every track, batched by track length
+    (:func:`~gasmap.geometry.mono.relpose.triangulate_views`).  Returns P×3."""
     Pm = K[None] @ cam_from_world[:, :3, :]                     # V×3×4
     X = np.full((n_tracks, 3), np.nan)
     order = np.argsort(track, kind="stable")
@@ -99,14 +101,7 @@ def triangulate_tracks(K: np.ndarray, cam_from_world: np.ndarray, track: np.ndar
     for L in np.unique(counts[counts >= 2]):
         tids = np.nonzero(counts == L)[0]
         rows = order[start[tids][:, None] + np.arange(L)[None]]  # T×L observation rows
-        P = Pm[view[rows]]                                      # T×L×3×4
-        u, v = xy[rows, 0], xy[rows, 1]
-        A = np.concatenate([u[..., None] * P[:, :, 2] - P[:, :, 0], v[..., None] * P[:, :, 2] - P[:, :, 1]], 1)
-        A /= np.linalg.norm(A, axis=2, keepdims=True) + 1e-12
-        _, _, Vt = np.linalg.svd(A)
-        h = Vt[:, -1]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            X[tids] = h[:, :3] / h[:, 3:4]
+        X[tids] = triangulate_views(Pm[view[rows]], xy[rows])   # T×L×3×4 projections, T×L×2 pixels
     return X
 
 

@@ -65,18 +65,25 @@ def _check_rotation_only(xa, xb, K, ransac_px: float, min_parallax_px: float, wh
                                f"< {min_parallax_px} px after removing the best rotation)")
 
 
-def triangulate_dlt(Pa: np.ndarray, Pb: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
-    """Two-view linear (DLT) triangulation, batched: N×3 points from 3×4 projections and N×2 pixels.
+def triangulate_views(P: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Linear (DLT) triangulation of T points each seen in L views, batched: ``P`` T×L×3×4 projections
+    (broadcastable), ``uv`` T×L×2 pixels -> T×3 points.
 
-    The same linear system as ``cv2.triangulatePoints`` (rows normalised), solved by one batched SVD of
-    N 4×4 matrices instead of a per-point loop (about 20x faster here)."""
-    xa, xb = np.asarray(xa, np.float64), np.asarray(xb, np.float64)
-    A = np.stack([xa[:, :1] * Pa[2] - Pa[0], xa[:, 1:2] * Pa[2] - Pa[1],
-                  xb[:, :1] * Pb[2] - Pb[0], xb[:, 1:2] * Pb[2] - Pb[1]], axis=1)       # N×4×4
+    The linear system of ``cv2.triangulatePoints`` (two rows per view, rows normalised), solved by one
+    batched SVD of the T 2L×4 matrices instead of a per-point loop (about 20x faster here)."""
+    uv = np.asarray(uv, np.float64)
+    P = np.broadcast_to(P, uv.shape[:2] + (3, 4))
+    A = np.stack([uv[..., :1] * P[..., 2, :] - P[..., 0, :], uv[..., 1:] * P[..., 2, :] - P[..., 1, :]], axis=2)
+    A = A.reshape(len(uv), -1, 4)
     A /= np.linalg.norm(A, axis=2, keepdims=True) + 1e-12
     h = np.linalg.svd(A)[2][:, -1]
     with np.errstate(divide="ignore", invalid="ignore"):
         return h[:, :3] / h[:, 3:4]
+
+
+def triangulate_dlt(Pa: np.ndarray, Pb: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    """Two-view :func:`triangulate_views`: N×3 points from 3×4 projections and N×2 pixels."""
+    return triangulate_views(np.stack([Pa, Pb]), np.stack([xa, xb], axis=1))
 
 
 def recover_pose(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, K: np.ndarray, mask: np.ndarray,
