@@ -37,6 +37,7 @@ import os
 import shutil
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Sequence as Seq
 
@@ -60,6 +61,16 @@ def set_threads(n: int) -> None:
         return
     if n > 0:
         os.environ["OMP_NUM_THREADS"] = str(int(n))
+
+
+@contextmanager
+def timed(name: str, seconds: dict, cpu: dict):
+    """Record the block's wall seconds in ``seconds[name]`` and its process CPU seconds (all threads:
+    comparable on a shared machine) in ``cpu[name]``."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    yield
+    seconds[name] = time.perf_counter() - t0
+    cpu[name] = time.process_time() - c0
 
 
 def _peak_rss_mb() -> float:
@@ -217,28 +228,22 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
         descriptors: list[np.ndarray] = []
         engine = TripletEngine(predictor, conf, work / "keyframes", K,
                                on_keyframe=lambda fr, rec, d, K_: descriptors.append(global_descriptor(fr.color)))
-        t0, c0 = time.perf_counter(), time.process_time()
-        res = engine.run((seq.load(i) for i in infos), total=len(infos))
-        seconds["frontend"] = time.perf_counter() - t0
-        cpu["frontend"] = time.process_time() - c0
+        with timed("frontend", seconds, cpu):
+            res = engine.run((seq.load(i) for i in infos), total=len(infos))
         rss = {"frontend": _peak_rss_mb()}
         seconds.update({f"frontend_{k}": v for k, v in res.seconds.items()})
         before = np.stack([k.world_from_cam for k in res.keyframes])
 
-        t0, c0 = time.perf_counter(), time.process_time()
         loop_info: dict = {"loop_closure": bool(conf.loop_closure)}
         after = before
-        if conf.loop_closure:
-            after, li = close_loops(res.keyframes, res.edges, np.stack(descriptors), conf)
-            loop_info.update(li)
-        seconds["loop_closure"] = time.perf_counter() - t0
-        cpu["loop_closure"] = time.process_time() - c0
+        with timed("loop_closure", seconds, cpu):
+            if conf.loop_closure:
+                after, li = close_loops(res.keyframes, res.edges, np.stack(descriptors), conf)
+                loop_info.update(li)
         rss["loop_closure"] = _peak_rss_mb()
 
-        t0, c0 = time.perf_counter(), time.process_time()
-        fused = fuse([k.path for k in res.keyframes], after, tmp, conf)
-        seconds["fusion"] = time.perf_counter() - t0
-        cpu["fusion"] = time.process_time() - c0
+        with timed("fusion", seconds, cpu):
+            fused = fuse([k.path for k in res.keyframes], after, tmp, conf)
         rss["fusion"] = _peak_rss_mb()
         shutil.rmtree(work, ignore_errors=True)
 
@@ -251,10 +256,8 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
                  frame_index=frame_index)
         write_windows_csv(tmp / "windows.csv", res.windows)
 
-        t0, c0 = time.perf_counter(), time.process_time()
-        colmap_status = _write_colmap(tmp / "colmap", seq, infos, res.keyframes, cam_from_world, fused, K)
-        seconds["colmap_export"] = time.perf_counter() - t0
-        cpu["colmap_export"] = time.process_time() - c0
+        with timed("colmap_export", seconds, cpu):
+            colmap_status = _write_colmap(tmp / "colmap", seq, infos, res.keyframes, cam_from_world, fused, K)
         seconds["total_geometry"] = time.perf_counter() - t_start
         cpu["total_geometry"] = time.process_time() - c_start
 
