@@ -82,6 +82,26 @@ def _open_sequence(scene: SceneSpec | None, needed: bool):
         return None
 
 
+class _LastFrame:
+    """A sequence that keeps its last decoded frame: the ``gt`` detector (masks) and the sensor depth read
+    the same keyframe's frame, which is then decoded once.  Everything else is the sequence's own."""
+
+    def __init__(self, sequence):
+        self._sequence = sequence
+        self._last: tuple[int, object] | None = None
+
+    def __getitem__(self, index: int):
+        if self._last is None or self._last[0] != index:
+            self._last = (index, self._sequence[index])
+        return self._last[1]
+
+    def __len__(self) -> int:
+        return len(self._sequence)
+
+    def __getattr__(self, name: str):
+        return getattr(self._sequence, name)
+
+
 def _use_sensor_depth(depth_source: str, scene: SceneSpec | None, sequence) -> bool:
     """Whether masks are lifted with the sequence's own depth (see ``semantics.depth_source``)."""
     if depth_source == "keyframe":
@@ -153,6 +173,8 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
     needs_seq = conf.detector in ("gt", "auto") or conf.depth_source != "keyframe"
     if sequence is None and needs_seq:
         sequence = _open_sequence(scene, conf.detector == "gt" or conf.depth_source == "sensor")
+    if sequence is not None:
+        sequence = _LastFrame(sequence)
     use_sensor = _use_sensor_depth(conf.depth_source, scene, sequence)
     det_name = resolve_detector_name(conf.detector, sequence)
     detector = get_detector(det_name, conf, sequence)
