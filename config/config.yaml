@@ -65,9 +65,13 @@ geometry:
     retry_long_side: 480  # long image side (px) of the retry matcher
     feature_long_side: 640  # long image side (px) the detector runs at (never upscales)
     match_threshold: 0.1  # LightGlue match filter threshold
+    sift_contrast_threshold: 0.01  # SIFT contrast threshold; the max_keypoints strongest are kept (0.01: OpenCV's 0.04 found ~400 keypoints on low-texture SUN3D fragment-1, too few essential-matrix inliers without the retry)
+    root_sift: true  # RootSIFT descriptors (L1-normalised, square-rooted) for sift: more essential-matrix inliers
+    match_ratio: 0.8  # Lowe ratio test of the OpenCV matchers
     ransac_px: 1.0  # essential-matrix RANSAC threshold (px, full res)
     min_matches: 60  # fewer matches in a pair -> PredictorFailure
     min_inliers: 40  # fewer pose inliers -> PredictorFailure
+    init_parallax_px: 20.0  # a window starts from the pair (0, j) with most E inliers x min(1, parallax / this px)
     min_parallax_px: 3.0  # median rotation-compensated flow below this (px) = pure rotation -> failure
     min_texture: 4.0  # grey std (0..255) of a frame's gradients below this = textureless -> failure
     bundle_adjust: true  # bundle-adjust poses and points over the window

@@ -86,9 +86,17 @@ class MonoConfig:
     feature_long_side: int = field(default=640, metadata={"help": "long image side (px) the detector runs at "
                                                                   "(never upscales)"})
     match_threshold: float = field(default=0.1, metadata={"help": "LightGlue match filter threshold"})
+    sift_contrast_threshold: float = field(default=0.01, metadata={
+        "help": "SIFT contrast threshold; the max_keypoints strongest are kept (0.01: OpenCV's 0.04 found ~400 "
+                "keypoints on low-texture SUN3D fragment-1, too few essential-matrix inliers without the retry)"})
+    root_sift: bool = field(default=True, metadata={
+        "help": "RootSIFT descriptors (L1-normalised, square-rooted) for sift: more essential-matrix inliers"})
+    match_ratio: float = field(default=0.8, metadata={"help": "Lowe ratio test of the OpenCV matchers"})
     ransac_px: float = field(default=1.0, metadata={"help": "essential-matrix RANSAC threshold (px, full res)"})
     min_matches: int = field(default=60, metadata={"help": "fewer matches in a pair -> PredictorFailure"})
     min_inliers: int = field(default=40, metadata={"help": "fewer pose inliers -> PredictorFailure"})
+    init_parallax_px: float = field(default=20.0, metadata={
+        "help": "a window starts from the pair (0, j) with most E inliers x min(1, parallax / this px)"})
     min_parallax_px: float = field(
         default=3.0, metadata={"help": "median rotation-compensated flow below this (px) = pure rotation -> failure"})
     min_texture: float = field(
@@ -194,6 +202,9 @@ class LoopConfig:
     """Loop closure (appearance + proximity candidates, feature RANSAC + ICP verification) and the
     Open3D pose-graph optimisation."""
 
+    background: bool = field(default=True, metadata={
+        "help": "metric predictors (rgbd): search and verify loops in a background process while the front end "
+                "runs (same loops; the work moves to the second core)"})
     min_gap: int = field(default=15, metadata={"help": "only keyframes at least this many keyframes apart"})
     radius_m: float = field(default=1.5, metadata={
         "help": "proximity: candidates within this camera-centre distance (current estimate)"})

@@ -49,7 +49,8 @@ from gasmap.errors import ConfigError, PredictorFailure
 from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
 from gasmap.geometry.mono.global_ba import MatchStore, global_bundle_adjust, project_observations
 from gasmap.geometry.mono.features import Features, get_matcher
-from gasmap.geometry.mono.relpose import TooFewMatches, pnp_pose, relative_pose, triangulate
+from gasmap.geometry.mono.relpose import (TooFewMatches, initial_pair, pnp_pose, pose_from_pair, relative_pose,
+                                          triangulate)
 from gasmap.geometry.mono.stereo import consistency_count, plane_sweep
 from gasmap.geometry.predictor import Predictor, TrajectoryRefinement, WindowPrediction
 
@@ -105,8 +106,12 @@ class MonoMVSPredictor(Predictor):
         if self._matcher is None:
             m = self.mono
             self._matcher = get_matcher(m.features, m.max_keypoints, m.feature_long_side, m.match_threshold,
-                                        m.fallback)
+                                        m.fallback, **self._opencv_options())
         return self._matcher
+
+    def _opencv_options(self) -> dict:
+        m = self.mono
+        return {"ratio": m.match_ratio, "sift_contrast_threshold": m.sift_contrast_threshold, "root_sift": m.root_sift}
 
     def matchers(self):
         """The configured matcher, then (lazily) ``mono.retry_features`` for windows where the first
@@ -119,7 +124,7 @@ class MonoMVSPredictor(Predictor):
             from gasmap.errors import DependencyError
             try:
                 self._retry_matcher = get_matcher(m.retry_features, m.retry_max_keypoints, m.retry_long_side,
-                                                  m.match_threshold, "none")
+                                                  m.match_threshold, "none", **self._opencv_options())
             except DependencyError as exc:
                 log.warning("mono_mvs: retry matcher %s unavailable (%s)", m.retry_features, exc)
                 self._retry_matcher = False
@@ -283,8 +288,9 @@ class MonoMVSPredictor(Predictor):
         return inlier_pairs, rel, stats
 
     def _poses(self, frames, feats, pairs, K, refine_focal: bool):
-        """Initial poses (E for views 0-1, PnP for the rest), tracks, BA.  Returns poses n×4×4,
-        points P×3 (first camera frame), observations and info."""
+        """Initial poses (E for view 0 and its best-conditioned partner, :func:`initial_pair`; PnP for
+        the rest, or the scaled E pose of a registered neighbour where too few tracks reach a view),
+        tracks, BA.  Returns poses n×4×4, points P×3 (first camera frame), observations and info."""
         m = self.mono
         n = len(frames)
         inlier_pairs, rel, stats = self._pair_geometry(frames, feats, pairs, K)
@@ -297,8 +303,10 @@ class MonoMVSPredictor(Predictor):
         X = np.zeros((P, 3))
         have = np.zeros(P, bool)
         poses = np.tile(np.eye(4), (n, 1, 1))
-        poses[1] = rel[(0, 1)].cam_b_from_a
-        registered = [0, 1]
+        j0 = initial_pair(rel, m.init_parallax_px)
+        poses[j0] = rel[(0, j0)].cam_b_from_a
+        registered = [0, j0]
+        info_pose: list[str] = [] if j0 == 1 else [f"initial pair 0-{j0}"]
 
         def pixel(track_ids, v):
             lut = np.full(P, -1, np.int64)
@@ -319,11 +327,16 @@ class MonoMVSPredictor(Predictor):
                     have[cand[ok]] = True
 
         triangulate_new()
-        for v in range(2, n):
+        for v in [v for v in range(1, n) if v not in registered]:
             rows = pixel(np.arange(P), v)
             sel = np.nonzero(have & (rows >= 0))[0]
-            poses[v], _ = pnp_pose(X[sel], xy[rows[sel]], K, ransac_px=max(2.0, 2 * m.ransac_px),
-                                   min_inliers=m.min_inliers // 2, what=f"frame {frames[v].frame_id}")
+            try:
+                poses[v], _ = pnp_pose(X[sel], xy[rows[sel]], K, ransac_px=max(2.0, 2 * m.ransac_px),
+                                       min_inliers=m.min_inliers // 2, what=f"frame {frames[v].frame_id}")
+            except TooFewMatches as exc:
+                poses[v], u = self._pose_from_neighbour(v, registered, rel, poses, X[sel], xy[rows[sel]], K,
+                                                        f"{exc}; frame {frames[v].frame_id}")
+                info_pose.append(f"frame {frames[v].frame_id}: pose from pair {u}-{v} (PnP: {exc})")
             registered.append(v)
             triangulate_new()
 
@@ -336,6 +349,8 @@ class MonoMVSPredictor(Predictor):
         o_pt = remap[o_pt]
         X = X[used]
         info = {"pairs": stats, "tracks": int(len(used)), "inlier_pairs": inlier_pairs}
+        if info_pose:
+            info["pose_init"] = info_pose
         if len(X) > m.ba_max_points:
             # keep the best-constrained tracks (most views), evenly spread over the rest: BA time
             # grows with the points, the pose accuracy hardly does beyond a few hundred
@@ -373,6 +388,28 @@ class MonoMVSPredictor(Predictor):
         info["points"] = int(len(X))
         info["focal_px"] = float(f_est)
         return poses, X, {"view": o_view, "point": o_pt, "xy": o_xy}, info
+
+    def _pose_from_neighbour(self, v, registered, rel, poses, X, x, K, what):
+        """``cam_from_first`` of view ``v`` from the essential-matrix pose of its registered neighbour with
+        the most inliers, scaled by the points ``X`` seen at ``x`` (:func:`relpose.pose_from_pair`).  Its
+        pairs matched well, the views just hardly overlap all together: a failure here is a plain
+        PredictorFailure (another matcher would not change that, so no retry)."""
+        m = self.mono
+        cands = []
+        for u in registered:
+            if (u, v) in rel:
+                cands.append((int(rel[(u, v)].inliers.sum()), u, rel[(u, v)].cam_b_from_a))
+            elif (v, u) in rel:
+                cands.append((int(rel[(v, u)].inliers.sum()), u, np.linalg.inv(rel[(v, u)].cam_b_from_a)))
+        if not cands:
+            raise PredictorFailure(f"{what}: no registered view shares a relative pose with it")
+        _, u, v_from_u = max(cands, key=lambda c: c[0])
+        try:
+            T, _ = pose_from_pair(poses[u], v_from_u, X, x, K, ransac_px=max(2.0, 2 * m.ransac_px),
+                                  min_inliers=max(6, m.min_inliers // 4), what=what)
+        except TooFewMatches as exc:
+            raise PredictorFailure(f"views overlap only pairwise ({exc})") from None
+        return T, u
 
     def _window_ba(self, poses, X, o_view, o_pt, o_xy, K, refine_focal: bool) -> BAResult:
         """Window bundle adjustment: pycolmap's (Ceres, analytic Jacobians: ~20x faster than the SciPy

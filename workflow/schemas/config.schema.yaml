@@ -229,6 +229,18 @@ properties:
           match_threshold:
             type: number
             description: LightGlue match filter threshold
+          sift_contrast_threshold:
+            type: number
+            description: 'SIFT contrast threshold; the max_keypoints strongest are
+              kept (0.01: OpenCV''s 0.04 found ~400 keypoints on low-texture SUN3D
+              fragment-1, too few essential-matrix inliers without the retry)'
+          root_sift:
+            type: boolean
+            description: 'RootSIFT descriptors (L1-normalised, square-rooted) for
+              sift: more essential-matrix inliers'
+          match_ratio:
+            type: number
+            description: Lowe ratio test of the OpenCV matchers
           ransac_px:
             type: number
             description: essential-matrix RANSAC threshold (px, full res)
@@ -238,6 +250,10 @@ properties:
           min_inliers:
             type: integer
             description: fewer pose inliers -> PredictorFailure
+          init_parallax_px:
+            type: number
+            description: a window starts from the pair (0, j) with most E inliers
+              x min(1, parallax / this px)
           min_parallax_px:
             type: number
             description: median rotation-compensated flow below this (px) = pure rotation

@@ -86,16 +86,25 @@ def _resize_long_side(img: np.ndarray, long_side: int, multiple: int = 1) -> tup
 # OpenCV backends
 
 class OpenCVMatcher(FeatureMatcher):
-    """SIFT or ORB keypoints, brute-force matching with ratio test and mutual nearest neighbours."""
+    """SIFT or ORB keypoints, brute-force matching with ratio test and mutual nearest neighbours.
 
-    def __init__(self, kind: str, max_keypoints: int, long_side: int, ratio: float = 0.8):
+    SIFT keeps the ``max_keypoints`` strongest responses above a low ``contrast_threshold`` (0.01 rather
+    than OpenCV's 0.04, which found only ~400 keypoints on low-texture SUN3D fragment-1 frames, too few
+    for the essential matrix) and describes them as RootSIFT (``root_sift``: L1-normalised, square-rooted,
+    so that L2 distance is the Hellinger kernel; more E-matrix inliers on the same matches).  Float
+    descriptors are matched by one matrix product (exact L2, as ``cv2.BFMatcher``, ~5x less CPU than
+    its two knnMatch calls); binary ORB descriptors by ``cv2.BFMatcher`` with the Hamming norm."""
+
+    def __init__(self, kind: str, max_keypoints: int, long_side: int, ratio: float = 0.8,
+                 contrast_threshold: float = 0.04, root_sift: bool = False):
         if kind not in CLASSICAL:
             raise ConfigError(f"geometry.mono.features: unknown OpenCV feature {kind!r} (known: {CLASSICAL})")
         self.name = kind
         self.long_side = long_side
         self.ratio = ratio
+        self.root_sift = root_sift and kind == "sift"
         if kind == "sift":
-            self.detector = cv2.SIFT_create(nfeatures=max_keypoints)
+            self.detector = cv2.SIFT_create(nfeatures=max_keypoints, contrastThreshold=contrast_threshold)
             self.norm = cv2.NORM_L2
         else:
             self.detector = cv2.ORB_create(nfeatures=max_keypoints, scaleFactor=1.2, nlevels=8, fastThreshold=10)
@@ -111,11 +120,15 @@ class OpenCVMatcher(FeatureMatcher):
         xy[:, 0] = (xy[:, 0] + 0.5) / sx - 0.5
         xy[:, 1] = (xy[:, 1] + 0.5) / sy - 0.5
         scores = np.array([k.response for k in kps], dtype=np.float64)
+        if self.root_sift:
+            desc = np.sqrt(desc / (np.abs(desc).sum(axis=1, keepdims=True) + 1e-12)).astype(np.float32)
         return Features(xy, desc, scores, (rgb.shape[1], rgb.shape[0]))
 
     def match(self, a: Features, b: Features) -> Matches:
         if len(a.xy) < 2 or len(b.xy) < 2:
             return Matches(np.zeros((0, 2), np.int64), np.zeros(0))
+        if self.norm == cv2.NORM_L2:
+            return mutual_ratio_match(a.desc, b.desc, self.ratio)
         bf = cv2.BFMatcher(self.norm)
         ab = bf.knnMatch(a.desc, b.desc, k=2)
         ba = bf.knnMatch(b.desc, a.desc, k=1)
@@ -131,6 +144,37 @@ class OpenCVMatcher(FeatureMatcher):
         if not pairs:
             return Matches(np.zeros((0, 2), np.int64), np.zeros(0))
         return Matches(np.array(pairs, dtype=np.int64), np.array(scores))
+
+
+def mutual_ratio_match(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> Matches:
+    """Nearest neighbours in L2 of float descriptors (N×D, M×D, M >= 2) that pass Lowe's ratio test
+    (nearest < ``ratio`` × second nearest) and are mutual: what ``BFMatcher.knnMatch`` both ways gives,
+    from matrix products, ``|a-b|² = |a|² + |b|² - 2 a·b``.  Scores: ``1 - d1/d2``."""
+    A = np.ascontiguousarray(desc_a, np.float32)
+    B = np.ascontiguousarray(desc_b, np.float32)
+    na, nb = np.einsum("ij,ij->i", A, A), np.einsum("ij,ij->i", B, B)
+    rows = np.arange(len(A))
+    # along a row of a the |a|² term is constant: rank |b|² - 2 a·b (in place, one pass)
+    R = A @ B.T
+    R *= -2.0
+    R += nb[None, :]
+    j1 = np.argmin(R, axis=1)
+    d1 = R[rows, j1].copy()
+    R[rows, j1] = np.inf
+    d2 = np.min(R, axis=1)
+    # best a for every b from the transposed product, so that the minimum runs along rows (a
+    # column-wise argmin over R costs 3x the product)
+    C = B @ A.T
+    C *= -2.0
+    C += na[None, :]
+    back = np.argmin(C, axis=1)
+    del R, C
+    d1 = np.sqrt(np.maximum(d1 + na, 0.0))
+    d2 = np.sqrt(np.maximum(d2 + na, 0.0))
+    ok = (d1 < ratio * d2) & (back[j1] == rows)
+    idx = np.stack([rows[ok], j1[ok]], 1).astype(np.int64)
+    scores = (1.0 - d1[ok] / np.maximum(d2[ok], 1e-9)).astype(np.float64)
+    return Matches(idx.reshape(-1, 2), scores)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -242,11 +286,14 @@ class LightGlueMatcher(FeatureMatcher):
 
 
 def get_matcher(kind: str, max_keypoints: int = 1024, long_side: int = 480,
-                filter_threshold: float = 0.1, fallback: str = "sift") -> FeatureMatcher:
+                filter_threshold: float = 0.1, fallback: str = "sift", *, ratio: float = 0.8,
+                sift_contrast_threshold: float = 0.04, root_sift: bool = False) -> FeatureMatcher:
     """Build the feature backend ``kind``; a learned backend that cannot be loaded falls back to the
-    OpenCV ``fallback`` with a logged reason (``fallback="none"`` re-raises instead)."""
+    OpenCV ``fallback`` with a logged reason (``fallback="none"`` re-raises instead).  ``ratio``,
+    ``sift_contrast_threshold`` and ``root_sift`` configure the OpenCV backends (:class:`OpenCVMatcher`)."""
+    cv_opts = {"ratio": ratio, "contrast_threshold": sift_contrast_threshold, "root_sift": root_sift}
     if kind in CLASSICAL:
-        return OpenCVMatcher(kind, max_keypoints, long_side)
+        return OpenCVMatcher(kind, max_keypoints, long_side, **cv_opts)
     if kind not in LEARNED:
         raise ConfigError(f"geometry.mono.features: unknown backend {kind!r} (known: {', '.join(LEARNED + CLASSICAL)})")
     try:
@@ -255,4 +302,4 @@ def get_matcher(kind: str, max_keypoints: int = 1024, long_side: int = 480,
         if fallback == "none":
             raise
         log.warning("learned matcher %s unavailable (%s); falling back to OpenCV %s", kind, exc, fallback)
-        return OpenCVMatcher(fallback, max_keypoints, long_side)
+        return OpenCVMatcher(fallback, max_keypoints, long_side, **cv_opts)

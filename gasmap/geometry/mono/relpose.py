@@ -184,3 +184,51 @@ def pnp_pose(X: np.ndarray, x: np.ndarray, K: np.ndarray, *, ransac_px: float = 
     mask = np.zeros(len(X), bool)
     mask[idx] = True
     return make_T(cv2.Rodrigues(rvec)[0], tvec.ravel()), mask
+
+
+def pose_from_pair(cam_a_from_first: np.ndarray, cam_b_from_a: np.ndarray, X: np.ndarray, x_b: np.ndarray,
+                   K: np.ndarray, *, ransac_px: float = 2.0, min_inliers: int = 8,
+                   what: str = "frame") -> tuple[np.ndarray, np.ndarray]:
+    """``cam_b_from_first`` of view b from its essential-matrix pose relative to a registered view a
+    (``cam_b_from_a``, unit translation) and the scale of that translation fixed by a few 3D points.
+
+    The fallback of :func:`pnp_pose` where too few tracks reach view b for PnP (a window whose views
+    overlap pairwise but hardly all together): rotation and translation direction come from all the
+    pair's inliers; each 3D point ``X`` (first-camera frame) seen at ``x_b`` gives the scale ``s`` that
+    puts it on its ray, ``x̂ × (R Y + s t) = 0`` with ``Y`` the point in camera a (least squares in s),
+    and the median of those is kept when at least ``min_inliers`` points then reproject within
+    ``ransac_px``.  Returns ``(cam_b_from_first, inlier mask)``; raises TooFewMatches otherwise.
+    """
+    if len(X) < min_inliers:
+        raise TooFewMatches(f"{what}: too few 3D points in view to scale the pair pose ({len(X)} < {min_inliers})")
+    R, t = cam_b_from_a[:3, :3], cam_b_from_a[:3, 3]
+    Y = X @ cam_a_from_first[:3, :3].T + cam_a_from_first[:3, 3]
+    RY = Y @ R.T
+    rays = np.c_[x_b, np.ones(len(x_b))] @ np.linalg.inv(K).T
+    ct, cr = np.cross(rays, t), np.cross(rays, RY)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_pt = -np.sum(ct * cr, axis=1) / np.sum(ct * ct, axis=1)
+    s_pt = s_pt[np.isfinite(s_pt) & (s_pt > 0)]
+    if len(s_pt) < min_inliers:
+        raise TooFewMatches(f"{what}: too few points in front of the pair's cameras to scale its pose")
+    s = float(np.median(s_pt))
+    Z = RY + s * t
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (Z / Z[:, 2:3]) @ K.T
+    err = np.linalg.norm(uv[:, :2] - x_b, axis=1)
+    inl = (Z[:, 2] > 0) & (err < ransac_px)
+    if int(inl.sum()) < min_inliers:
+        raise TooFewMatches(f"{what}: scaled pair pose has {int(inl.sum())} of {len(X)} points within "
+                            f"{ransac_px} px (< {min_inliers})")
+    return make_T(R, s * t) @ cam_a_from_first, inl
+
+
+def initial_pair(rel: dict, init_parallax_px: float) -> int:
+    """The view ``j`` whose pair ``(0, j)`` starts a window's reconstruction: most essential-matrix inliers,
+    each weighted by ``min(1, parallax / init_parallax_px)`` (a small-parallax pair triangulates few,
+    noisy points: SUN3D fragment-1 had a first pair at 5 px and 61 inliers, the pair 0-2 at 38 px and
+    147).  ``rel``: ``{(i, j): TwoViewResult}``, with ``(0, 1)`` present."""
+    def score(j):
+        r = rel[(0, j)]
+        return float(r.inliers.sum()) * min(1.0, r.parallax_px / max(init_parallax_px, 1e-9))
+    return max(sorted(j for i, j in rel if i == 0), key=score)

@@ -1,0 +1,124 @@
+"""Tests of the monocular predictor's matching and pose start (gasmap/geometry/mono/features.py,
+relpose.initial_pair / pose_from_pair): hand-made descriptors and exactly projected scenes, plus the
+low-texture SUN3D fragment-1 window that needed the learned-matcher retry before.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+cv2 = pytest.importorskip("cv2")
+
+from gasmap.config import from_dict
+from gasmap.core.transforms import invert, make_T, rotation_angle_deg
+from gasmap.datasets import open_sequence
+from gasmap.geometry.config import GeometryConfig
+from gasmap.geometry.mono.features import OpenCVMatcher, mutual_ratio_match
+from gasmap.geometry.mono.relpose import TooFewMatches, TwoViewResult, initial_pair, pose_from_pair
+from gasmap.geometry.predictor import get_predictor
+
+
+def _bf_mutual_ratio(a: np.ndarray, b: np.ndarray, ratio: float) -> set:
+    """The reference: OpenCV brute force both ways, ratio test, mutual check."""
+    bf = cv2.BFMatcher(cv2.NORM_L2)
+    back = {m[0].queryIdx: m[0].trainIdx for m in bf.knnMatch(b, a, k=1)}
+    return {(m0.queryIdx, m0.trainIdx) for m0, m1 in bf.knnMatch(a, b, k=2)
+            if m0.distance < ratio * m1.distance and back[m0.trainIdx] == m0.queryIdx}
+
+
+def test_mutual_ratio_match_by_hand():
+    a = np.array([[0, 0], [10, 0], [5, 5]], np.float32)
+    b = np.array([[0, 1], [10, 1.5], [5.2, 5]], np.float32)
+    m = mutual_ratio_match(a, b, 0.8)
+    assert m.idx.tolist() == [[0, 0], [1, 1], [2, 2]]
+    # a[2]: nearest b[2] at 0.2, second b[1] at sqrt(5² + 3.5²) (b[0]: sqrt(41)); score 1 - d1/d2
+    assert m.scores[2] == pytest.approx(1 - 0.2 / np.sqrt(37.25), rel=1e-4)
+    # two equally near candidates fail the ratio test; a point that is not the mutual best is dropped
+    a2 = np.array([[0, 0], [0.1, 0]], np.float32)
+    b2 = np.array([[1, 0], [-1, 0], [0.12, 0]], np.float32)
+    assert mutual_ratio_match(a2, b2, 0.8).idx.tolist() == [[1, 2]]
+
+
+@pytest.mark.parametrize("ratio", [0.7, 0.8, 0.9])
+def test_mutual_ratio_match_equals_opencv_brute_force(ratio):
+    rng = np.random.default_rng(1)
+    base = rng.random((300, 128)).astype(np.float32)
+    a = base + 0.05 * rng.standard_normal(base.shape).astype(np.float32)
+    b = np.vstack([base[::2] + 0.05 * rng.standard_normal(base[::2].shape).astype(np.float32),
+                   rng.random((120, 128)).astype(np.float32)])
+    got = mutual_ratio_match(a, b, ratio)
+    ref = _bf_mutual_ratio(a, b, ratio)
+    assert len(ref) > 100 and set(map(tuple, got.idx.tolist())) == ref
+    assert np.all((got.scores >= 0) & (got.scores <= 1))
+
+
+def test_root_sift_descriptors_and_low_contrast_keypoints(sun3d_fragment):
+    rgb = cv2.cvtColor(cv2.imread(str(sun3d_fragment / "frame-003160.color.png")), cv2.COLOR_BGR2RGB)
+    root = OpenCVMatcher("sift", 2048, 640, contrast_threshold=0.01, root_sift=True).extract(rgb)
+    plain = OpenCVMatcher("sift", 2048, 640).extract(rgb)
+    assert np.allclose(np.linalg.norm(root.desc, axis=1), 1.0, atol=1e-4) and root.desc.min() >= 0
+    # the same keypoints; RootSIFT is a per-descriptor mapping of SIFT
+    assert len(root.xy) >= len(plain.xy)
+    assert len(root.xy) <= 2048 + 16    # OpenCV keeps ties of the last response
+
+
+def _scene(seed=0):
+    rng = np.random.default_rng(seed)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    X = np.c_[rng.uniform(-1.5, 1.5, 150), rng.uniform(-1, 1, 150), rng.uniform(2, 5, 150)]
+    Ta = make_T(cv2.Rodrigues(np.array([0.0, 0.05, 0.01]))[0], [-0.2, 0.02, 0.01])
+    Tb = make_T(cv2.Rodrigues(np.array([0.01, 0.09, 0.0]))[0], [-0.45, 0.03, 0.05])
+    pb = X @ Tb[:3, :3].T + Tb[:3, 3]
+    xb = pb[:, :2] / pb[:, 2:] * 500 + [320, 240]
+    return K, X, Ta, Tb, xb
+
+
+def test_pose_from_pair_recovers_the_scale_from_few_points():
+    K, X, Ta, Tb, xb = _scene()
+    b_from_a = Tb @ invert(Ta)
+    unit = b_from_a.copy()
+    unit[:3, 3] /= np.linalg.norm(unit[:3, 3])
+    # 12 points, 3 of them gross outliers
+    x = xb[:12].copy()
+    x[:3] += 40.0
+    T, inl = pose_from_pair(Ta, unit, X[:12], x, K, ransac_px=2.0, min_inliers=6)
+    assert np.allclose(T, Tb, atol=1e-9)
+    assert inl.tolist() == [False] * 3 + [True] * 9
+    with pytest.raises(TooFewMatches, match="too few 3D points"):
+        pose_from_pair(Ta, unit, X[:4], xb[:4], K, min_inliers=6)
+    with pytest.raises(TooFewMatches, match="within"):
+        pose_from_pair(Ta, unit, X[:12], xb[:12] + 30.0, K, min_inliers=6)
+
+
+def _two_view(inliers: int, parallax: float) -> TwoViewResult:
+    return TwoViewResult(np.eye(4), np.ones(inliers, bool), parallax, inliers)
+
+
+def test_initial_pair_prefers_parallax_and_inliers():
+    # SUN3D fragment-1 (frames 955, 965, 975): 0-1 has 61 inliers at 5.4 px, 0-2 has 147 at 38 px
+    assert initial_pair({(0, 1): _two_view(61, 5.37), (0, 2): _two_view(147, 38.2), (1, 2): _two_view(228, 20)},
+                        20.0) == 2
+    # both well conditioned: the one with more inliers; a tie keeps the consecutive pair
+    assert initial_pair({(0, 1): _two_view(300, 25.0), (0, 2): _two_view(200, 60.0)}, 20.0) == 1
+    assert initial_pair({(0, 1): _two_view(100, 30.0), (0, 2): _two_view(100, 30.0)}, 20.0) == 1
+    assert initial_pair({(0, 1): _two_view(100, 3.0)}, 20.0) == 1
+
+
+def test_sun3d_fragment1_low_texture_window_without_the_retry(shared_data):
+    """Fragment-1 frames 955/965/975 (stride 10): OpenCV's default SIFT (contrast 0.04) found ~400
+    keypoints, 29-33 E inliers in the first pair and a failed PnP, so the window needed DISK+LightGlue.
+    With low-contrast RootSIFT and the best-conditioned initial pair, SIFT alone places it; measured
+    rotation errors 0.4/0.5 deg against SUN3D's poses."""
+    path = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-1-rgbd-frames"
+    if not path.is_dir():
+        pytest.skip(f"{path} not found")
+    seq = open_sequence(path, "auto")
+    frames = [seq[i] for i in (20, 30, 40)]
+    conf = from_dict(GeometryConfig, {"mono": {"retry_features": "none", "global_ba": False}}, "geometry")
+    out = get_predictor("mono_mvs", conf).predict(frames, seq.intrinsics.K)
+    assert out.info["features"] == "sift" and "retried" not in out.info
+    for j in (1, 2):
+        gt = invert(frames[j].world_from_cam) @ frames[0].world_from_cam
+        assert rotation_angle_deg(gt[:3, :3].T @ out.cam_from_first[j][:3, :3]) < 1.5
+    assert all(r > 0.2 for r in out.info["valid_depth_ratio"])
