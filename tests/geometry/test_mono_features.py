@@ -122,3 +122,32 @@ def test_sun3d_fragment1_low_texture_window_without_the_retry(shared_data):
         gt = invert(frames[j].world_from_cam) @ frames[0].world_from_cam
         assert rotation_angle_deg(gt[:3, :3].T @ out.cam_from_first[j][:3, :3]) < 1.5
     assert all(r > 0.2 for r in out.info["valid_depth_ratio"])
+
+
+def test_plane_sweep_counts_only_the_sources_that_see_a_pixel():
+    """A fronto-parallel plane at z = 2 m: a source 0.08 m to the side sees it shifted by 6 px, one
+    0.5 m to the side by 37.5 px, so the reference's left ~40 columns fall outside that source (its
+    window of 7 px must fit too) and are matched against the first source alone."""
+    from gasmap.geometry.mono.stereo import plane_sweep
+    H, W, f, z = 120, 160, 150.0, 2.0
+    K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
+    rng = np.random.default_rng(4)
+    big = cv2.GaussianBlur(rng.random((H, W + 120)).astype(np.float32), (0, 0), 1.5)
+    big = (big - big.min()) / (big.max() - big.min())
+    ref = big[:, 80:80 + W]
+    srcs, Ts = [], []
+    for tx in (0.08, 0.5):
+        shift = f * tx / z
+        mx, my = np.meshgrid(np.arange(W, dtype=np.float32) + shift + 80, np.arange(H, dtype=np.float32))
+        srcs.append(cv2.remap(big, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT))
+        Ts.append(make_T(np.eye(3), [-tx, 0, 0]))
+    res = plane_sweep(ref, srcs, K, Ts, 1.0, 5.0, num_planes=48, window=7, aggregation=3)
+    inner = res.depth[10:-10] > 0
+    assert inner[:, 50:-10].mean() > 0.95 and inner[:, 10:30].mean() > 0.9
+    d = res.depth[10:-10, 10:-10]
+    assert abs(np.median(d[d > 0]) - z) / z < 0.01
+    # columns u with u - 37.5 inside [3, W - 4] are seen by both sources (a margin of 2 px for the
+    # parabola's sub-plane offset), the others by the first only
+    n = res.n_sources[10:-10]
+    assert np.all(n[:, 44:-10][inner[:, 44:-10]] == 2)
+    assert np.all(n[:, 10:38][inner[:, 10:38]] == 1)

@@ -1,9 +1,11 @@
-"""Multi-view plane-sweep stereo (CPU: OpenCV remap/box filters, fused numexpr algebra; OpenCV remap
-for the check too) and a multi-view consistency check.
+"""Multi-view plane-sweep stereo (CPU: OpenCV perspective warps and box filters, fused numexpr algebra;
+OpenCV remap for the check) and a multi-view consistency check.
 
 For a reference view and its window neighbours, fronto-parallel planes are swept at depths sampled
 uniformly in inverse depth; every source image is warped onto each plane by the plane-induced
-homography (bilinear ``cv2.remap``, one call per plane), the photometric cost is ``1 - ZNCC`` over a square window,
+homography (bilinear ``cv2.warpPerspective``, one call per plane, and one nearest-neighbour warp of
+the image's margin mask for the pixels the source sees: no per-pixel coordinate volumes), the
+photometric cost is ``1 - ZNCC`` over a square window,
 costs of the sources are averaged where valid, aggregated with a box filter, and the depth is the
 winner-take-all plane refined by a parabola through the cost of its neighbours.  Depth maps of all
 views are then checked against each other (reprojection of depth into the neighbours); the number of
@@ -68,35 +70,36 @@ def plane_sweep(ref: np.ndarray, sources: list[np.ndarray], K: np.ndarray, src_f
     r = window // 2
     Kinv = np.linalg.inv(K)
     inv_d = np.linspace(1.0 / depth_min, 1.0 / depth_max, D)
-    dd = (1.0 / inv_d).astype(np.float32)[:, None, None]                      # D×1×1
     ref = np.ascontiguousarray(ref, dtype=np.float32)
     mI = _box(ref, window)
     varI = np.maximum(_box(ref * ref, window) - mI * mI, 0)
     textured = varI > min_texture ** 2
     I3, mI3, sdI3 = ref[..., None], mI[..., None], np.sqrt(varI)[..., None]   # H×W×1
     vs, us = np.mgrid[0:H, 0:W].astype(np.float64)
-    rays = np.stack([us, vs, np.ones_like(us)], -1) @ Kinv.T                  # H×W×3
     t2 = np.float32(min_texture ** 2)
 
     cost_sum = np.zeros((H, W, D), np.float32)
     cost_n = np.zeros((H, W, D), np.float32)
+    # pixels whose window lies inside a source image: warped (nearest) with each plane's homography
+    margin = np.zeros((H, W), np.uint8)
+    margin[r:H - r, r:W - r] = 1
+    corners = np.array([[0, 0, 1], [W - 1, 0, 1], [0, H - 1, 1], [W - 1, H - 1, 1]], np.float64)
     for src, T in zip(sources, src_from_ref):
         src = np.ascontiguousarray(src, dtype=np.float32)
-        A = (rays @ (K @ T[:3, :3]).T).astype(np.float32)
-        b = (K @ T[:3, 3]).astype(np.float32)
-        loc = {"d": dd, "a0": A[None, :, :, 0], "a1": A[None, :, :, 1], "a2": A[None, :, :, 2],
-               "b0": b[0], "b1": b[1], "b2": b[2], "lo": np.float32(r), "hu": np.float32(W - 1 - r),
-               "hv": np.float32(H - 1 - r)}
-        # x_src(d) ~ d·K R K⁻¹ x + K t : the homography of the fronto-parallel plane at depth d
-        u = _evaluate("(d*a0 + b0) / (d*a2 + b2)", loc)                       # D×H×W
-        v = _evaluate("(d*a1 + b1) / (d*a2 + b2)", loc)
-        loc.update(u=u, v=v)
-        inside = _evaluate("(d*a2 + b2 > 1e-6) & (u >= lo) & (u <= hu) & (v >= lo) & (v <= hv)", loc)
-        inside = np.ascontiguousarray(inside.transpose(1, 2, 0))             # H×W×D
+        A = K @ T[:3, :3] @ Kinv
+        b = K @ T[:3, 3]
         Sw = np.empty((H, W, D), np.float32)
-        for k in range(D):   # one remap per plane (not per pixel)
-            Sw[:, :, k] = cv2.remap(src, u[k], v[k], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        del u, v
+        inside = np.empty((H, W, D), bool)
+        for k in range(D):   # one warp per plane (not per pixel)
+            # x_src ~ d·K R K⁻¹ x + K t ~ (K R K⁻¹ + K t e3ᵀ / d) x : the fronto-parallel plane's homography
+            Hk = A + np.outer(b, [0.0, 0.0, inv_d[k]])
+            Sw[:, :, k] = cv2.warpPerspective(src, Hk, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                              borderMode=cv2.BORDER_REPLICATE)
+            ins = cv2.warpPerspective(margin, Hk, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                      borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+            if (corners @ Hk[2] <= 1e-6).any():    # part of the plane behind the source camera (rare)
+                ins &= np.stack([us, vs, np.ones_like(us)], -1) @ Hk[2] > 1e-6
+            inside[:, :, k] = ins
         mS = _box(Sw, window)
         mS2 = _box(_evaluate("Sw*Sw", {"Sw": Sw}), window)
         mIS = _box(_evaluate("Sw*I", {"Sw": Sw, "I": I3}), window)
