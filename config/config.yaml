@@ -118,6 +118,7 @@ geometry:
     edge_floor_rel: 0.02  # relative depth jumps up to this are smooth surface (confidence 1): conf_percentile then cuts edges only
     edge_rel: 0.05  # confidence = exp(-(relative depth gradient) / edge_rel): depth edges get low confidence
   loop:
+    background: true  # metric predictors (rgbd): search and verify loops in a background process while the front end runs (same loops; the work moves to the second core)
     min_gap: 15  # only keyframes at least this many keyframes apart
     radius_m: 1.5  # proximity: candidates within this camera-centre distance (current estimate)
     min_similarity: 0.6  # appearance: cosine similarity of the global descriptors needed (with proximity: either)
@@ -127,6 +128,7 @@ geometry:
     max_graph_nodes: 300  # optimise the pose graph on at most this many anchor keyframes (Open3D's solver is dense: memory grows with the square of the node count); the others follow their anchor
     orb_features: 1000  # ORB keypoints per keyframe for verification
     min_inliers: 25  # 3D-3D RANSAC inliers needed to accept a loop
+    max_correction_deg: 30.0  # reject a verified loop whose rotation disagrees with the trajectory by more than this (more than drift can explain: a symmetric room or repeated texture matched the wrong way)
     ransac_threshold_m: 0.04  # RANSAC inlier distance (3D)
     icp_min_fitness: 0.35  # ICP fitness needed to accept a loop
     max_correspondence_m: 0.05  # correspondence distance of the loop ICP and of the global optimisation

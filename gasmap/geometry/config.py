@@ -219,6 +219,9 @@ class LoopConfig:
                 "memory grows with the square of the node count); the others follow their anchor"})
     orb_features: int = field(default=1000, metadata={"help": "ORB keypoints per keyframe for verification"})
     min_inliers: int = field(default=25, metadata={"help": "3D-3D RANSAC inliers needed to accept a loop"})
+    max_correction_deg: float = field(default=30.0, metadata={
+        "help": "reject a verified loop whose rotation disagrees with the trajectory by more than this (more than "
+                "drift can explain: a symmetric room or repeated texture matched the wrong way)"})
     ransac_threshold_m: float = field(default=0.04, metadata={"help": "RANSAC inlier distance (3D)"})
     icp_min_fitness: float = field(default=0.35, metadata={"help": "ICP fitness needed to accept a loop"})
     max_correspondence_m: float = field(default=0.05, metadata={

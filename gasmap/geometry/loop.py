@@ -12,7 +12,7 @@ Pose graph (Open3D :class:`~open3d.pipelines.registration.PoseGraph`):
   are similar (cosine >= ``loop.min_similarity``) or whose current camera centres are within
   ``loop.radius_m``; the most similar ``loop.max_candidates`` per keyframe are verified geometrically:
   ORB matches (Lowe ratio test) lifted to 3D with the keyframes' depth, RANSAC on the 3D-3D
-  correspondences (Open3D ``registration_ransac_based_on_correspondence``, >= ``loop.min_inliers``), then
+  correspondences (:func:`rigid_ransac`, deterministic, >= ``loop.min_inliers``), then
   dense refinement with the front end's RGB-D odometry (hybrid photometric + geometric, initialised by
   RANSAC; it must stay within a few RANSAC thresholds of the RANSAC pose) and a geometric ICP-fitness check
   of the two depth maps at the refined pose (``evaluate_registration`` >= ``loop.icp_min_fitness``).  We
@@ -38,11 +38,12 @@ from __future__ import annotations
 import logging
 import re
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from gasmap.core.camera import backproject, lift_keypoints
-from gasmap.core.transforms import invert
+from gasmap.core.transforms import invert, rotation_angle_deg
 from gasmap.io import read_keyframe
 
 log = logging.getLogger(__name__)
@@ -93,14 +94,75 @@ def _cloud(depth, K, voxel):
     return pcd
 
 
+def rigid_ransac(src: np.ndarray, dst: np.ndarray, threshold: float, seed: int = 0, max_iterations: int = 10000,
+                 confidence: float = 0.999, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid ``dst ≈ R·src + t`` from putative 3D-3D correspondences by RANSAC on minimal 3-point samples.
+
+    Hypotheses are drawn and scored in batches (batched Kabsch via one SVD of B 3×3 matrices, inliers of
+    all B at once); the best (most inliers, then the lower inlier residual) is refitted on its inliers
+    (Umeyama, no scale).  Stops when ``confidence`` says an all-inlier sample has been drawn or after
+    ``max_iterations`` hypotheses.  Deterministic for a ``seed`` and independent of thread counts (Open3D's
+    ``registration_ransac_based_on_correspondence`` is neither across OpenMP thread counts, which made
+    loop verification depend on the machine).  Returns ``(T 4×4, inlier mask)``."""
+    from gasmap.core.transforms import umeyama
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    n = len(src)
+    T = np.eye(4)
+    if n < 3:
+        return T, np.zeros(n, bool)
+    rng = np.random.default_rng(seed)
+    thr2 = float(threshold) ** 2
+    best = (-1, np.inf, None, None)   # (inliers, residual, R, t)
+    needed, drawn = max_iterations, 0
+    while drawn < min(needed, max_iterations):
+        idx = rng.integers(0, n, size=(batch, 3))
+        ok = (idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])
+        drawn += batch
+        a, b = src[idx[ok]], dst[idx[ok]]                          # B×3×3
+        # a sample must be congruent (pairwise distances preserved within the threshold) and not collinear
+        da = np.linalg.norm(a[:, [0, 0, 1]] - a[:, [1, 2, 2]], axis=2)
+        db = np.linalg.norm(b[:, [0, 0, 1]] - b[:, [1, 2, 2]], axis=2)
+        area = np.linalg.norm(np.cross(a[:, 1] - a[:, 0], a[:, 2] - a[:, 0]), axis=1)
+        good = (np.abs(da - db) < threshold).all(1) & (area > 1e-6)
+        a, b = a[good], b[good]
+        if not len(a):
+            continue
+        ca, cb = a.mean(1, keepdims=True), b.mean(1, keepdims=True)
+        H = np.einsum("bki,bkj->bij", b - cb, a - ca)
+        U, _, Vt = np.linalg.svd(H)
+        d = np.sign(np.linalg.det(U @ Vt))
+        U[:, :, 2] *= d[:, None]
+        R = U @ Vt                                                   # B×3×3, det +1
+        t = cb[:, 0] - np.einsum("bij,bj->bi", R, ca[:, 0])
+        r2 = ((np.einsum("bij,nj->bni", R, src) + t[:, None] - dst[None]) ** 2).sum(2)   # B×n
+        inl = r2 < thr2
+        cnt = inl.sum(1)
+        res = np.where(inl, r2, 0).sum(1) / np.maximum(cnt, 1)
+        j = int(np.lexsort((res, -cnt))[0])
+        if (cnt[j], -res[j]) > (best[0], -best[1]):
+            best = (int(cnt[j]), float(res[j]), R[j], t[j])
+            w = best[0] / n
+            needed = (int(np.ceil(np.log(1 - confidence) / np.log(max(1 - w ** 3, 1e-12)))) if w < 1 else 0)
+    if best[2] is None:
+        return T, np.zeros(n, bool)
+    R, t = best[2], best[3]
+    inl = ((src @ R.T + t - dst) ** 2).sum(1) < thr2
+    if inl.sum() >= 3:
+        _, R2, t2 = umeyama(src[inl], dst[inl], with_scale=False)
+        inl2 = ((src @ R2.T + t2 - dst) ** 2).sum(1) < thr2
+        if inl2.sum() >= inl.sum():
+            R, t, inl = R2, t2, inl2
+    T[:3, :3], T[:3, 3] = R, t
+    return T, inl
+
+
 def feature_ransac(color_s, depth_s, K_s, color_t, depth_t, K_t, conf, seed: int = 0):
     """Relative pose ``cam_t_from_cam_s`` from ORB matches lifted to 3D with depth and RANSAC.
 
     Returns ``(T 4×4, inliers, "")`` or ``(None, 0, reason)``.  Used to verify loops and to initialise
     wide-baseline RGB-D odometry (dense odometry only converges from a nearby start)."""
     import cv2
-    import open3d as o3d
-    reg = o3d.pipelines.registration
     lc = conf.loop
     kps_s, des_s = _orb(color_s, lc.orb_features)
     kps_t, des_t = _orb(color_t, lc.orb_features)
@@ -115,18 +177,9 @@ def feature_ransac(color_s, depth_s, K_s, color_t, depth_t, K_t, conf, seed: int
     pairs = [(m[0].queryIdx, m[0].trainIdx) for m in knn if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
     if len(pairs) < lc.min_inliers:
         return None, 0, f"{len(pairs)} ORB matches < {lc.min_inliers}"
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p_s))
-    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p_t))
-    corres = o3d.utility.Vector2iVector(np.array(pairs, dtype=np.int32))
-    o3d.utility.random.seed(seed)
-    ransac = reg.registration_ransac_based_on_correspondence(
-        src, tgt, corres, lc.ransac_threshold_m, reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnDistance(lc.ransac_threshold_m)],
-        reg.RANSACConvergenceCriteria(10000, 0.999))
-    T0 = np.asarray(ransac.transformation)
-    d = np.asarray(src.transform(T0).points)
-    inliers = int((np.linalg.norm(d[[a for a, _ in pairs]] - p_t[[b for _, b in pairs]], axis=1)
-                   < lc.ransac_threshold_m).sum())
+    pairs = np.array(pairs, dtype=np.int64)
+    T0, inl = rigid_ransac(p_s[pairs[:, 0]], p_t[pairs[:, 1]], lc.ransac_threshold_m, seed=seed)
+    inliers = int(inl.sum())
     if inliers < lc.min_inliers:
         return None, inliers, f"{inliers} RANSAC inliers < {lc.min_inliers}"
     return T0, inliers, ""
@@ -146,7 +199,6 @@ def verify_pair(kf_source, kf_target, conf, voxel_m: float = 0.025, seed: int = 
         return None, reason
     # dense refinement with the front end's own RGB-D odometry (hybrid photometric + geometric), which on
     # SUN3D is more accurate than geometric ICP; initialised by RANSAC
-    from gasmap.core.transforms import rotation_angle_deg
     from gasmap.errors import PredictorFailure
     from gasmap.geometry.rgbd import make_rgbd_image, odometry, odometry_information, scaled_K
     s_ = conf.rgbd.odometry_scale
@@ -171,24 +223,24 @@ def verify_pair(kf_source, kf_target, conf, voxel_m: float = 0.025, seed: int = 
     return LoopEdge(kf_source.kf, kf_target.kf, T, info, inliers, float(ev.fitness), 0.0), ""
 
 
-def find_candidates(centres: np.ndarray, descriptors: np.ndarray, segments: np.ndarray, conf) -> list[tuple[int, int, float]]:
-    """Loop candidates ``(older, newer, similarity)`` from appearance and proximity (see module docstring)."""
+def candidates_of(k: int, centres: np.ndarray, descriptors: np.ndarray, segments: np.ndarray,
+                  conf) -> list[tuple[int, int, float]]:
+    """Loop candidates ``(older, k, similarity)`` of keyframe ``k`` among the keyframes before it (only
+    rows ``<= k`` of the arrays are read), most similar first (see the module docstring)."""
     lc = conf.loop
-    n = len(centres)
-    out = []
-    if n <= lc.min_gap:
-        return out
-    for k in range(lc.min_gap, n):
-        j = np.arange(0, k - lc.min_gap + 1)
-        sim = descriptors[j] @ descriptors[k]      # one row at a time: memory linear in n
-        close = (np.linalg.norm(centres[j] - centres[k], axis=1) <= lc.radius_m) & (segments[j] == segments[k])
-        ok = np.flatnonzero(close | (sim >= lc.min_similarity))
-        if not len(ok):
-            continue
-        order = ok[np.argsort(-sim[ok])][:lc.max_candidates]
-        for jj in order:
-            out.append((int(j[jj]), int(k), float(sim[jj])))
-    return out
+    if k < lc.min_gap:
+        return []
+    j = np.arange(0, k - lc.min_gap + 1)
+    sim = descriptors[j] @ descriptors[k]      # one row at a time: memory linear in n
+    close = (np.linalg.norm(centres[j] - centres[k], axis=1) <= lc.radius_m) & (segments[j] == segments[k])
+    ok = np.flatnonzero(close | (sim >= lc.min_similarity))
+    order = ok[np.argsort(-sim[ok])][:lc.max_candidates]
+    return [(int(j[jj]), int(k), float(sim[jj])) for jj in order]
+
+
+def find_candidates(centres: np.ndarray, descriptors: np.ndarray, segments: np.ndarray, conf) -> list[tuple[int, int, float]]:
+    """Loop candidates ``(older, newer, similarity)`` of every keyframe, in verification order."""
+    return [c for k in range(len(centres)) for c in candidates_of(k, centres, descriptors, segments, conf)]
 
 
 def build_pose_graph(world_from_cam: np.ndarray, odometry_edges: list[dict], loop_edges: list[LoopEdge],
@@ -282,61 +334,225 @@ def optimise_anchored(poses: np.ndarray, edges: list[dict], loops: list[LoopEdge
     return out, kept
 
 
-def close_loops(keyframes, odometry_edges: list[dict], descriptors: np.ndarray, conf) -> tuple[np.ndarray, dict]:
+class LoopSearch:
+    """Loop detection and verification, one keyframe at a time in placement order.
+
+    :meth:`add` takes a keyframe (its store path, ``world_from_cam``, segment, global descriptor) and the
+    front end's odometry edges that end at it; it finds the keyframe's candidates among the older ones
+    (:func:`candidates_of`) and verifies them at once (:func:`verify_pair`), with the same order and the
+    same ``loop.skip_after_loop`` / ``loop.max_loops`` rules as a search over the finished trajectory, so
+    feeding it during the front end (:class:`LoopWorker`) or afterwards gives the same loops.  With
+    ``edge_information`` the odometry edges' information matrices are computed as the edges arrive
+    (the background worker: its core is otherwise idle); else :meth:`edge_information` computes them
+    when a loop needs the pose graph."""
+
+    def __init__(self, conf, edge_information: bool = False):
+        self.conf = conf
+        self.eager = bool(edge_information)
+        self.paths: list = []
+        self._poses: list[np.ndarray] = []
+        self._centres: list[np.ndarray] = []
+        self._desc: list[np.ndarray] = []
+        self._segs: list[int] = []
+        self.loops: list[LoopEdge] = []
+        self.info = {"loop_candidates": 0, "loop_verified": 0, "loop_rejections": {}}
+        self.edges: list[dict] = []
+        self.edge_infos: dict[tuple[int, int], np.ndarray] = {}
+        self._last_accept = -10 ** 9
+        self._kfs: dict[int, object] = {}
+        self._imgs: dict[int, tuple] = {}
+
+    def _keyframe(self, i: int):
+        if i not in self._kfs:
+            if len(self._kfs) > 8:
+                self._kfs.pop(next(iter(self._kfs)))
+            self._kfs[i] = read_keyframe(self.paths[i])
+        return self._kfs[i]
+
+    def add(self, path, world_from_cam, segment: int, descriptor: np.ndarray, edges=()) -> None:
+        k = len(self.paths)
+        self.paths.append(path)
+        self._poses.append(np.asarray(world_from_cam, dtype=np.float64))
+        self._centres.append(self._poses[-1][:3, 3])
+        self._desc.append(np.asarray(descriptor, dtype=np.float32))
+        self._segs.append(int(segment))
+        self.edges.extend(edges)
+        if self.eager:
+            for e in edges:
+                self._edge_information(e)
+        cands = candidates_of(k, np.stack(self._centres), np.stack(self._desc), np.array(self._segs), self.conf)
+        self.info["loop_candidates"] += len(cands)
+        for j, _, sim in cands:
+            if k - self._last_accept < self.conf.loop.skip_after_loop and k != self._last_accept:
+                continue
+            if len(self.loops) >= self.conf.loop.max_loops:
+                break
+            edge, reason = verify_pair(self._keyframe(j), self._keyframe(k), self.conf)
+            if edge is not None and self._segs[j] == self._segs[k]:
+                # a loop corrects drift; one that turns the camera by more than drift can (symmetric rooms,
+                # repeated texture) is a false match, whatever its inliers
+                D = invert(invert(self._poses[k]) @ self._poses[j]) @ edge.target_from_source
+                turn = rotation_angle_deg(D[:3, :3])
+                if turn > self.conf.loop.max_correction_deg:
+                    edge, reason = None, (f"disagrees with the trajectory by {turn:.0f} deg > "
+                                          f"loop.max_correction_deg")
+            if edge is None:
+                key = re.sub(r"[0-9]+(?:\.[0-9]+)?", "N", reason)
+                self.info["loop_rejections"][key] = self.info["loop_rejections"].get(key, 0) + 1
+                continue
+            edge.similarity = sim
+            self.loops.append(edge)
+            self._last_accept = k
+        self.info["loop_verified"] = len(self.loops)
+
+    def _edge_information(self, e: dict) -> np.ndarray:
+        """Information matrix of an odometry edge with the loop edges' estimator (depth correspondences), so
+        that the two kinds of edges are weighted consistently."""
+        from gasmap.geometry.rgbd import make_rgbd_image, odometry_information, scaled_K
+        key = (int(e["source"]), int(e["target"]))
+        if key in self.edge_infos:
+            return self.edge_infos[key]
+        conf = self.conf
+        for i in key:
+            if i not in self._imgs:
+                if len(self._imgs) > 2 * conf.window + 2:
+                    self._imgs.pop(next(iter(self._imgs)))
+                k_ = self._keyframe(i)
+                H, W = k_.depth_m.shape
+                self._imgs[i] = (make_rgbd_image(k_.color, k_.depth_m, conf.rgbd.odometry_scale),
+                                 scaled_K(k_.K, W, H, conf.rgbd.odometry_scale))
+        (img_s, Ko), (img_t, _) = self._imgs[key[0]], self._imgs[key[1]]
+        self.edge_infos[key] = odometry_information(img_s, img_t, Ko, e["target_from_source"],
+                                                    conf.rgbd.depth_outlier_trunc_m, conf.max_depth_m)
+        return self.edge_infos[key]
+
+    def edge_information(self) -> list[dict]:
+        """The odometry edges with their ``information``."""
+        return [dict(e, information=self._edge_information(e)) for e in self.edges]
+
+    def result(self) -> tuple[list[LoopEdge], dict, dict]:
+        """``(loops, info, edge information by (source, target))``: what the pose graph needs (picklable)."""
+        if self.loops and not self.eager:
+            self.edge_information()
+        return self.loops, self.info, self.edge_infos
+
+
+def _worker_main(conf, inbox, outbox) -> None:
+    """Body of the :class:`LoopWorker` process."""
+    import traceback
+    try:
+        search = LoopSearch(conf, edge_information=True)
+        while True:
+            msg = inbox.get()
+            if msg is None:
+                break
+            search.add(*msg)
+        outbox.put(("ok", search.result()))
+    except BaseException:   # reported to the parent, which falls back to the in-process search
+        outbox.put(("error", traceback.format_exc()))
+
+
+class LoopWorker:
+    """:class:`LoopSearch` in a background process fed while the front end runs (``loop.background``).
+
+    Loop verification (ORB RANSAC, dense refinement, ICP check) and the odometry edges' information
+    matrices then run on the second core, overlapping the front end, as SLAM systems run loop closing in
+    their own thread (a process here: Open3D holds the GIL).  Only for metric predictors, whose keyframe
+    poses and depth are final when placed; up-to-scale ones are bundle-adjusted after the front end and
+    searched afterwards.  The process is started (``spawn``, Open3D on one thread) once the sequence is
+    long enough to hold a candidate, so short sequences never pay for it; any failure in it is logged and
+    the search re-run in-process.  Same loops as the in-process search (``tests/geometry/test_loop.py``)."""
+
+    def __init__(self, conf):
+        self.conf = conf
+        self._queued: list[tuple] = []
+        self._proc = None
+        self._start_at = max(conf.loop.min_gap // 2, 1)
+
+    def add(self, path, world_from_cam, segment: int, descriptor: np.ndarray, edges=()) -> None:
+        msg = (Path(path), np.asarray(world_from_cam, dtype=np.float64), int(segment), np.asarray(descriptor),
+               [dict(e) for e in edges])
+        self._queued.append(msg)
+        if self._proc is not None:
+            self._inbox.put(msg)
+        elif len(self._queued) >= self._start_at:
+            self._start()   # sends everything queued so far
+
+    def _start(self) -> None:
+        import multiprocessing as mp
+        import os
+        ctx = mp.get_context("spawn")
+        self._inbox, self._outbox = ctx.Queue(), ctx.Queue()
+        env_before = os.environ.get("OMP_NUM_THREADS")
+        os.environ["OMP_NUM_THREADS"] = "1"   # inherited by the spawned child only at its start
+        try:
+            self._proc = ctx.Process(target=_worker_main, args=(self.conf, self._inbox, self._outbox),
+                                     name="gasmap-loop-closure", daemon=True)
+            self._proc.start()
+        finally:
+            if env_before is None:
+                os.environ.pop("OMP_NUM_THREADS", None)
+            else:
+                os.environ["OMP_NUM_THREADS"] = env_before
+        for msg in self._queued:
+            self._inbox.put(msg)
+
+    def result(self) -> tuple[list[LoopEdge], dict, dict]:
+        """Wait for the worker (or search in-process when it never started or failed)."""
+        if self._proc is not None:
+            self._inbox.put(None)
+            status, payload = "error", "the loop-closure worker exited without a result"
+            try:
+                while True:
+                    try:
+                        status, payload = self._outbox.get(timeout=5.0)
+                        break
+                    except Exception:   # queue.Empty: still working, unless it died
+                        if not self._proc.is_alive():
+                            break
+            finally:
+                self._proc.join(timeout=30)
+                if self._proc.is_alive():
+                    self._proc.kill()
+            if status == "ok":
+                return payload
+            log.warning("loop-closure worker failed; searching in-process instead:\n%s", payload)
+        search = LoopSearch(self.conf)
+        for msg in self._queued:
+            search.add(*msg)
+        return search.result()
+
+
+def close_loops(keyframes, odometry_edges: list[dict], descriptors: np.ndarray, conf,
+                found: tuple[list[LoopEdge], dict, dict] | None = None) -> tuple[np.ndarray, dict]:
     """Detect and verify loops among ``keyframes`` (engine KeyframeRecords with ``path`` to the store),
     then optimise the pose graph.  Returns ``(world_from_cam N×4×4 refined, info)``.
 
-    Odometry edges get information matrices from their point clouds (computed here, from the store)."""
+    ``found``: the result of a :class:`LoopWorker` / :class:`LoopSearch` already fed with these keyframes
+    during the front end; without it the search runs here.  Odometry edges get information matrices
+    from their depth correspondences (the loop edges' estimator)."""
     poses = np.stack([k.world_from_cam for k in keyframes])
     segments = np.array([k.segment for k in keyframes])
-    info = {"loop_candidates": 0, "loop_verified": 0, "loop_kept": 0, "loop_rejections": {}}
-    cands = find_candidates(poses[:, :3, 3], descriptors, segments, conf)
-    info["loop_candidates"] = len(cands)
-    loops: list[LoopEdge] = []
-    cache: dict[int, object] = {}
-
-    def kf(i):
-        if i not in cache:
-            if len(cache) > 8:
-                cache.pop(next(iter(cache)))
-            cache[i] = read_keyframe(keyframes[i].path)
-        return cache[i]
-
-    last_accept = -10 ** 9
-    for j, k, sim in cands:
-        if k - last_accept < conf.loop.skip_after_loop and k != last_accept:
-            continue
-        if len(loops) >= conf.loop.max_loops:
-            break
-        edge, reason = verify_pair(kf(j), kf(k), conf)
-        if edge is None:
-            key = re.sub(r"[0-9.]+", "N", reason)
-            info["loop_rejections"][key] = info["loop_rejections"].get(key, 0) + 1
-            continue
-        edge.similarity = sim
-        loops.append(edge)
-        last_accept = k
-    info["loop_verified"] = len(loops)
+    if found is None:
+        search = LoopSearch(conf)
+        by_target: dict[int, list[dict]] = {}
+        for e in odometry_edges:
+            by_target.setdefault(int(e["target"]), []).append(e)
+        for i, k in enumerate(keyframes):
+            search.add(k.path, poses[i], segments[i], descriptors[i], by_target.get(i, []))
+        found = search.result()
+    loops, search_info, edge_infos = found
+    info = {**search_info, "loop_kept": 0}
     if not loops:
         return poses, info
-    # odometry information with the same estimator as the loop edges (depth correspondences), so that
-    # the two kinds of edges are weighted consistently
-    from gasmap.geometry.rgbd import make_rgbd_image, odometry_information, scaled_K
-    edges = []
-    imgs: dict[int, tuple] = {}
-    for e in odometry_edges:
-        for i in (e["source"], e["target"]):
-            if i not in imgs:
-                if len(imgs) > 2 * conf.window + 2:
-                    imgs.pop(next(iter(imgs)))
-                k_ = read_keyframe(keyframes[i].path)
-                H, W = k_.depth_m.shape
-                imgs[i] = (make_rgbd_image(k_.color, k_.depth_m, conf.rgbd.odometry_scale),
-                           scaled_K(k_.K, W, H, conf.rgbd.odometry_scale))
-        (img_s, Ko), (img_t, _) = imgs[e["source"]], imgs[e["target"]]
-        inf = odometry_information(img_s, img_t, Ko, e["target_from_source"], conf.rgbd.depth_outlier_trunc_m,
-                                   conf.max_depth_m)
-        edges.append(dict(e, information=inf))
+    missing = [e for e in odometry_edges if (int(e["source"]), int(e["target"])) not in edge_infos]
+    if missing:   # an edge the worker was never sent: compute it here
+        search = LoopSearch(conf)
+        search.paths = [k.path for k in keyframes]
+        search.edges = missing
+        edge_infos = {**edge_infos, **{(int(e["source"]), int(e["target"])): e["information"]
+                                       for e in search.edge_information()}}
+    edges = [dict(e, information=edge_infos[(int(e["source"]), int(e["target"]))]) for e in odometry_edges]
     refined, kept = optimise_anchored(poses, edges, loops, segments, conf)
     info["loop_kept"] = kept
     info["loops"] = [{"source": l.source, "target": l.target, "inliers": l.inliers, "fitness": l.fitness,

@@ -200,7 +200,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
     """Run the geometry stage on the frames of ``frames_csv``; returns ``out``."""
     from gasmap.geometry.engine import TripletEngine, write_windows_csv
     from gasmap.geometry.fusion import fuse
-    from gasmap.geometry.loop import close_loops, global_descriptor
+    from gasmap.geometry.loop import LoopWorker, close_loops, global_descriptor
     from gasmap.geometry.predictor import get_predictor
     from gasmap.config import to_dict
     from gasmap.subsample import read_frames_csv
@@ -226,8 +226,19 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
     with staged_dir(out) as tmp:
         work = tmp / "_work"
         descriptors: list[np.ndarray] = []
-        engine = TripletEngine(predictor, conf, work / "keyframes", K,
-                               on_keyframe=lambda fr, rec, d, K_: descriptors.append(global_descriptor(fr.color)))
+        # metric predictors' keyframes are final when placed: loops are searched meanwhile, in a worker
+        worker = (LoopWorker(conf) if conf.loop_closure and conf.loop.background
+                  and getattr(predictor, "metric", True) else None)
+        sent = [0]
+
+        def on_keyframe(fr, rec, depth, K_):
+            descriptors.append(global_descriptor(fr.color))
+            if worker is not None:
+                worker.add(rec.path, rec.world_from_cam, rec.segment, descriptors[-1],
+                           engine.edges[sent[0]:])
+                sent[0] = len(engine.edges)
+
+        engine = TripletEngine(predictor, conf, work / "keyframes", K, on_keyframe=on_keyframe)
         with timed("frontend", seconds, cpu):
             res = engine.run((seq.load(i) for i in infos), total=len(infos))
         rss = {"frontend": _peak_rss_mb()}
@@ -238,8 +249,10 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
         after = before
         with timed("loop_closure", seconds, cpu):
             if conf.loop_closure:
-                after, li = close_loops(res.keyframes, res.edges, np.stack(descriptors), conf)
+                after, li = close_loops(res.keyframes, res.edges, np.stack(descriptors), conf,
+                                        found=worker.result() if worker is not None else None)
                 loop_info.update(li)
+                loop_info["loop_background"] = worker is not None
         rss["loop_closure"] = _peak_rss_mb()
 
         with timed("fusion", seconds, cpu):

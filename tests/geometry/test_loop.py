@@ -135,3 +135,84 @@ def test_anchored_optimisation_close_to_full_graph():
     assert err(full) < err(est) and err(anch) < err(est)
     assert err(anch) < 2.0 * err(full)   # here: 5.4 cm dead reckoning, 1.6 cm full, 2.8 cm anchored
     assert np.allclose(anch[0], est[0])
+
+
+@pytest.fixture(scope="module")
+def synth_store(tmp_path_factory):
+    """A keyframe store of a small synthetic scene (GT poses and depth), as the engine writes it."""
+    from gasmap.datasets import open_sequence
+    from gasmap.geometry.engine import write_scratch_keyframe
+    from gasmap.geometry.loop import global_descriptor
+    from gasmap.synth import generate as gen
+    from gasmap.synth.config import SynthConfig
+    root = tmp_path_factory.mktemp("loopstore")
+    gen.generate(root / "scene", SynthConfig(seed=4, rooms=1, num_objects=6, frames=60, width=320, height=240,
+                                             texture_size=256))
+    seq = open_sequence(root / "scene")
+    recs = []
+    for kf, info in enumerate(seq.infos[::3]):
+        f = seq.load(info)
+        k = Keyframe(kf=kf, frame_index=info.index, frame_id=f.frame_id, timestamp=f.timestamp, color=f.color,
+                     depth_m=f.depth_m, conf=np.ones_like(f.depth_m), K=seq.intrinsics.K,
+                     cam_from_world=invert(info.world_from_cam))
+        recs.append((write_scratch_keyframe(root / "kfs", k), info.world_from_cam, global_descriptor(f.color)))
+    return recs
+
+
+def test_background_loop_worker_matches_in_process_search(synth_store):
+    """The worker process (fed keyframe by keyframe, as during the front end) finds exactly the loops and
+    edge information matrices of the in-process search; a sequence shorter than its start never spawns it."""
+    from gasmap.geometry.loop import LoopSearch, LoopWorker
+    conf = GeometryConfig(loop=dataclasses.replace(GeometryConfig().loop, min_gap=4, max_candidates=2,
+                                                   skip_after_loop=2))
+    feed = []
+    for k, (path, T, desc) in enumerate(synth_store):
+        edges = [{"source": s, "target": k, "target_from_source": invert(T) @ synth_store[s][1]}
+                 for s in range(max(k - 2, 0), k)]
+        feed.append((path, T, 0, desc, edges))
+    ref = LoopSearch(conf)
+    worker = LoopWorker(conf)
+    for msg in feed:
+        ref.add(*msg)
+        worker.add(*msg)
+    assert worker._proc is not None
+    loops_ref, info_ref, infos_ref = ref.result()
+    loops, info, infos = worker.result()
+    assert len(loops_ref) >= 1 and info_ref["loop_candidates"] > len(loops_ref)
+    assert [(e.source, e.target) for e in loops] == [(e.source, e.target) for e in loops_ref]
+    # the worker runs Open3D on one thread: its OpenMP reductions sum in another order, so the dense
+    # refinement agrees to float precision of the solver (well under a millimetre), not bit for bit
+    for a, b in zip(loops, loops_ref):
+        assert np.abs(a.target_from_source - b.target_from_source).max() < 1e-3
+        assert a.inliers == b.inliers
+    assert info == info_ref
+    assert set(infos) == {(e["source"], e["target"]) for m in feed for e in m[4]}   # eager: every edge
+    for key, M in infos_ref.items():
+        assert np.allclose(infos[key], M, rtol=1e-3, atol=1e-3 * np.abs(M).max())
+    # verified loops are true loops: the relative pose agrees with the GT one
+    for e in loops:
+        gt = invert(synth_store[e.target][1]) @ synth_store[e.source][1]
+        err = invert(gt) @ e.target_from_source
+        assert np.linalg.norm(err[:3, 3]) < 0.03 and rotation_angle_deg(err[:3, :3]) < 1.5
+    short = LoopWorker(conf)
+    short.add(*feed[0])
+    assert short._proc is None
+    assert short.result()[0] == []
+
+
+def test_rigid_ransac_recovers_motion_among_outliers():
+    from gasmap.geometry.loop import rigid_ransac
+    rng = np.random.default_rng(3)
+    src = rng.uniform(-2, 2, size=(300, 3)) + [0, 0, 3]
+    T = make_T(Rotation.from_euler("xyz", [5, -20, 8], degrees=True).as_matrix(), [0.3, -0.1, 0.25])
+    dst = src @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.005, size=src.shape)
+    out = rng.random(300) < 0.6                       # 60 % wrong matches
+    dst[out] = rng.uniform(-2, 2, size=(out.sum(), 3)) + [0, 0, 3]
+    est, inl = rigid_ransac(src, dst, 0.03, seed=0)
+    err = invert(T) @ est
+    assert np.linalg.norm(err[:3, 3]) < 0.005 and rotation_angle_deg(err[:3, :3]) < 0.2
+    assert (inl == ~out).mean() > 0.97
+    again, inl2 = rigid_ransac(src, dst, 0.03, seed=0)
+    assert np.array_equal(again, est) and np.array_equal(inl, inl2)   # deterministic
+    none, inl3 = rigid_ransac(src[:2], dst[:2], 0.03)
+    assert np.array_equal(none, np.eye(4)) and not inl3.any()

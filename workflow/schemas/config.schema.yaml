@@ -435,6 +435,11 @@ properties:
         type: object
         additionalProperties: false
         properties:
+          background:
+            type: boolean
+            description: 'metric predictors (rgbd): search and verify loops in a background
+              process while the front end runs (same loops; the work moves to the
+              second core)'
           min_gap:
             type: integer
             description: only keyframes at least this many keyframes apart
@@ -467,6 +472,11 @@ properties:
           min_inliers:
             type: integer
             description: 3D-3D RANSAC inliers needed to accept a loop
+          max_correction_deg:
+            type: number
+            description: 'reject a verified loop whose rotation disagrees with the
+              trajectory by more than this (more than drift can explain: a symmetric
+              room or repeated texture matched the wrong way)'
           ransac_threshold_m:
             type: number
             description: RANSAC inlier distance (3D)
