@@ -151,3 +151,23 @@ def test_plane_sweep_counts_only_the_sources_that_see_a_pixel():
     n = res.n_sources[10:-10]
     assert np.all(n[:, 44:-10][inner[:, 44:-10]] == 2)
     assert np.all(n[:, 10:38][inner[:, 10:38]] == 1)
+
+
+def test_a_view_without_shared_tracks_fails_the_window_without_a_retry():
+    """Pairs 0-1 and 1-2 matched well but no track reaches all three views: the scaled pair pose has
+    no points, which another matcher would not change, so the failure is not TooFewMatches."""
+    from gasmap.errors import PredictorFailure
+    K, X, Ta, Tb, xb = _scene()
+    pred = get_predictor("mono_mvs", from_dict(GeometryConfig, {}, "geometry"))
+    rel = {(1, 2): _two_view(200, 30.0)}
+    rel[(1, 2)].cam_b_from_a = Tb @ invert(Ta)
+    poses = np.stack([np.eye(4), Ta, np.eye(4)])
+    with pytest.raises(PredictorFailure, match="overlap only pairwise") as info:
+        pred._pose_from_neighbour(2, [0, 1], rel, poses, X[:2], xb[:2], K, "frame 2")
+    assert not isinstance(info.value, TooFewMatches)
+    # with enough points it registers the view from the pair (unit translation, scale from the points)
+    unit = Tb @ invert(Ta)
+    unit[:3, 3] /= np.linalg.norm(unit[:3, 3])
+    rel[(1, 2)].cam_b_from_a = unit
+    T, u = pred._pose_from_neighbour(2, [0, 1], rel, poses, X[:20], xb[:20], K, "frame 2")
+    assert u == 1 and np.allclose(T, Tb, atol=1e-9)
