@@ -4,6 +4,7 @@
     .venv/bin/python bench/bench_geometry.py --synth /tmp/synth1000 --lengths 100 300 1000
     .venv/bin/python bench/bench_geometry.py --synth /tmp/synth1000 --no-loop --no-sun3d
     .venv/bin/python bench/bench_geometry.py --stride 10 --threads 1     # Open3D threads (default: all cores)
+    .venv/bin/python bench/bench_geometry.py --synth /tmp/synth1000 --lengths 100 --loop-inline   # loops after
 
 Every run is a fresh subprocess (``--child``) calling :func:`gasmap.geometry.stage.run`, so its peak RSS
 (``ru_maxrss``) is its own.  The table prints keyframes/s over the whole stage (front end + loop
@@ -101,8 +102,12 @@ def main() -> None:
     ap.add_argument("--no-loop", action="store_true", help="geometry.loop_closure = false")
     ap.add_argument("--no-sun3d", action="store_true", help="skip the SUN3D fragments")
     ap.add_argument("--threads", type=int, default=None, help="geometry.num_threads (Open3D OpenMP threads)")
+    ap.add_argument("--loop-inline", action="store_true",
+                    help="geometry.loop.background = false: search loops after the front end, in-process")
     args = ap.parse_args()
     conf = {"loop_closure": not args.no_loop}
+    if args.loop_inline:
+        conf["loop"] = {"background": False}
     if args.threads is not None:
         conf["num_threads"] = args.threads
     rows = []

@@ -45,7 +45,7 @@ import numpy as np
 
 from gasmap.core.transforms import invert, transform_points
 from gasmap.errors import InputError
-from gasmap.io import staged_dir, write_json, write_tum
+from gasmap.io import prefetch, staged_dir, write_json, write_tum
 from gasmap.scenes import SceneSpec
 
 log = logging.getLogger(__name__)
@@ -240,7 +240,8 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
 
         engine = TripletEngine(predictor, conf, work / "keyframes", K, on_keyframe=on_keyframe)
         with timed("frontend", seconds, cpu):
-            res = engine.run((seq.load(i) for i in infos), total=len(infos))
+            # the next frame decodes on a thread while this one is processed
+            res = engine.run(prefetch(seq.load(i) for i in infos), total=len(infos))
         rss = {"frontend": _peak_rss_mb()}
         seconds.update({f"frontend_{k}": v for k, v in res.seconds.items()})
         before = np.stack([k.world_from_cam for k in res.keyframes])
