@@ -89,7 +89,10 @@ def bench_segmenter(args):
 
 def bench_fusion(args):
     """Fusion cost per frame: a synthetic room of N box-shaped objects, each frame observing every object
-    partially (60 % of its surface points, 1 cm noise), after a warm-up frame creates the instances."""
+    partially (60 % of its surface points, 1 cm noise), after a warm-up frame creates the instances.
+    Each frame goes through ``InstanceMap.add_frame`` (the stage's call, with its once-per-frame rule),
+    or with ``--one-by-one`` through ``InstanceMap.add`` per observation.  Over 32 frames the instances
+    also compact their points (every 32 absorbed observations): ``--iters 100`` includes that cost."""
     from gasmap.semantics.fusion import InstanceMap, Observation
     rng = np.random.default_rng(0)
     for n_obj in args.objects:
@@ -113,11 +116,15 @@ def bench_fusion(args):
             imap.add(o)
         t, c = time.perf_counter(), time.process_time()
         for obs in frames[1:]:
-            for o in obs:
-                imap.add(o)
+            if args.one_by_one:
+                for o in obs:
+                    imap.add(o)
+            else:
+                imap.add_frame(obs, exclusive=True)   # as the stage fuses a keyframe
         ms = 1000 * (time.perf_counter() - t) / args.iters
         cpu = 1000 * (time.process_time() - c) / args.iters
-        print(f"fusion ({args.criterion}): {n_obj:3d} instances, {len(frames[1][0].points)} points/observation "
+        how = "add per observation" if args.one_by_one else "add_frame"
+        print(f"fusion ({args.criterion}, {how}): {n_obj:3d} instances, {len(frames[1][0].points)} points/observation "
               f"-> {ms:.2f} ms/frame wall, {cpu:.2f} ms/frame CPU ({cpu / n_obj:.3f} ms CPU/observation, "
               f"{len(imap.instances)} instances after {args.iters} frames)")
 
@@ -211,6 +218,7 @@ def main():
     p.add_argument("--objects", type=int, nargs="+", default=[5, 10, 20, 40])
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--criterion", choices=["iou", "overlap"], default="overlap")
+    p.add_argument("--one-by-one", action="store_true", help="InstanceMap.add per observation")
     p = sub.add_parser("sun3d")
     p.add_argument("-o", "--out", default="/tmp/sem_sun3d")
     p.add_argument("--conf", default="{}", help="semantics config overrides as JSON")

@@ -38,15 +38,17 @@ def voxel_indices(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
     return np.floor(np.asarray(points, dtype=np.float64) / voxel_size_m).astype(np.int64)
 
 
+def _check_range(lo: np.ndarray, hi: np.ndarray) -> None:
+    if lo.min() < -_OFFSET or hi.max() >= _OFFSET:
+        raise ValueError(f"voxel index outside ±{_OFFSET}: points too far from the origin for this voxel size")
+
+
 def pack_keys(ijk: np.ndarray, lo: np.ndarray | None = None, hi: np.ndarray | None = None) -> np.ndarray:
     """Pack N×3 voxel indices into int64 keys (each index in [-2^20, 2^20)); ``lo``/``hi``: the
     indices' per-axis bounds when the caller has them already."""
     ijk = np.asarray(ijk, dtype=np.int64)
     if ijk.size:
-        lo = ijk.min(0) if lo is None else lo
-        hi = ijk.max(0) if hi is None else hi
-        if lo.min() < -_OFFSET or hi.max() >= _OFFSET:
-            raise ValueError(f"voxel index outside ±{_OFFSET}: points too far from the origin for this voxel size")
+        _check_range(ijk.min(0) if lo is None else lo, ijk.max(0) if hi is None else hi)
     u = ijk + _OFFSET
     return (u[:, 0] << (2 * _BITS)) | (u[:, 1] << _BITS) | u[:, 2]
 
@@ -75,10 +77,66 @@ def voxelise(points: np.ndarray, voxel_size_m: float) -> tuple[np.ndarray, np.nd
     if len(points) == 0:
         z = np.zeros(3, dtype=np.int64)
         return np.zeros(0, dtype=np.int64), z, z
-    ijk = voxel_indices(points, voxel_size_m)
-    cols = np.ascontiguousarray(ijk.T)           # axis-0 reductions of an N×3 array are ~6x slower
+    # voxel_indices and pack_keys in 3×N layout (axis-0 reductions and column slices of an N×3 array
+    # are several times slower) and in place where possible: the same keys, fewer temporaries
+    f = np.array(np.asarray(points).T, dtype=np.float64, order="C")
+    np.divide(f, voxel_size_m, out=f)
+    np.floor(f, out=f)
+    cols = f.astype(np.int64)
     lo, hi = cols.min(1), cols.max(1)
-    return sorted_unique(pack_keys(ijk, lo, hi)), lo, hi
+    _check_range(lo, hi)
+    cols += _OFFSET
+    keys = cols[0] << (2 * _BITS)
+    np.left_shift(cols[1], _BITS, out=cols[1])
+    keys |= cols[1]
+    keys |= cols[2]
+    return sorted_unique(keys), lo, hi
+
+
+def _local_keys(cols: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, int, tuple]:
+    """Keys of 3×N voxel indices ``cols`` packed relative to their bounds ``lo``/``hi`` with just the
+    bits each axis needs (same order as :func:`pack_keys`), the number of bits used, and the per-axis
+    bits."""
+    bits = tuple(max(1, int(h - l).bit_length()) for l, h in zip(lo, hi))
+    rel = (cols[0] - lo[0]) << (bits[1] + bits[2])
+    rel |= (cols[1] - lo[1]) << bits[2]
+    rel |= cols[2] - lo[2]
+    return rel, sum(bits), bits
+
+
+def _global_from_local(rel: np.ndarray, lo: np.ndarray, bits: tuple) -> np.ndarray:
+    """:func:`pack_keys` keys of the voxels whose :func:`_local_keys` are ``rel``."""
+    i = (rel >> (bits[1] + bits[2])) + (lo[0] + _OFFSET)
+    j = ((rel >> bits[2]) & ((1 << bits[1]) - 1)) + (lo[1] + _OFFSET)
+    k = (rel & ((1 << bits[2]) - 1)) + (lo[2] + _OFFSET)
+    return (i << (2 * _BITS)) | (j << _BITS) | k
+
+
+def _run_starts(sorted_values: np.ndarray) -> np.ndarray:
+    """Boolean mask of the first element of each run of equal values."""
+    keep = np.empty(len(sorted_values), dtype=bool)
+    keep[:1] = True
+    np.not_equal(sorted_values[1:], sorted_values[:-1], out=keep[1:])
+    return keep
+
+
+def unique_first(ijk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(pack_keys(ijk), return_index=True)`` of N×3 voxel indices: sorted unique keys and the
+    index of each key's first occurrence.  Sorts (local key, index) pairs packed into one int64 (a
+    plain sort is ~15x faster than the stable argsort ``np.unique`` uses for ``return_index``)."""
+    ijk = np.asarray(ijk, dtype=np.int64)
+    if len(ijk) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    cols = np.ascontiguousarray(ijk.T)
+    lo, hi = cols.min(1), cols.max(1)
+    _check_range(lo, hi)
+    rel, nbits, bits = _local_keys(cols, lo, hi)
+    ibits = max(1, (len(ijk) - 1).bit_length())
+    if nbits + ibits > 62:
+        return np.unique(pack_keys(ijk, lo, hi), return_index=True)
+    comp = np.sort((rel << ibits) | np.arange(len(ijk), dtype=np.int64))
+    comp = comp[_run_starts(comp >> ibits)]
+    return _global_from_local(comp >> ibits, lo, bits), comp & ((1 << ibits) - 1)
 
 
 def voxel_keys(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
@@ -118,7 +176,7 @@ def in_sorted(values: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
     if len(sorted_keys) == 0:
         return np.zeros(len(values), dtype=bool)
     idx = np.searchsorted(sorted_keys, values)
-    idx[idx == len(sorted_keys)] = len(sorted_keys) - 1
+    np.minimum(idx, len(sorted_keys) - 1, out=idx)
     return sorted_keys[idx] == values
 
 
@@ -129,17 +187,24 @@ def merge_sorted(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.insert(a, np.searchsorted(a, b), b)
 
 
+def _iou_from(inter: int, na: int, nb: int) -> float:
+    union = na + nb - inter
+    return inter / union if union else 0.0
+
+
+def _overlap_from(inter: int, na: int, nb: int) -> float:
+    m = min(na, nb)
+    return inter / m if m else 0.0
+
+
 def voxel_iou(a: np.ndarray, b: np.ndarray) -> float:
     """|A∩B| / |A∪B| of two sorted unique key arrays (0 when both are empty)."""
-    inter = intersection_count(a, b)
-    union = len(a) + len(b) - inter
-    return inter / union if union else 0.0
+    return _iou_from(intersection_count(a, b), len(a), len(b))
 
 
 def overlap_ratio(a: np.ndarray, b: np.ndarray) -> float:
     """|A∩B| / min(|A|, |B|) of two sorted unique key arrays (0 when one is empty)."""
-    m = min(len(a), len(b))
-    return intersection_count(a, b) / m if m else 0.0
+    return _overlap_from(intersection_count(a, b), len(a), len(b))
 
 
 @dataclass
@@ -159,6 +224,17 @@ class Observation:
         if self._voxels is None or self._voxels[0] != voxel_size_m:
             self._voxels = (voxel_size_m, *voxelise(self.points, voxel_size_m))
         return self._voxels[1:]
+
+
+@dataclass(frozen=True)
+class Fused:
+    """What :meth:`InstanceMap.add_frame` did with one observation: fused into (or started) instance
+    ``instance_id`` with merge ``score`` (0 for a new instance), or skipped (``instance_id`` None) as
+    landing on instance ``duplicate_of``, which this frame had already observed."""
+
+    instance_id: int | None
+    score: float
+    duplicate_of: int | None = None
 
 
 @dataclass(eq=False)
@@ -211,7 +287,7 @@ def _dedupe_points(points: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.nd
     """One point per ``cell_m`` grid cell (the first), and the sorted cell keys, vectorised."""
     if len(points) == 0:
         return points, np.zeros(0, np.int64)
-    keys, first = np.unique(pack_keys(voxel_indices(points, cell_m)), return_index=True)
+    keys, first = unique_first(voxel_indices(points, cell_m))
     return points[first], keys
 
 
@@ -282,17 +358,85 @@ class InstanceMap:
             self._absorb(best, keys, obs.points, {obs.class_name: obs.score}, {obs.class_name: obs.coco_id},
                          [obs.score], [obs.kf], lo, hi)
             return best.id, best_s
+        return self._new_instance(obs, keys, lo, hi).id, 0.0
+
+    def add_frame(self, observations: list[Observation], exclusive: bool = False) -> list[Fused]:
+        """Fuse one keyframe's observations, in the given order: the same map and results as
+        :meth:`add` on each in turn, with ``exclusive`` skipping an observation that
+        :meth:`overlapping` places on an instance this frame already fused into (an object is
+        detected once per frame).
+
+        The instances' voxel boxes and classes are stacked once per frame (and kept current as the
+        frame changes them), so each observation finds its candidates in one vectorised test; the
+        search that scores the chosen instance also gives the keys it absorbs.  (Voxelising all of a
+        frame's observations in one sort was measured slower: one observation's few thousand points
+        stay in cache, a frame's 50 000 do not.)
+        """
+        obs_list = list(observations)
+        if any(len(o.points) == 0 for o in obs_list):
+            raise ValueError("observation without points")
+        n0, n = len(self.instances), len(obs_list)
+        blo = np.zeros((n0 + n, 3), np.int64)
+        bhi = np.zeros((n0 + n, 3), np.int64)
+        bcls = np.full(n0 + n, -1, np.int64)
+        names: dict[str, int] = {}
+        if n0:
+            blo[:n0] = np.stack([i.lo for i in self.instances])
+            bhi[:n0] = np.stack([i.hi for i in self.instances])
+            bcls[:n0] = [names.setdefault(i.class_name, len(names)) for i in self.instances]
+        seen = np.zeros(n0 + n, bool)            # instances this frame fused into
+        out: list[Fused] = []
+        for obs in obs_list:
+            keys, lo, hi = obs.voxels(self.voxel_size_m)
+            m = len(self.instances)
+            touch = ((blo[:m] <= hi) & (bhi[:m] >= lo)).all(1)
+            if exclusive:
+                # an instance whose voxel box misses the observation shares no voxel with it and cannot
+                # score above the (non-negative) threshold: only the touching ones are scored
+                target, best_s = None, self.threshold
+                for c in np.flatnonzero(touch & seen[:m]).tolist():
+                    sc = self.score(keys, self.instances[c].keys)
+                    if sc > best_s:
+                        target, best_s = self.instances[c], sc
+                if target is not None:
+                    out.append(Fused(None, 0.0, target.id))
+                    continue
+            cid = names.setdefault(obs.class_name, len(names))
+            best, best_s, best_found = None, 0.0, None
+            for c in np.flatnonzero(touch & (bcls[:m] == cid)).tolist():   # map order, as _candidates
+                found = in_sorted(keys, self.instances[c].keys)
+                sc = self._score_from(int(np.count_nonzero(found)), len(keys), len(self.instances[c].keys))
+                if sc > best_s:
+                    best, best_s, best_found = c, sc, found
+            if best is not None and best_s > self.threshold:
+                inst = self.instances[best]
+                self._absorb(inst, keys, obs.points, {obs.class_name: obs.score}, {obs.class_name: obs.coco_id},
+                             [obs.score], [obs.kf], lo, hi, new_keys=keys[~best_found])
+                out.append(Fused(inst.id, best_s))
+            else:
+                best = m
+                out.append(Fused(self._new_instance(obs, keys, lo, hi).id, 0.0))
+                bcls[best] = cid
+            blo[best], bhi[best] = self.instances[best].lo, self.instances[best].hi
+            seen[best] = True
+        return out
+
+    def _score_from(self, inter: int, na: int, nb: int) -> float:
+        return _iou_from(inter, na, nb) if self.criterion == "iou" else _overlap_from(inter, na, nb)
+
+    def _new_instance(self, obs: Observation, keys: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> Instance:
         inst = Instance(self._next_id, keys, [np.asarray(obs.points, np.float32)], {obs.class_name: obs.score},
                         {obs.class_name: obs.coco_id}, [obs.score], [obs.kf], lo, hi, self.voxel_size_m / 4)
         self._next_id += 1
         self.instances.append(inst)
-        return inst.id, 0.0
+        return inst
 
     def _absorb(self, inst: Instance, keys, points, class_scores, class_ids, scores, kfs,
-                lo: np.ndarray | None = None, hi: np.ndarray | None = None) -> None:
+                lo: np.ndarray | None = None, hi: np.ndarray | None = None,
+                new_keys: np.ndarray | None = None) -> None:
         # incremental unions: search the new keys in the instance's sorted keys and insert the missing
-        # ones (no re-sort of the instance, which only grows)
-        inst.keys = merge_sorted(inst.keys, keys[~in_sorted(keys, inst.keys)])
+        # ones (no re-sort of the instance, which only grows); ``new_keys``: those, when known already
+        inst.keys = merge_sorted(inst.keys, keys[~in_sorted(keys, inst.keys)] if new_keys is None else new_keys)
         inst.chunks.append(np.asarray(points, np.float32))
         if len(inst.chunks) > 32:  # bound memory: compact every so often (amortised)
             _ = inst.points

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from gasmap.semantics.fusion import (InstanceMap, Observation, contact_count, dilate_keys, intersection_count,
+from gasmap.semantics.fusion import (Fused, InstanceMap, Observation, contact_count, dilate_keys, intersection_count,
                                      overlap_ratio, pack_keys, sorted_unique, unpack_keys, voxel_iou, voxel_keys,
-                                     voxelise)
+                                     unique_first, voxelise)
 
 V = 0.05
 
@@ -154,3 +154,87 @@ def test_voxelise_matches_numpy_unique_and_bounds():
     obs = Observation(pts, "chair", 62, 0.9)
     assert obs.voxels(0.05)[0] is obs.voxels(0.05)[0]          # computed once per voxel size
     assert len(obs.voxels(0.1)[0]) < len(keys)
+
+
+def test_unique_first_matches_numpy_unique():
+    rng = np.random.default_rng(4)
+    ijk = rng.integers(-30, 30, (5000, 3))
+    keys, first = np.unique(pack_keys(ijk), return_index=True)
+    k2, f2 = unique_first(ijk)
+    np.testing.assert_array_equal(k2, keys)
+    np.testing.assert_array_equal(f2, first)
+    # too wide for the packed (key, index) sort: numpy's path, same result
+    wide = np.array([[-(1 << 20), -(1 << 20), -(1 << 20)], [(1 << 20) - 1] * 3, [0, 0, 0], [0, 0, 0]])
+    np.testing.assert_array_equal(unique_first(wide)[1], np.unique(pack_keys(wide), return_index=True)[1])
+    assert len(unique_first(np.zeros((0, 3), np.int64))[0]) == 0
+
+
+def _frames(seed, n_frames=12, spread=1.0):
+    """Frames of noisy partial views of overlapping objects of three classes (some observations of one
+    frame land on the same instance), as (points, class, coco id, score) lists."""
+    rng = np.random.default_rng(seed)
+    objs = [(rng.uniform(-spread, spread, 3), rng.uniform(0.2, 0.6), c) for c in
+            ("chair", "chair", "chair", "sofa", "sofa", "dining table", "chair", "sofa")]
+    frames = []
+    for _ in range(n_frames):
+        obs = []
+        for centre, size, cls in objs:
+            if rng.random() < 0.25:
+                continue
+            p = rng.uniform(-size, size, (int(rng.integers(100, 1500)), 3))
+            p = p[p[:, int(rng.integers(0, 3))] > rng.uniform(-size, 0)]           # a partial view
+            obs.append(((p + centre + rng.normal(0, 0.01, p.shape)).astype(np.float32), cls,
+                        {"chair": 62, "sofa": 63, "dining table": 67}[cls], float(rng.uniform(0.5, 1.0))))
+        frames.append(sorted(obs, key=lambda t: -len(t[0])))
+    return frames
+
+
+def _state(imap):
+    return [(i.id, i.keys.tolist(), i.points.tolist(), i.class_scores, i.class_ids, i.scores, i.keyframes,
+             i.lo.tolist(), i.hi.tolist()) for i in imap.instances]
+
+
+@pytest.mark.parametrize("criterion,threshold", [("overlap", 0.5), ("iou", 0.3), ("overlap", 0.1)])
+@pytest.mark.parametrize("exclusive", [False, True])
+def test_add_frame_equals_observations_one_by_one(criterion, threshold, exclusive):
+    for seed in range(4):
+        ref, bat = InstanceMap(V, criterion, threshold), InstanceMap(V, criterion, threshold)
+        n_skipped = 0
+        for kf, frame in enumerate(_frames(seed)):
+            # the reference: add() in turn, skipping (exclusive) what overlapping() puts on an instance
+            # this frame already fused into -- the semantics stage's rule
+            expected, seen = [], set()
+            for pts, cls, cid, sc in frame:
+                obs = Observation(pts, cls, cid, sc, kf)
+                target = ref.overlapping(obs, seen) if exclusive and seen else None
+                if target is not None:
+                    expected.append(Fused(None, 0.0, target.id))
+                    continue
+                iid, s = ref.add(obs)
+                seen.add(iid)
+                expected.append(Fused(iid, s))
+            got = bat.add_frame([Observation(p, c, i, s, kf) for p, c, i, s in frame], exclusive=exclusive)
+            assert got == expected
+            n_skipped += sum(r.instance_id is None for r in got)
+        assert _state(bat) == _state(ref)
+        assert bat.merge_oversplit() == ref.merge_oversplit() and _state(bat) == _state(ref)
+        if exclusive and criterion == "overlap" and threshold == 0.1:
+            assert n_skipped > 0                 # the duplicate rule was exercised
+    assert len(ref.instances) > 3
+
+
+def test_add_frame_across_the_key_range_and_edge_cases():
+    # observations at both ends of the key range on every axis, and one landing on the first again
+    far = (1 << 20) * V * 0.999
+    a = block(0, 2, 0, 2, 0, 2) - far
+    b = block(0, 2, 0, 2, 0, 2, seed=1) + far
+    imap, ref = InstanceMap(V, "overlap", 0.5), InstanceMap(V, "overlap", 0.5)
+    got = imap.add_frame([Observation(a, "chair", 62, 0.9), Observation(b, "chair", 62, 0.9),
+                          Observation(a + 0.01, "chair", 62, 0.9)], exclusive=True)
+    assert got == [Fused(0, 0.0), Fused(1, 0.0), Fused(None, 0.0, 0)]
+    ref.add(Observation(a, "chair", 62, 0.9))
+    ref.add(Observation(b, "chair", 62, 0.9))
+    assert _state(imap) == _state(ref)
+    assert imap.add_frame([]) == []
+    with pytest.raises(ValueError):
+        imap.add_frame([Observation(np.zeros((0, 3)), "chair", 62, 0.9)])
