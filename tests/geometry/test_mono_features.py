@@ -171,3 +171,39 @@ def test_a_view_without_shared_tracks_fails_the_window_without_a_retry():
     rel[(1, 2)].cam_b_from_a = unit
     T, u = pred._pose_from_neighbour(2, [0, 1], rel, poses, X[:20], xb[:20], K, "frame 2")
     assert u == 1 and np.allclose(T, Tb, atol=1e-9)
+
+
+def test_relative_pose_reruns_ransac_when_its_essential_matrix_puts_points_behind(monkeypatch):
+    """A RANSAC essential matrix that fits the matches but puts half of them behind a camera (seen on
+    synthetic seed 1, frames 240->250) is replaced by a rerun whose decomposition keeps them in front."""
+    import gasmap.geometry.mono.relpose as relpose
+    rng = np.random.default_rng(5)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    X = np.c_[rng.uniform(-1.5, 1.5, 200), rng.uniform(-1, 1, 200), rng.uniform(2, 5, 200)]
+    T = make_T(cv2.Rodrigues(np.array([0.0, 0.2, 0.02]))[0], [-0.3, 0.02, 0.05])
+    xa = X[:, :2] / X[:, 2:] * 500 + [320, 240]
+    Xb = X @ T[:3, :3].T + T[:3, 3]
+    xb = Xb[:, :2] / Xb[:, 2:] * 500 + [320, 240]
+    true_E, _ = cv2.findEssentialMat(xa, xb, K, method=cv2.RANSAC, prob=0.9999, threshold=1.0)
+    # a wrong E: the true one's rotation with the translation turned by 90 degrees
+    t_wrong = np.cross(T[:3, 3], [0.0, 1.0, 0.0])
+    wrong_E = np.array([[0, -t_wrong[2], t_wrong[1]], [t_wrong[2], 0, -t_wrong[0]],
+                        [-t_wrong[1], t_wrong[0], 0]]) @ T[:3, :3]
+    answers = [(wrong_E, np.ones((len(xa), 1), np.uint8)), (true_E[:3], np.ones((len(xa), 1), np.uint8))]
+    calls = []
+
+    def fake(*args, **kwargs):
+        calls.append(args[0])
+        return answers[min(len(calls), 2) - 1]
+
+    monkeypatch.setattr(relpose.cv2, "findEssentialMat", fake)
+    r = relpose.relative_pose(xa, xb, K)
+    assert len(calls) == 2 and r.inliers.all()
+    assert rotation_angle_deg(r.cam_b_from_a[:3, :3].T @ T[:3, :3]) < 0.01
+    # the rerun saw the matches in another order
+    assert not np.array_equal(calls[0], calls[1]) and np.allclose(np.sort(calls[0], 0), np.sort(calls[1], 0))
+    # a good first E is kept without a rerun
+    calls.clear()
+    answers[0] = answers[1]
+    relpose.relative_pose(xa, xb, K)
+    assert len(calls) == 1

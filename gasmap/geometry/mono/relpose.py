@@ -110,6 +110,37 @@ def recover_pose(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, K: np.ndarray, m
     return R, tt, inl
 
 
+def _essential_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, ransac_px: float, what: str,
+                    attempts: int = 4, min_front_ratio: float = 0.9) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """RANSAC essential matrix, decomposed by :func:`recover_pose`; ``(R, t, inliers)``.
+
+    RANSAC scores an E by its epipolar inliers only.  Under a strong rotation with a short baseline a
+    wrong E can fit as many matches as the true one and put about half of them behind a camera
+    (synthetic seed 1, frames 240->250: 779 epipolar inliers, 435 in front, 7 deg rotation error,
+    against 779 / 779 / 0.4 deg for the true E).  When fewer than ``min_front_ratio`` of the epipolar
+    inliers end up in front, RANSAC is rerun on the matches in another (seeded, so deterministic) order,
+    up to ``attempts`` times, and the decomposition with the most points in front is kept."""
+    best = None
+    order = np.arange(len(xa))
+    rng = np.random.default_rng(0)
+    for _ in range(attempts):
+        E, mask = cv2.findEssentialMat(xa[order], xb[order], K, method=cv2.RANSAC, prob=0.9999,
+                                       threshold=ransac_px, maxIters=5000)
+        if E is None or E.shape != (3, 3):
+            break
+        m = np.zeros(len(xa), bool)
+        m[order] = mask.ravel().astype(bool)
+        R, t, inl = recover_pose(E, xa, xb, K, m)
+        if best is None or inl.sum() > best[2].sum():
+            best = (R, t, inl)
+        if inl.sum() >= min_front_ratio * m.sum():
+            break
+        order = rng.permutation(len(xa))
+    if best is None:
+        raise PredictorFailure(f"{what}: essential matrix estimation failed ({len(xa)} matches)")
+    return best
+
+
 def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: float = 1.0,
                   min_matches: int = 40, min_inliers: int = 30, min_parallax_px: float = 2.0,
                   what: str = "pair") -> TwoViewResult:
@@ -126,11 +157,7 @@ def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: f
     if np.median(flow) < 0.25 * min_parallax_px:
         raise PredictorFailure(f"{what}: zero baseline (median flow {np.median(flow):.2f} px; identical frames?)")
     _check_rotation_only(xa, xb, K, ransac_px, min_parallax_px, what)
-    E, mask = cv2.findEssentialMat(xa, xb, K, method=cv2.RANSAC, prob=0.9999, threshold=ransac_px, maxIters=5000)
-    if E is None or E.shape != (3, 3):
-        raise PredictorFailure(f"{what}: essential matrix estimation failed ({n} matches)")
-    mask = mask.ravel().astype(bool)
-    R, t, inl = recover_pose(E, xa, xb, K, mask)
+    R, t, inl = _essential_pose(xa, xb, K, ransac_px, what)
     if int(inl.sum()) < min_inliers:
         raise TooFewMatches(f"{what}: too few essential-matrix inliers ({int(inl.sum())} of {n} < {min_inliers})")
     par = float(np.median(rotation_compensated_flow(xa[inl], xb[inl], K, K, R)))
