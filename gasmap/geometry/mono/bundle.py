@@ -47,17 +47,19 @@ def build_tracks(n_views: int, n_kp: list[int], pair_matches: dict[tuple[int, in
     roots = components(int(offsets[-1]), a, b)[nodes]
     views = np.searchsorted(offsets, nodes, side="right") - 1
     kps = nodes - offsets[views]
-    obs = []
     uniq, tid = np.unique(roots, return_inverse=True)
-    for t in range(len(uniq)):
-        sel = tid == t
-        v = views[sel]
-        if len(v) < 2 or len(np.unique(v)) != len(v):
-            continue
-        obs.append(np.c_[np.full(len(v), len(obs)), v, kps[sel]])
-    if not obs:
+    # a track is kept when it has >= 2 observations, all in different views (counted, not looped:
+    # the per-track loop was ~0.13 CPU s per window with 2048 keypoints)
+    n_obs = np.bincount(tid, minlength=len(uniq))
+    n_views_seen = np.bincount(np.unique(tid * n_views + views) // n_views, minlength=len(uniq))
+    good = (n_obs >= 2) & (n_views_seen == n_obs)
+    if not good.any():
         return Tracks(np.zeros((0, 3), np.int64), 0)
-    return Tracks(np.concatenate(obs).astype(np.int64), len(obs))
+    keep = good[tid]
+    new_id = np.cumsum(good) - 1
+    order = np.argsort(tid[keep], kind="stable")        # grouped by track, keypoint order kept
+    obs = np.stack([new_id[tid[keep]], views[keep], kps[keep]], axis=1)[order]
+    return Tracks(obs.astype(np.int64), int(good.sum()))
 
 
 @dataclass
