@@ -187,13 +187,16 @@ semantics:
   outlier_std: 2.0  # statistical outlier removal: std ratio
   keep_largest_cluster: true  # keep the largest DBSCAN cluster of an observation (drops background seen through or behind the object)
   floor: true  # find the floor plane (RANSAC): refines up and removes floor pixels from masks
-  floor_tol_m: 0.04  # pixels within this of the floor are floor
+  floor_tol_m: 0.04  # pixels within this of the floor are floor (the most; see floor_tol_sigmas)
+  floor_tol_sigmas: 3.0  # floor tolerance = this many times the floor's measured height spread (1.4826 MAD of the points near the plane), within [floor_tol_min_m, floor_tol_m]: a 3 cm stand base on a clean floor is kept, a noisy sensor's floor is still removed; 0 = always floor_tol_m
+  floor_tol_min_m: 0.01  # the least floor tolerance (plane fit and pose errors)
   cluster_keep_ratio: 0.2  # keep_largest_cluster also keeps clusters at least this fraction of the largest (a pot under a plant, the legs under a seat)
   floor_supported_classes: [chair, sofa, bed, dining table, toilet, refrigerator, oven, potted plant, bench]  # classes that stand on the floor: their boxes/height ranges are extended down to the floor (legs and pots are thin or hidden); needs a floor plane
   floor_support_gap_m: 1.0  # extend only when the object's lowest point is this close to the floor (above a dining table's top, ~0.75 m: often all that survives of a table whose legs are thin) and it does not rest on another instance
   max_depth_m: 8.0  # ignore depth beyond this
   grabcut_iters: 3  # depth_grabcut: GrabCut iterations (0 = the depth band alone)
   grabcut_max_px: 160  # depth_grabcut: run GrabCut on the box ROI resized to at most this many pixels on a side (speed)
+  grabcut_grow_step_m: 0.08  # depth_grabcut: add the depth-band pixels reachable from GrabCut's mask without crossing a depth step larger than this (m), which GrabCut's smoothness drops on thin parts (a TV's pole and stand, chair legs); 0 = off
   overlays: 6  # write overlay PNGs for this many keyframes
   frcnn_weights: null  # local torchvision Faster R-CNN weights
   sam_checkpoint: null  # local Segment Anything checkpoint

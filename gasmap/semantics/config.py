@@ -70,7 +70,15 @@ class SemanticsConfig:
     floor: bool = field(
         default=True, metadata={"help": "find the floor plane (RANSAC): refines up and removes floor pixels "
                                         "from masks"})
-    floor_tol_m: float = field(default=0.04, metadata={"help": "pixels within this of the floor are floor"})
+    floor_tol_m: float = field(
+        default=0.04, metadata={"help": "pixels within this of the floor are floor (the most; see floor_tol_sigmas)"})
+    floor_tol_sigmas: float = field(
+        default=3.0, metadata={"help": "floor tolerance = this many times the floor's measured height spread "
+                                       "(1.4826 MAD of the points near the plane), within [floor_tol_min_m, "
+                                       "floor_tol_m]: a 3 cm stand base on a clean floor is kept, a noisy "
+                                       "sensor's floor is still removed; 0 = always floor_tol_m"})
+    floor_tol_min_m: float = field(
+        default=0.01, metadata={"help": "the least floor tolerance (plane fit and pose errors)"})
     cluster_keep_ratio: float = field(
         default=0.2, metadata={"help": "keep_largest_cluster also keeps clusters at least this fraction of "
                                        "the largest (a pot under a plant, the legs under a seat)"})
@@ -89,6 +97,11 @@ class SemanticsConfig:
     grabcut_max_px: int = field(
         default=160, metadata={"help": "depth_grabcut: run GrabCut on the box ROI resized to at most this many "
                                        "pixels on a side (speed)"})
+    grabcut_grow_step_m: float = field(
+        default=0.08, metadata={"help": "depth_grabcut: add the depth-band pixels reachable from GrabCut's "
+                                        "mask without crossing a depth step larger than this (m), which "
+                                        "GrabCut's smoothness drops on thin parts (a TV's pole and stand, "
+                                        "chair legs); 0 = off"})
     overlays: int = field(default=6, metadata={"help": "write overlay PNGs for this many keyframes"})
     frcnn_weights: str | None = field(default=None, metadata={"help": "local torchvision Faster R-CNN weights"})
     sam_checkpoint: str | None = field(default=None, metadata={"help": "local Segment Anything checkpoint"})
@@ -103,6 +116,10 @@ class SemanticsConfig:
             raise ValueError(f"voxel_size_m must be > 0, got {self.voxel_size_m}")
         if not 0.0 < self.merge_iou <= 1.0 or not 0.0 < self.merge_overlap <= 1.0:
             raise ValueError("merge_iou and merge_overlap must be in (0, 1]")
+        if self.floor_tol_sigmas < 0 or not 0 <= self.floor_tol_min_m <= self.floor_tol_m:
+            raise ValueError("floor_tol_sigmas must be >= 0 and 0 <= floor_tol_min_m <= floor_tol_m")
+        if self.grabcut_grow_step_m < 0:
+            raise ValueError(f"grabcut_grow_step_m must be >= 0, got {self.grabcut_grow_step_m}")
         if self.frame_step < 1:
             raise ValueError(f"frame_step must be >= 1, got {self.frame_step}")
         if self.ssd_tiles < 0 or self.ssd_tiles == 1:

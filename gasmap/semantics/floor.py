@@ -28,6 +28,17 @@ class Floor:
     up: np.ndarray
     height_m: float
     inlier_ratio: float
+    #: robust spread (1.4826 × MAD, metres) of the sampled points' heights near the plane: depth noise
+    #: plus pose error, what a pixel on the floor may stray above it
+    noise_m: float = 0.0
+
+    def tolerance(self, max_tol_m: float, sigmas: float, min_tol_m: float) -> float:
+        """Height below which a pixel is floor: ``sigmas`` × :attr:`noise_m`, within
+        [``min_tol_m``, ``max_tol_m``] (``sigmas`` 0: ``max_tol_m``).  A thin part standing on the floor
+        (a 3 cm TV stand base) is real geometry once it is clearly above the floor's own spread."""
+        if sigmas <= 0:
+            return max_tol_m
+        return float(min(max_tol_m, max(min_tol_m, sigmas * self.noise_m)))
 
     def heights(self, points_world: np.ndarray) -> np.ndarray:
         """Signed height above the floor of N×3 world points."""
@@ -68,10 +79,13 @@ def estimate_floor(samples: list[np.ndarray], up_rough: np.ndarray, cam_centres:
     if np.mean(pts @ n - height > -2 * dist_m) < 0.9:
         log.info("floor: the plane at %.3f m has more than 10%% of the points below it; no floor", height)
         return None
-    best = Floor(n, float(height), float(fit.floor.inliers / max(1, len(pts))))
+    r = pts @ n - height
+    near = r[np.abs(r) < 2 * dist_m]
+    noise = float(1.4826 * np.median(np.abs(near - np.median(near)))) if len(near) else 0.0
+    best = Floor(n, float(height), float(fit.floor.inliers / max(1, len(pts))), noise)
     tilt = np.degrees(np.arccos(np.clip(best.up @ up_rough, -1, 1)))
-    log.info("floor: up %s, height %.3f m, %d inliers, %.1f° from the camera estimate",
-             np.round(best.up, 3).tolist(), best.height_m, fit.floor.inliers, tilt)
+    log.info("floor: up %s, height %.3f m, %d inliers, height spread %.1f mm, %.1f° from the camera estimate",
+             np.round(best.up, 3).tolist(), best.height_m, fit.floor.inliers, 1000 * noise, tilt)
     return best
 
 

@@ -37,9 +37,9 @@ def box_pixels(box_xyxy: np.ndarray, width: int, height: int) -> tuple[int, int,
     return x0, y0, x1, y1
 
 
-def depth_edges(depth_m: np.ndarray, rel: float) -> np.ndarray:
+def depth_edges(depth_m: np.ndarray, rel: float, abs_m: float = 0.0) -> np.ndarray:
     """H×W bool: pixels next to a depth discontinuity (a 4-neighbour whose depth differs by more than
-    ``rel`` × depth) or next to a valid/invalid transition."""
+    ``rel`` × depth + ``abs_m``) or next to a valid/invalid transition."""
     d = np.asarray(depth_m, dtype=np.float32)
     valid = np.isfinite(d) & (d > 0)
     d = np.where(valid, d, 0.0)
@@ -49,7 +49,7 @@ def depth_edges(depth_m: np.ndarray, rel: float) -> np.ndarray:
         b = d[1:, :] if axis == 0 else d[:, 1:]
         va = valid[:-1, :] if axis == 0 else valid[:, :-1]
         vb = valid[1:, :] if axis == 0 else valid[:, 1:]
-        jump = (va & vb & (np.abs(a - b) > rel * np.minimum(a, b))) | (va ^ vb)
+        jump = (va & vb & (np.abs(a - b) > rel * np.minimum(a, b) + abs_m)) | (va ^ vb)
         if axis == 0:
             edges[:-1, :] |= jump
             edges[1:, :] |= jump
@@ -262,12 +262,32 @@ class DepthGrabCutSegmenter(Segmenter):
             if bg_box is not None:
                 box_fg &= ~bg_box
             box_fg = self._cut_at_depth_edges(box_fg, seed, edges[y0:y1, x0:x1])
+            if self.conf.grabcut_grow_step_m > 0 and box_fg.any():
+                box_fg = self._grow_along_depth(box_fg, seed, dbox)
             out[y0:y1, x0:x1] = box_fg
             claimed[y0:y1, x0:x1] = seed
         else:
             out[Y0:Y1, X0:X1] = fg
         return out, claimed
 
+
+    def _grow_along_depth(self, fg: np.ndarray, seed: np.ndarray, depth_box: np.ndarray) -> np.ndarray:
+        """``fg`` plus the depth-seed pixels reachable from it without crossing a depth step (4-neighbours
+        whose depths differ by more than ``grabcut_grow_step_m``): GrabCut's smoothness term drops thin
+        parts of an object (a TV's pole and stand base, a chair's legs) whose colour is close to the
+        background's, while they continue the object in depth (the pole 4.5 cm behind the screen); what
+        lies behind the object (the wall 20 cm behind a TV on its stand) is across a step and stays
+        out.  The step is metric, not relative: the gaps inside an object are metric."""
+        cv2 = self.cv2
+        steps = depth_edges(depth_box, 0.0, self.conf.grabcut_grow_step_m)
+        region = (fg | seed) & ~steps
+        n, labels = cv2.connectedComponents(region.astype(np.uint8), connectivity=4)
+        if n <= 1:
+            return fg
+        reached = np.zeros(n, dtype=bool)
+        reached[labels[fg & region]] = True
+        reached[0] = False
+        return fg | (seed & reached[labels])
 
     def _cut_at_depth_edges(self, fg: np.ndarray, seed: np.ndarray, edges: np.ndarray) -> np.ndarray:
         """Remove depth-edge pixels from ``fg`` and keep the connected components that hold most of the

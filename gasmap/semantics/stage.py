@@ -219,6 +219,8 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
         up = floor.up
         up_source = "floor plane (RANSAC), seeded by the cameras' mean -y axis"
     log.info("semantics: up = %s (%s)", np.round(up, 3).tolist(), up_source)
+    floor_tol = floor.tolerance(conf.floor_tol_m, conf.floor_tol_sigmas, conf.floor_tol_min_m) \
+        if floor is not None else None
 
     imap = InstanceMap(conf.voxel_size_m, conf.merge_criterion,
                        conf.merge_iou if conf.merge_criterion == "iou" else conf.merge_overlap,
@@ -254,7 +256,7 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
                 continue
             n_det += len(dets)
             world_from_cam = kf.world_from_cam
-            floor_px = floor.pixel_mask(kf.depth_m, kf.K, world_from_cam, conf.floor_tol_m) \
+            floor_px = floor.pixel_mask(kf.depth_m, kf.K, world_from_cam, floor_tol) \
                 if floor is not None else None
             masks = segmenter.segment(kf.color, kf.depth_m, dets, floor_px)
             t2 = time.perf_counter()
@@ -284,23 +286,21 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
             # segmented in an occluded neighbour's box (a plant behind a plant, a chair behind a table),
             # not a view of that instance.  (The segmenter gives nearer boxes their pixels first, so a
             # cup on a table keeps its pixels and does not land on the table.)
-            seen_here: set[int] = set()
-            for k, det, pts in sorted(lifted, key=lambda t: -len(t[2])):
-                t4 = time.perf_counter()
-                obs = Observation(pts, det.class_name, det.coco_id, det.score, kf.kf)
-                target = imap.overlapping(obs, seen_here) if seen_here else None
-                if target is not None:
+            order = sorted(lifted, key=lambda t: -len(t[2]))
+            t4 = time.perf_counter()
+            fused = imap.add_frame([Observation(pts, det.class_name, det.coco_id, det.score, kf.kf)
+                                    for _, det, pts in order], exclusive=True)
+            t_fuse += time.perf_counter() - t4
+            for (k, det, _), res in zip(order, fused):
+                if res.instance_id is None:
                     reason = "lands on an instance already observed in this keyframe"
                     skipped[reason] += 1
                     log.info("keyframe %d: %s %.2f skipped: %s (#%d)", kf.kf, det.class_name, det.score, reason,
-                             target.id)
+                             res.duplicate_of)
                     labels[k] = f"{det.class_name} {det.score:.2f} (duplicate)"
-                    continue
-                iid, _ = imap.add(obs)
-                seen_here.add(iid)
-                t_fuse += time.perf_counter() - t4
-                n_obs += 1
-                labels[k] = f"{det.class_name} {det.score:.2f} -> #{iid}"
+                else:
+                    n_obs += 1
+                    labels[k] = f"{det.class_name} {det.score:.2f} -> #{res.instance_id}"
             per_frame.append({"kf": kf.kf, "frame_index": kf.frame_index, "detections": len(dets)})
             if overlays_written < conf.overlays:
                 write_overlay(tmp / "overlays" / f"kf_{kf.kf:06d}.png", kf.color, dets, masks, labels)
@@ -328,6 +328,7 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
             "num_instances": len(objects), "instances_per_class": dict(Counter(o["class"] for o in objects)),
             "up": up, "up_source": up_source,
             "floor_height_m": floor.height_m if floor is not None else None,
+            "floor_noise_m": floor.noise_m if floor is not None else None, "floor_tol_m": floor_tol,
             "detector_ms_per_frame": 1000 * t_det / max(1, len(chosen)),
             "segmenter_ms_per_object": 1000 * t_seg / max(1, n_det),
             "lift_ms_per_object": 1000 * t_lift / max(1, n_det),

@@ -5,7 +5,7 @@ import pytest
 
 from gasmap.errors import InputError
 from gasmap.semantics.boxes import (box_footprint, estimate_up, gravity_box, plane_basis, upright_iou)
-from gasmap.semantics.floor import estimate_floor
+from gasmap.semantics.floor import Floor, estimate_floor
 
 from sem_fixtures import look_at, yaw_R
 
@@ -75,3 +75,17 @@ def test_floor_plane_found_below_a_table():
     assert abs(f.up @ [0, 0, 1]) == pytest.approx(1.0, abs=1e-3)
     assert f.height_m == pytest.approx(0.0, abs=0.01)
     assert estimate_floor([floor[:100]], [0, 0, 1]) is None
+
+
+def test_floor_noise_and_tolerance():
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-3, 3, (20000, 2))
+    for sigma in (0.002, 0.01):
+        floor = np.c_[xy, rng.normal(0.0, sigma, len(xy))]
+        f = estimate_floor([floor], [0, 0, 1], np.array([[0.0, 0.0, 1.5]]))
+        assert f.noise_m == pytest.approx(sigma, rel=0.15)
+    # 3 sigma within [1 cm, 4 cm]: a 2 mm floor -> 1 cm (a 3 cm stand base stays), a 1 cm floor -> 3 cm,
+    # a 2 cm floor -> the 4 cm cap; sigmas 0 -> the fixed tolerance
+    tol = [Floor(np.array([0, 0, 1.0]), 0.0, 1.0, s).tolerance(0.04, 3.0, 0.01) for s in (0.002, 0.01, 0.02)]
+    assert tol == pytest.approx([0.01, 0.03, 0.04])
+    assert Floor(np.array([0, 0, 1.0]), 0.0, 1.0, 0.002).tolerance(0.04, 0.0, 0.01) == 0.04

@@ -722,7 +722,16 @@ properties:
           pixels from masks'
       floor_tol_m:
         type: number
-        description: pixels within this of the floor are floor
+        description: pixels within this of the floor are floor (the most; see floor_tol_sigmas)
+      floor_tol_sigmas:
+        type: number
+        description: 'floor tolerance = this many times the floor''s measured height
+          spread (1.4826 MAD of the points near the plane), within [floor_tol_min_m,
+          floor_tol_m]: a 3 cm stand base on a clean floor is kept, a noisy sensor''s
+          floor is still removed; 0 = always floor_tol_m'
+      floor_tol_min_m:
+        type: number
+        description: the least floor tolerance (plane fit and pose errors)
       cluster_keep_ratio:
         type: number
         description: keep_largest_cluster also keeps clusters at least this fraction
@@ -749,6 +758,12 @@ properties:
         type: integer
         description: 'depth_grabcut: run GrabCut on the box ROI resized to at most
           this many pixels on a side (speed)'
+      grabcut_grow_step_m:
+        type: number
+        description: 'depth_grabcut: add the depth-band pixels reachable from GrabCut''s
+          mask without crossing a depth step larger than this (m), which GrabCut''s
+          smoothness drops on thin parts (a TV''s pole and stand, chair legs); 0 =
+          off'
       overlays:
         type: integer
         description: write overlay PNGs for this many keyframes
