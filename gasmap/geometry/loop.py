@@ -36,6 +36,7 @@ none ships with the pinned packages and vocabularies would need downloading).
 from __future__ import annotations
 
 import logging
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -437,19 +438,24 @@ class LoopSearch:
         return self.loops, self.info, self.edge_infos
 
 
-def _worker_main(conf, inbox, outbox) -> None:
-    """Body of the :class:`LoopWorker` process."""
+def _worker_stdio(result_fd: int) -> None:
+    """Body of the :class:`LoopWorker` process: pickled ``conf``, then keyframe messages, then ``None`` on
+    stdin; ``("ok", LoopSearch.result())`` or ``("error", traceback)`` pickled to ``result_fd``."""
+    import pickle
+    import sys
+    import time
     import traceback
-    try:
-        search = LoopSearch(conf, edge_information=True)
-        while True:
-            msg = inbox.get()
-            if msg is None:
-                break
-            search.add(*msg)
-        outbox.put(("ok", search.result()))
-    except BaseException:   # reported to the parent, which falls back to the in-process search
-        outbox.put(("error", traceback.format_exc()))
+    with os.fdopen(result_fd, "wb") as out:
+        try:
+            stdin = sys.stdin.buffer
+            search = LoopSearch(pickle.load(stdin), edge_information=True)
+            while (msg := pickle.load(stdin)) is not None:
+                search.add(*msg)
+            loops, info, infos = search.result()
+            info = {**info, "worker_cpu_s": time.process_time()}
+            pickle.dump(("ok", (loops, info, infos)), out)
+        except BaseException:   # reported to the parent, which falls back to the in-process search
+            pickle.dump(("error", traceback.format_exc()), out)
 
 
 class LoopWorker:
@@ -459,9 +465,11 @@ class LoopWorker:
     matrices then run on the second core, overlapping the front end, as SLAM systems run loop closing in
     their own thread (a process here: Open3D holds the GIL).  Only for metric predictors, whose keyframe
     poses and depth are final when placed; up-to-scale ones are bundle-adjusted after the front end and
-    searched afterwards.  The process is started (``spawn``, Open3D on one thread) once the sequence is
-    long enough to hold a candidate, so short sequences never pay for it; any failure in it is logged and
-    the search re-run in-process.  Same loops as the in-process search (``tests/geometry/test_loop.py``)."""
+    searched afterwards.  The worker is a fresh interpreter (``python -c``, Open3D on one thread; not
+    :mod:`multiprocessing`, whose spawn re-runs the caller's main module) fed pickled messages through
+    its stdin by a feeder thread, so the front end never blocks on it; it starts once the sequence is
+    long enough to hold a candidate, so short sequences never pay for it.  Any failure in it is logged
+    and the search re-run in-process.  Same loops as the in-process search (``tests/geometry/test_loop.py``)."""
 
     def __init__(self, conf):
         self.conf = conf
@@ -474,46 +482,73 @@ class LoopWorker:
                [dict(e) for e in edges])
         self._queued.append(msg)
         if self._proc is not None:
-            self._inbox.put(msg)
+            self._send.put(msg)
         elif len(self._queued) >= self._start_at:
             self._start()   # sends everything queued so far
 
     def _start(self) -> None:
-        import multiprocessing as mp
-        import os
-        ctx = mp.get_context("spawn")
-        self._inbox, self._outbox = ctx.Queue(), ctx.Queue()
-        env_before = os.environ.get("OMP_NUM_THREADS")
-        os.environ["OMP_NUM_THREADS"] = "1"   # inherited by the spawned child only at its start
+        import queue
+        import subprocess
+        import sys
+        import threading
+
+        import gasmap
+        r, w = os.pipe()
+        env = dict(os.environ, OMP_NUM_THREADS="1")
+        root = str(Path(gasmap.__file__).resolve().parents[1])
+        env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
         try:
-            self._proc = ctx.Process(target=_worker_main, args=(self.conf, self._inbox, self._outbox),
-                                     name="gasmap-loop-closure", daemon=True)
-            self._proc.start()
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", f"from gasmap.geometry.loop import _worker_stdio; _worker_stdio({w})"],
+                stdin=subprocess.PIPE, pass_fds=(w,), env=env)
+        except OSError as exc:
+            os.close(r)
+            log.warning("loop-closure worker could not start (%s): loops are searched after the front end", exc)
+            self._proc = None
+            self._start_at = 10 ** 12
+            return
         finally:
-            if env_before is None:
-                os.environ.pop("OMP_NUM_THREADS", None)
-            else:
-                os.environ["OMP_NUM_THREADS"] = env_before
+            os.close(w)
+        self._result_fd = r
+        self._send: queue.Queue = queue.Queue()
+        self._send.put(self.conf)
         for msg in self._queued:
-            self._inbox.put(msg)
+            self._send.put(msg)
+        self._feeder = threading.Thread(target=self._feed, name="gasmap-loop-feeder", daemon=True)
+        self._feeder.start()
+
+    def _feed(self) -> None:
+        import pickle
+        try:
+            while True:
+                msg = self._send.get()
+                pickle.dump(msg, self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+                self._proc.stdin.flush()
+                if msg is None:
+                    break
+        except (BrokenPipeError, OSError, ValueError):   # the worker died: result() reports it
+            pass
+        finally:
+            try:
+                self._proc.stdin.close()
+            except OSError:
+                pass
 
     def result(self) -> tuple[list[LoopEdge], dict, dict]:
         """Wait for the worker (or search in-process when it never started or failed)."""
+        import pickle
         if self._proc is not None:
-            self._inbox.put(None)
-            status, payload = "error", "the loop-closure worker exited without a result"
-            try:
-                while True:
-                    try:
-                        status, payload = self._outbox.get(timeout=5.0)
-                        break
-                    except Exception:   # queue.Empty: still working, unless it died
-                        if not self._proc.is_alive():
-                            break
-            finally:
-                self._proc.join(timeout=30)
-                if self._proc.is_alive():
-                    self._proc.kill()
+            self._send.put(None)
+            with os.fdopen(self._result_fd, "rb") as fh:
+                data = fh.read()    # until the worker closes it (done, or died)
+            self._feeder.join()
+            rc = self._proc.wait()
+            status, payload = "error", f"the loop-closure worker exited with status {rc} and no result"
+            if data:
+                try:
+                    status, payload = pickle.loads(data)
+                except Exception as exc:   # a truncated result: the worker died while writing
+                    payload = f"unreadable result from the loop-closure worker: {exc}"
             if status == "ok":
                 return payload
             log.warning("loop-closure worker failed; searching in-process instead:\n%s", payload)

@@ -252,6 +252,8 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
             if conf.loop_closure:
                 after, li = close_loops(res.keyframes, res.edges, np.stack(descriptors), conf,
                                         found=worker.result() if worker is not None else None)
+                if "worker_cpu_s" in li:   # the worker's own CPU time counts towards the stage's
+                    cpu["loop_worker"] = li.pop("worker_cpu_s")
                 loop_info.update(li)
                 loop_info["loop_background"] = worker is not None
         rss["loop_closure"] = _peak_rss_mb()
@@ -273,7 +275,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
         with timed("colmap_export", seconds, cpu):
             colmap_status = _write_colmap(tmp / "colmap", seq, infos, res.keyframes, cam_from_world, fused, K)
         seconds["total_geometry"] = time.perf_counter() - t_start
-        cpu["total_geometry"] = time.process_time() - c_start
+        cpu["total_geometry"] = time.process_time() - c_start + cpu.get("loop_worker", 0.0)
 
         kf_infos = [seq.infos[k.frame_index] for k in res.keyframes]
         t0 = time.perf_counter()

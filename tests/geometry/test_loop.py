@@ -185,6 +185,7 @@ def test_background_loop_worker_matches_in_process_search(synth_store):
     for a, b in zip(loops, loops_ref):
         assert np.abs(a.target_from_source - b.target_from_source).max() < 1e-3
         assert a.inliers == b.inliers
+    assert info.pop("worker_cpu_s") > 0                 # it ran in the worker process
     assert info == info_ref
     assert set(infos) == {(e["source"], e["target"]) for m in feed for e in m[4]}   # eager: every edge
     for key, M in infos_ref.items():
