@@ -12,7 +12,8 @@ metrics and is never given to the predictor):
   error of every frame relative to the window's first frame, and the window's scale consistency
   (|t_02| / |t_01| predicted over GT, 1 = consistent);
 * the whole sequence through the triplet engine: Sim(3) ATE RMSE of the keyframe trajectory;
-* pycolmap SfM (``colmap.run_sfm``) on the same keyframes with the same K: Sim(3) ATE RMSE.
+* pycolmap SfM (``colmap.run_sfm``) on the same keyframes with the same K: Sim(3) ATE RMSE; and both
+  on only the keyframes both placed (``engine_on_sfm_keyframes``, ``sfm_on_common_keyframes``).
 """
 
 from __future__ import annotations
@@ -253,6 +254,10 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
                         if len(both) >= 3:
                             summary["engine_on_sfm_keyframes"] = sim3_ate(
                                 np.stack([engine_poses[frames[i].index] for i in both]), gt_T[both])
+                            # and pycolmap on the keyframes both placed (the engine may drop some too)
+                            sfm_wfc = {i: invert(sfm.cam_from_world[i]) for i in both}
+                            summary["sfm_on_common_keyframes"] = sim3_ate(
+                                np.stack([sfm_wfc[i] for i in both]), gt_T[both])
                     else:
                         summary["sfm"] = {"registered": int(reg.sum()), "failure": sfm.stats.get("failure")}
                 except GasmapError as exc:

@@ -47,7 +47,7 @@ from gasmap.core.camera import Intrinsics
 from gasmap.datasets.base import Frame
 from gasmap.errors import ConfigError, PredictorFailure
 from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
-from gasmap.geometry.mono.global_ba import MatchStore, global_bundle_adjust, project_observations
+from gasmap.geometry.mono.global_ba import MatchStore, global_bundle_adjust, match_more_pairs, project_observations
 from gasmap.geometry.mono.features import Features, get_matcher
 from gasmap.geometry.mono.relpose import (TooFewMatches, initial_pair, pnp_pose, pose_from_pair, relative_pose,
                                           triangulate)
@@ -95,7 +95,7 @@ class MonoMVSPredictor(Predictor):
         self.match_store = MatchStore()
         self._K_est_source = ""
         #: cumulative seconds per part (features, matching, pose, stereo), for bench/bench_mono.py
-        self.seconds = {"features": 0.0, "matching": 0.0, "pose": 0.0, "stereo": 0.0}
+        self.seconds = {"features": 0.0, "matching": 0.0, "pose": 0.0, "stereo": 0.0, "global_ba": 0.0}
         if m.num_threads > 0:
             import torch
             torch.set_num_threads(m.num_threads)
@@ -210,6 +210,8 @@ class MonoMVSPredictor(Predictor):
             for (i, j), idx in info["inlier_pairs"].items():
                 self.match_store.add((matcher.name, frames[i].index), feats[i].xy,
                                      (matcher.name, frames[j].index), feats[j].xy, idx)
+            for f, ft in zip(frames, feats):     # for the pairs that never share a window
+                self.match_store.keep_features((matcher.name, f.index), ft)
         del info["inlier_pairs"]
         if retried:
             info["retried"] = retried
@@ -248,14 +250,17 @@ class MonoMVSPredictor(Predictor):
         if K is None:
             return None
         t0 = time.perf_counter()
-        res = global_bundle_adjust(np.asarray(K, np.float64), np.asarray(world_from_cam), list(frame_index),
+        K = np.asarray(K, np.float64)
+        more = match_more_pairs(K, np.asarray(world_from_cam), list(frame_index), self.match_store,
+                                ransac_px=m.ransac_px, min_inliers=m.min_inliers)
+        res = global_bundle_adjust(K, np.asarray(world_from_cam), list(frame_index),
                                    self.match_store, max_reproj_px=m.global_ba_max_reproj_px,
                                    loss_scale_px=m.ransac_px, max_iterations=m.global_ba_iterations,
                                    num_threads=self.conf.colmap.num_threads)
-        self.seconds["global_ba"] = self.seconds.get("global_ba", 0.0) + time.perf_counter() - t0
+        self.seconds["global_ba"] += time.perf_counter() - t0
         if res is None:
             return None
-        return TrajectoryRefinement(res.world_from_cam, res.depth_scale, res.stats)
+        return TrajectoryRefinement(res.world_from_cam, res.depth_scale, {**res.stats, "more_pairs": more})
 
     def _pair_geometry(self, frames, feats, pairs, K):
         """Essential-matrix inlier matches of every pair; consecutive pairs must pass the checks."""

@@ -1,19 +1,32 @@
 """Global bundle adjustment of a monocular keyframe trajectory on the predictor's own feature tracks.
 
 The triplet engine chains windows one by one, so each window's small errors (rotation, the Sim(3)
-scale taken from the shared frames) accumulate along the sequence.  After chaining, the pairwise
-inlier matches every window found (consecutive pairs and the window's first-to-last pair) are joined
-into tracks across the whole segment by union-find, triangulated with the chained poses and refined,
-poses and points together, by pycolmap's (Ceres) bundle adjustment (:func:`gasmap.geometry.colmap.
-bundle_adjust`, K fixed, Cauchy loss).  The gauge is COLMAP's: the first keyframe fixed and one
-translation coordinate of the second, so the result stays in the chain's world frame and scale.
+scale taken from the shared frames) accumulate along the sequence.  After chaining:
+
+1. more pairs (:func:`match_more_pairs`): the windows only matched keyframes at most two apart; every
+   keyframe is now also matched against the keyframes up to ``max_gap`` (4) back and against its best
+   covisible farther keyframes (loop candidates), on the features the windows kept
+   (:attr:`MatchStore.features`), by epipolar-guided matching under the chained poses
+   (:func:`guided_match`), each pair verified by an essential matrix (RANSAC) whose rotation must agree
+   with the chain;
+2. all pairwise matches are joined into tracks across the whole segment (connected components; a view
+   holding two keypoints of one track loses those observations, the rest of the track stays),
+   triangulated with the chained poses and refined, poses and points together, by pycolmap's (Ceres)
+   bundle adjustment (:func:`gasmap.geometry.colmap.bundle_adjust`, K fixed, Cauchy loss in pixels),
+   twice, the second time without the gross outliers of the first;
+3. the result is kept only when it lowers the reprojection RMSE of the final inlier observations
+   below the chained poses' (the only yardstick without ground truth).
+
+The gauge is COLMAP's: the first keyframe fixed and one translation coordinate of the second, so the
+result stays in the chain's world frame and scale.
 
 A keyframe's stored depth came at its window's scale; after the adjustment the local scale around the
 keyframe may differ, so each keyframe gets a depth factor: the median ratio, over the tracks it sees,
 of the point's depth in the camera after and before the adjustment.
 
-Written here (not taken from a library) are only the track bookkeeping and the batched multi-view
-DLT triangulation; the solver is pycolmap's.
+Written here (not taken from a library) are the track bookkeeping, the guided matching, the
+covisibility test and the batched multi-view DLT triangulation; detection, essential matrices and
+the solver are OpenCV's and pycolmap's.
 """
 
 from __future__ import annotations
@@ -39,6 +52,12 @@ class MatchStore:
 
     keypoints: dict = field(default_factory=dict)
     pairs: dict = field(default_factory=dict)
+    #: ``features[key]``: the frame's :class:`~gasmap.geometry.mono.features.Features` (keypoints and
+    #: descriptors), kept so that :func:`match_more_pairs` can match frames that never shared a window
+    features: dict = field(default_factory=dict)
+
+    def keep_features(self, key, feats) -> None:
+        self.features.setdefault(key, feats)
 
     def add(self, key_a, xy_a: np.ndarray, key_b, xy_b: np.ndarray, idx: np.ndarray) -> None:
         self.keypoints.setdefault(key_a, np.asarray(xy_a, np.float32))
@@ -48,8 +67,10 @@ class MatchStore:
     def tracks(self, views: dict[int, int]) -> tuple[np.ndarray, np.ndarray]:
         """Tracks over the frames in ``views`` (frame index -> view number).
 
-        Returns ``(obs O×3 int64 rows (track, view, row into xy), xy O×2)``: union-find over the pairs of
-        placed frames; tracks holding two keypoints of one view, and single observations, are dropped."""
+        Returns ``(obs O×3 int64 rows (track, view, row into xy), xy O×2)``: connected components over the
+        pairs of placed frames.  Where a track holds two keypoints of one view (a wrong match somewhere
+        along it), that view's observations are dropped and the rest of the track is kept; tracks left
+        with fewer than two observations are dropped."""
         keys = sorted({k for pair in self.pairs for k in pair if k[1] in views})
         offset, n = {}, 0
         for k in keys:
@@ -71,14 +92,13 @@ class MatchStore:
         view = np.array([views[keys[i][1]] for i in key_of], dtype=np.int64)
         xy = np.concatenate([self.keypoints[k] for k in keys]).astype(np.float64)[nodes]
         _, tid = np.unique(roots, return_inverse=True)
-        # drop tracks with < 2 observations or two observations in one view
-        n_obs = np.bincount(tid)
+        # drop the observations of a view that holds two keypoints of one track, then tracks with < 2 left
         pair_key = tid * (view.max() + 1) + view
-        dup = np.zeros(len(n_obs), bool)
-        u, c = np.unique(pair_key, return_counts=True)
-        dup[(u[c > 1] // (view.max() + 1))] = True
-        good = (n_obs >= 2) & ~dup
-        keep = good[tid]
+        _, inv, c = np.unique(pair_key, return_inverse=True, return_counts=True)
+        keep = c[inv] == 1
+        n_obs = np.bincount(tid[keep], minlength=int(tid.max()) + 1)
+        keep &= n_obs[tid] >= 2
+        good = n_obs >= 2
         remap = np.full(len(n_obs), -1, np.int64)
         remap[good] = np.arange(int(good.sum()))
         return np.c_[remap[tid[keep]], view[keep], np.arange(int(keep.sum()))], xy[keep]
@@ -87,6 +107,7 @@ class MatchStore:
         """Drop everything of frames before ``frame_index`` (memory bound for long sequences)."""
         self.pairs = {k: v for k, v in self.pairs.items() if k[0][1] >= frame_index and k[1][1] >= frame_index}
         self.keypoints = {k: v for k, v in self.keypoints.items() if k[1] >= frame_index}
+        self.features = {k: v for k, v in self.features.items() if k[1] >= frame_index}
 
 
 def triangulate_tracks(K: np.ndarray, cam_from_world: np.ndarray, track: np.ndarray, view: np.ndarray,
@@ -112,6 +133,158 @@ def project_observations(K: np.ndarray, cam_from_world: np.ndarray, X: np.ndarra
     return project(pc, K)
 
 
+def _rotation_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _skew(t: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+
+
+def covisibility(K: np.ndarray, cam_from_world: np.ndarray, X: np.ndarray, track: np.ndarray, view: np.ndarray,
+                 image_size: tuple[int, int]) -> np.ndarray:
+    """V×V matrix: the share of view a's triangulated points (``X[track]`` of its observations) that
+    project inside view b's image, in front of it (occlusion ignored).  NaN points do not count."""
+    V = len(cam_from_world)
+    w, h = image_size
+    out = np.zeros((V, V))
+    for a in range(V):
+        P = X[track[view == a]]
+        P = P[np.all(np.isfinite(P), axis=1)]
+        if not len(P):
+            continue
+        pc = np.einsum("vij,nj->vni", cam_from_world[:, :3, :3], P) + cam_from_world[:, None, :3, 3]
+        uv, z = project(pc.reshape(-1, 3), K)
+        uv, z = uv.reshape(V, -1, 2), z.reshape(V, -1)
+        inside = (z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] < w) & (uv[..., 1] >= 0) & (uv[..., 1] < h)
+        out[a] = inside.mean(axis=1)
+    return out
+
+
+def guided_match(xa: np.ndarray, desc_a: np.ndarray, xb: np.ndarray, desc_b: np.ndarray, K: np.ndarray,
+                 cam_b_from_a: np.ndarray, *, gate_px: float = 3.0, ratio: float = 0.8) -> np.ndarray:
+    """Epipolar-guided descriptor matching: for each keypoint of a, the nearest descriptor (L2) among b's
+    keypoints within ``gate_px`` of its epipolar line under ``cam_b_from_a``, kept when it passes Lowe's
+    ratio test against the second nearest in that band, or, when it is alone in the band, against the
+    second nearest in the whole image (a lone candidate is not evidence by itself), and when the match
+    is mutual (a's keypoint is also the nearest of b's among its band candidates).  Restricting the
+    candidates to the band recovers matches that the unguided ratio test loses to repeated texture
+    elsewhere in the image.  Returns M×2 int64 index pairs."""
+    if len(xa) < 2 or len(xb) < 2:
+        return np.zeros((0, 2), np.int64)
+    Ki = np.linalg.inv(K)
+    t = cam_b_from_a[:3, 3]
+    F = (Ki.T @ _skew(t / (np.linalg.norm(t) + 1e-300)) @ cam_b_from_a[:3, :3] @ Ki).astype(np.float32)
+    lines = np.c_[xa, np.ones(len(xa))].astype(np.float32) @ F.T                   # epipolar lines in b
+    lines /= np.linalg.norm(lines[:, :2], axis=1, keepdims=True) + 1e-12
+    i, j = np.nonzero(np.abs(lines @ np.c_[xb, np.ones(len(xb))].astype(np.float32).T) < gate_px)
+    if not len(i):
+        return np.zeros((0, 2), np.int64)
+    A = np.asarray(desc_a, np.float32)
+    B = np.asarray(desc_b, np.float32)
+    # descriptor distances of the band's candidates only (~1 % of all pairs)
+    d = np.sqrt(np.maximum(np.einsum("nd,nd->n", A[i] - B[j], A[i] - B[j]), 0.0))
+    order = np.lexsort((d, i))                      # by keypoint of a, then distance
+    i, j, d = i[order], j[order], d[order]
+    best = np.nonzero(np.r_[True, i[1:] != i[:-1]])[0]
+    n_cand = np.diff(np.r_[best, len(i)])
+    second = np.where(n_cand > 1, d[np.minimum(best + 1, len(d) - 1)], np.inf)
+    lone = n_cand == 1
+    if lone.any():   # against the whole image's second nearest
+        ia = i[best[lone]]
+        d2 = (A[ia] * A[ia]).sum(1)[:, None] + (B * B).sum(1)[None, :] - 2.0 * (A[ia] @ B.T)
+        second[lone] = np.sqrt(np.maximum(np.partition(d2, 1, axis=1)[:, 1], 0.0))
+    ok = d[best] < ratio * second
+    # mutual: the best keypoint of a for each keypoint of b among its band candidates
+    order_b = np.lexsort((d, j))
+    first_b = np.r_[True, j[order_b][1:] != j[order_b][:-1]]
+    best_a_of_b = np.full(len(xb), -1, np.int64)
+    best_a_of_b[j[order_b][first_b]] = i[order_b][first_b]
+    rows, j = i[best], j[best]
+    ok &= best_a_of_b[j] == rows
+    return np.c_[rows[ok], j[ok]].astype(np.int64)
+
+
+def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: list[int], matches: MatchStore, *,
+                     max_gap: int = 4, loop_pairs: int = 2, min_covisible: float = 0.5, ransac_px: float = 1.0,
+                     epipolar_gate_px: float = 3.0, ratio: float = 0.8, max_rotation_diff_deg: float = 3.0,
+                     min_inliers: int = 40) -> dict:
+    """Match keyframes of a segment that never shared a window, so the global adjustment sees longer tracks.
+
+    Pairs: every two keyframes at most ``max_gap`` apart in the segment's order, plus, for each keyframe,
+    up to ``loop_pairs`` farther ones whose view overlaps it (:func:`covisibility` of the tracks already
+    found, under the chained poses, at least ``min_covisible``).  Each pair not matched yet is matched
+    for every feature set both frames have (a window's matcher, its retry matcher) by
+    :func:`guided_match` within ``epipolar_gate_px`` of the chained epipolar geometry (four times wider
+    for a loop candidate, whose chain may have drifted); the matches are kept when an essential matrix
+    on them (RANSAC, ``ransac_px``) agrees with the chained relative rotation within
+    ``max_rotation_diff_deg`` (so a wrong loop candidate adds nothing), as its inliers, if there are
+    at least ``min_inliers``.  Only the images and the chain decide; no ground truth.
+    Returns counts (pairs tried, added, rejected by reason) and CPU seconds."""
+    import time
+
+    import cv2
+
+    t0 = time.process_time()
+    N = len(frame_index)
+    pos = {int(f): i for i, f in enumerate(frame_index)}
+    by_frame: dict[int, dict] = {}
+    for key in matches.features:
+        if key[1] in pos:
+            by_frame.setdefault(pos[key[1]], {})[key[0]] = key
+    cfw = np.stack([np.linalg.inv(T) for T in world_from_cam])
+    cand = {(p, q) for p in range(N) for q in range(p + 1, min(N, p + max_gap + 1))}
+    stats = {"pairs_tried": 0, "pairs_added": 0, "loop_candidates": 0, "rejected_few_matches": 0,
+             "rejected_rotation": 0, "rejected_few_inliers": 0}
+    if loop_pairs > 0 and N > max_gap + 1:
+        obs, xy = matches.tracks(pos)
+        if len(obs):
+            X = triangulate_tracks(K, cfw, obs[:, 0], obs[:, 1], xy, int(obs[:, 0].max()) + 1)
+            size = next(iter(matches.features.values())).image_size
+            cov = covisibility(K, cfw, X, obs[:, 0], obs[:, 1], size)
+            cov = np.minimum(cov, cov.T)
+            for p in range(N):
+                far = [q for q in range(N) if abs(q - p) > max_gap and cov[p, q] >= min_covisible]
+                for q in sorted(far, key=lambda q: -cov[p, q])[:loop_pairs]:
+                    if (min(p, q), max(p, q)) not in cand:
+                        stats["loop_candidates"] += 1
+                        cand.add((min(p, q), max(p, q)))
+    for p, q in sorted(cand):
+        for name in sorted(set(by_frame.get(p, {})) & set(by_frame.get(q, {}))):
+            ka, kb = by_frame[p][name], by_frame[q][name]
+            if (ka, kb) in matches.pairs or (kb, ka) in matches.pairs:
+                continue
+            stats["pairs_tried"] += 1
+            fa, fb = matches.features[ka], matches.features[kb]
+            chain_b_from_a = cfw[q] @ world_from_cam[p]
+            loop = q - p > max_gap
+            idx = guided_match(fa.xy, fa.desc, fb.xy, fb.desc, K, chain_b_from_a,
+                               gate_px=epipolar_gate_px * (4.0 if loop else 1.0), ratio=ratio)
+            if len(idx) < min_inliers:
+                stats["rejected_few_matches"] += 1
+                continue
+            xa, xb = fa.xy[idx[:, 0]].astype(np.float64), fb.xy[idx[:, 1]].astype(np.float64)
+            E, mask = cv2.findEssentialMat(xa, xb, K, method=cv2.RANSAC, prob=0.999, threshold=ransac_px,
+                                           maxIters=1000)
+            if E is None or E.shape[0] < 3 or E.shape[1] != 3 or mask is None:
+                stats["rejected_few_inliers"] += 1
+                continue
+            R1, R2, _ = cv2.decomposeEssentialMat(E[:3])      # several solutions come stacked: the first
+            if min(_rotation_deg(R.T @ chain_b_from_a[:3, :3]) for R in (R1, R2)) > max_rotation_diff_deg:
+                stats["rejected_rotation"] += 1
+                continue
+            inl = mask.ravel().astype(bool)
+            if int(inl.sum()) < min_inliers:
+                stats["rejected_few_inliers"] += 1
+                continue
+            matches.add(ka, fa.xy, kb, fb.xy, idx[inl])
+            stats["pairs_added"] += 1
+    stats["seconds_cpu"] = time.process_time() - t0
+    log.info("global BA: %d more pairs matched (%d tried, %d loop candidates)", stats["pairs_added"],
+             stats["pairs_tried"], stats["loop_candidates"])
+    return stats
+
+
 @dataclass
 class GlobalBAResult:
     world_from_cam: np.ndarray      # N×4×4, refined
@@ -121,11 +294,12 @@ class GlobalBAResult:
 
 def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index: list[int], matches: MatchStore,
                          *, max_reproj_px: float = 4.0, min_angle_deg: float = 1.0, loss_scale_px: float = 1.0,
-                         max_iterations: int = 50, min_track_views: int = 2,
+                         max_iterations: int = 50, min_track_views: int = 2, max_points_per_view: int = 400,
                          num_threads: int = -1) -> GlobalBAResult | None:
     """Bundle-adjust ``world_from_cam`` (N×4×4 keyframes of one segment, world = the chain's) on the tracks
-    of ``matches``.  Returns None when there is too little to adjust (fewer than 3 keyframes or 50 tracks)
-    or the adjustment does not lower the reprojection error."""
+    of ``matches``.  Each view keeps its ``max_points_per_view`` longest tracks (0 = all) for the solver.
+    Returns None when there is too little to adjust (fewer than 3 keyframes or 50 tracks) or the
+    adjustment does not lower the reprojection RMSE below the chained poses'."""
     from gasmap.geometry import colmap
 
     N = len(frame_index)
@@ -155,6 +329,17 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     np.minimum.at(min_cos, track[ok_obs], cosang[ok_obs])
     good_pt = (n_good >= max(2, min_track_views)) & (min_cos < np.cos(np.radians(min_angle_deg))) \
         & np.all(np.isfinite(X), axis=1)
+    if max_points_per_view and good_pt.sum() > max_points_per_view * N:
+        # BA time grows with the points, pose accuracy hardly beyond a few hundred per view: each view
+        # keeps its max_points_per_view longest tracks (ties by track number), the union is adjusted
+        chosen = np.zeros(n_tracks, bool)
+        rows = np.nonzero(ok_obs & good_pt[track])[0]
+        order = rows[np.lexsort((track[rows], -n_good[track[rows]], view[rows]))]   # by view, longest first
+        v_sorted = view[order]
+        first = np.searchsorted(v_sorted, np.arange(N))
+        rank = np.arange(len(order)) - first[v_sorted]
+        chosen[track[order[rank < max_points_per_view]]] = True
+        good_pt &= chosen
     keep = ok_obs & good_pt[track]
     remap = np.full(n_tracks, -1, np.int64)
     remap[good_pt] = np.arange(int(good_pt.sum()))
@@ -185,6 +370,17 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
                   "inlier_ratio": float(inl.mean()), "termination": res.stats["termination"]})
     if not (res.stats["usable"] and np.all(np.isfinite(res.cam_from_world))):
         log.warning("global BA not usable (%s): chained poses kept", res.stats["termination"])
+        return None
+    # keep the chain unless the adjustment explains the same observations better (no other yardstick
+    # exists without ground truth): RMSE over the final inliers, chained poses with their DLT points
+    uv0, _ = project_observations(K, cfw, X_k, view_k, track_k)
+    uv1, _ = project_observations(K, res.cam_from_world, res.points, view_k, track_k)
+    chain_px = float(np.sqrt(np.mean(np.sum((uv0 - xy_k)[inl] ** 2, axis=1))))
+    final_px = float(np.sqrt(np.mean(np.sum((uv1 - xy_k)[inl] ** 2, axis=1))))
+    stats.update({"chain_inlier_rmse_px": chain_px, "final_inlier_rmse_px": final_px})
+    if not final_px < chain_px:
+        log.warning("global BA did not lower the reprojection error (%.3f -> %.3f px): chained poses kept",
+                    chain_px, final_px)
         return None
     # per-keyframe depth factor: point depth after / before, median over the keyframe's inlier tracks
     _, z_before = project_observations(K, cfw, X_k, view_k, track_k)

@@ -1,0 +1,161 @@
+"""More pairs for the monocular global BA: guided matching, covisibility, track merging
+(gasmap/geometry/mono/global_ba.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gasmap.core.transforms import invert, make_T
+from gasmap.geometry.mono.features import Features
+from gasmap.geometry.mono.global_ba import MatchStore, covisibility, guided_match, match_more_pairs
+from scipy.spatial.transform import Rotation
+
+K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+
+
+def _project(T_world_from_cam, X):
+    cfw = invert(T_world_from_cam)
+    pc = X @ cfw[:3, :3].T + cfw[:3, 3]
+    return pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2], pc[:, 2]
+
+
+def _views(n_views=6, n_points=400, seed=0):
+    rng = np.random.default_rng(seed)
+    wfc = np.stack([make_T(Rotation.from_euler("y", 1.5 * i, degrees=True).as_matrix(), [0.15 * i, 0.02 * i, 0.0])
+                    for i in range(n_views)])
+    X = np.c_[rng.uniform(-2.0, 3.0, n_points), rng.uniform(-1.5, 1.5, n_points), rng.uniform(3, 6, n_points)]
+    return wfc, X
+
+
+def _features(wfc, X, desc, noise_px=0.2, seed=1):
+    """Per view the visible points' pixels (with noise) and their descriptors, in a shuffled order."""
+    rng = np.random.default_rng(seed)
+    out, ids = [], []
+    for T in wfc:
+        uv, z = _project(T, X)
+        vis = np.nonzero((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480))[0]
+        vis = rng.permutation(vis)
+        out.append(Features(uv[vis] + rng.normal(0, noise_px, (len(vis), 2)), desc[vis].astype(np.float32),
+                            np.ones(len(vis)), (640, 480)))
+        ids.append(vis)
+    return out, ids
+
+
+def test_guided_match_finds_the_true_matches_despite_repeated_texture():
+    wfc, X = _views(n_views=2, n_points=300)
+    rng = np.random.default_rng(3)
+    # pairs of points share a descriptor (repeated texture): the unguided ratio test cannot tell them apart
+    base = rng.normal(size=(150, 32))
+    desc = np.repeat(base, 2, axis=0) + rng.normal(0, 0.01, (300, 32))
+    (fa, fb), (ia, ib) = _features(wfc, X, desc)
+    cam_b_from_a = invert(wfc[1]) @ wfc[0]
+    idx = guided_match(fa.xy, fa.desc, fb.xy, fb.desc, K, cam_b_from_a, gate_px=2.0)
+    assert len(idx) > 0.6 * len(np.intersect1d(ia, ib))
+    # every match is the same 3D point
+    assert np.all(ia[idx[:, 0]] == ib[idx[:, 1]])
+    # a keypoint's twin (same descriptor) lies off its epipolar line, so the band keeps the true one
+    assert len(np.unique(idx[:, 0])) == len(idx) and len(np.unique(idx[:, 1])) == len(idx)
+
+
+def test_guided_match_with_a_wrong_pose_finds_little():
+    wfc, X = _views(n_views=2, n_points=300)
+    desc = np.random.default_rng(4).normal(size=(300, 32))
+    (fa, fb), (ia, ib) = _features(wfc, X, desc)
+    good = guided_match(fa.xy, fa.desc, fb.xy, fb.desc, K, invert(wfc[1]) @ wfc[0], gate_px=2.0)
+    wrong = make_T(Rotation.from_euler("x", 5.0, degrees=True).as_matrix(), [0, 0.15, 0]) @ invert(wfc[1]) @ wfc[0]
+    bad = guided_match(fa.xy, fa.desc, fb.xy, fb.desc, K, wrong, gate_px=2.0)
+    assert len(bad) < 0.2 * len(good)
+    assert guided_match(fa.xy[:1], fa.desc[:1], fb.xy, fb.desc, K, wrong).shape == (0, 2)
+
+
+def test_covisibility_counts_points_inside_the_other_image():
+    # camera 1 is 100 m to the right of camera 0, both looking along +z: each sees only the point ahead of it
+    cfw = np.stack([np.eye(4), invert(make_T(np.eye(3), [100.0, 0, 0]))])
+    X = np.array([[0.0, 0.0, 5.0], [100.0, 0.0, 5.0], [np.nan, np.nan, np.nan]])
+    track, view = np.array([0, 1, 2]), np.array([0, 0, 0])     # view 0 observes all three; the NaN point is skipped
+    cov = covisibility(K, cfw, X, track, view, (640, 480))
+    assert cov[0, 0] == pytest.approx(0.5) and cov[0, 1] == pytest.approx(0.5)
+    assert np.all(cov[1] == 0)                                 # view 1 has no observations
+
+
+def test_tracks_drop_only_the_conflicting_view():
+    store = MatchStore()
+    kp = {v: np.array([[10.0 * v, 0.0], [10.0 * v, 5.0]]) for v in range(3)}
+    # one track 0:0 - 1:0 - 2:0, plus a wrong match 1:1 - 2:0 that puts two keypoints of view 1 in it
+    store.add(("s", 0), kp[0], ("s", 1), kp[1], np.array([[0, 0]]))
+    store.add(("s", 1), kp[1], ("s", 2), kp[2], np.array([[0, 0], [1, 0]]))
+    obs, xy = store.tracks({0: 0, 1: 1, 2: 2})
+    # view 1's two observations are dropped, views 0 and 2 keep the track
+    assert obs[:, 0].tolist() == [0, 0] and sorted(obs[:, 1].tolist()) == [0, 2]
+    assert sorted(map(tuple, xy.tolist())) == [(0.0, 0.0), (20.0, 0.0)]
+
+
+def test_match_more_pairs_lengthens_tracks_and_ignores_a_bad_loop():
+    wfc, X = _views(n_views=8, n_points=500)
+    desc = np.random.default_rng(5).normal(size=(len(X), 32))
+    feats, ids = _features(wfc, X, desc)
+    store = MatchStore()
+    frame_index = [10 * v for v in range(len(wfc))]
+    for v, f in enumerate(feats):
+        store.keep_features(("s", frame_index[v]), f)
+    rng = np.random.default_rng(6)
+    for v in range(len(wfc) - 1):      # what the windows recorded: consecutive pairs only, 40 % of matches lost
+        _, a, b = np.intersect1d(ids[v], ids[v + 1], return_indices=True)
+        kept = rng.random(len(a)) < 0.6
+        store.add(("s", frame_index[v]), feats[v].xy, ("s", frame_index[v + 1]), feats[v + 1].xy,
+                  np.c_[a, b][kept])
+    views = {f: i for i, f in enumerate(frame_index)}
+    before = np.bincount(store.tracks(views)[0][:, 0])
+    stats = match_more_pairs(K, wfc, frame_index, store, max_gap=3, loop_pairs=0, min_inliers=20)
+    assert stats["pairs_added"] == stats["pairs_tried"] == 6 + 5 + 0  # gaps 2 and 3 (gap 1 was matched)
+    obs, xy = store.tracks(views)
+    after = np.bincount(obs[:, 0])
+    assert after.mean() > 1.3 * before.mean() and len(after) < len(before)
+    # every observation of a track is the same 3D point
+    for t in np.unique(obs[:, 0]):
+        pts = set()
+        for _, v, r in obs[obs[:, 0] == t]:
+            k = int(np.argmin(np.linalg.norm(feats[v].xy - xy[r], axis=1)))
+            pts.add(int(ids[v][k]))
+        assert len(pts) == 1
+    # a chain whose far frames are off by 10 degrees: loop candidates are matched, then refused
+    store2 = MatchStore(features=dict(store.features))
+    bad = wfc.copy()
+    bad[5:] = make_T(Rotation.from_euler("z", 10, degrees=True).as_matrix(), [0, 0, 0]) @ bad[5:]
+    for v in range(len(wfc) - 1):
+        store2.pairs[(("s", frame_index[v]), ("s", frame_index[v + 1]))] = store.pairs[
+            (("s", frame_index[v]), ("s", frame_index[v + 1]))]
+    store2.keypoints = dict(store.keypoints)
+    s2 = match_more_pairs(K, bad, frame_index, store2, max_gap=1, loop_pairs=2, min_covisible=0.3, min_inliers=20)
+    assert s2["loop_candidates"] == s2["pairs_tried"] > 0
+    # the pairs across the break are refused by the rotation check; the loops within each part are kept
+    assert s2["rejected_rotation"] > 0 and s2["pairs_added"] > 0
+    far = [(a[1], b[1]) for a, b in store2.pairs if abs(a[1] - b[1]) > 10]
+    assert len(far) == s2["pairs_added"] and all((a >= 50) == (b >= 50) for a, b in far)
+
+
+def test_global_ba_keeps_each_views_longest_tracks():
+    pytest.importorskip("pycolmap")
+    from gasmap.geometry.mono.global_ba import global_bundle_adjust
+
+    wfc, X = _views(n_views=6, n_points=500)
+    desc = np.random.default_rng(7).normal(size=(len(X), 32))
+    feats, ids = _features(wfc, X, desc)
+    store = MatchStore()
+    for v in range(len(wfc)):
+        for w in range(v + 1, min(len(wfc), v + 3)):
+            _, a, b = np.intersect1d(ids[v], ids[w], return_indices=True)
+            store.add(("s", v), feats[v].xy, ("s", w), feats[w].xy, np.c_[a, b])
+    # a drifted chain: every step 2 % too long
+    chain = wfc.copy()
+    chain[:, :3, 3] *= (1 + 0.02 * np.arange(len(wfc)))[:, None]
+    full = global_bundle_adjust(K, chain, list(range(len(wfc))), store, max_points_per_view=0)
+    capped = global_bundle_adjust(K, chain, list(range(len(wfc))), store, max_points_per_view=60)
+    assert capped is not None and full is not None
+    assert capped.stats["points"] <= 60 * len(wfc) < full.stats["points"]
+    # both remove the drift: the refined centres agree with the truth up to the gauge's scale
+    for res in (full, capped):
+        c = res.world_from_cam[:, :3, 3]
+        s = np.linalg.norm(c[1]) / np.linalg.norm(wfc[1][:3, 3])
+        assert np.abs(c / s - wfc[:, :3, 3]).max() < 0.01 < np.abs(chain[:, :3, 3] - wfc[:, :3, 3]).max()
