@@ -54,7 +54,18 @@ log = logging.getLogger(__name__)
 def set_threads(n: int) -> None:
     """OpenMP threads of Open3D (``geometry.num_threads``): ``n > 0`` forces them; 0 keeps
     ``OMP_NUM_THREADS`` (Snakemake sets it to the rule's ``threads``), else Open3D's default (all cores).
-    Only effective before Open3D is first imported."""
+    Only effective before Open3D is first imported.
+
+    NumPy's BLAS runs on one thread here: the stage's matrix products are tall and thin (N×3 points
+    times a 3×3 rotation), where OpenBLAS's threads cost far more than they give — measured 14 ms CPU
+    per 77k-point transform with 2 threads vs 1.7 ms with one, and the fusion of 20 keyframes 3.5 vs
+    2.2 CPU s — and the second core is better used by Open3D, the loop worker and the writer thread."""
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"   # BLAS libraries loaded from now on (scipy's, Open3D's)
+    try:                                        # and those loaded already (NumPy's)
+        from threadpoolctl import threadpool_limits
+        threadpool_limits(limits=1, user_api="blas")
+    except ImportError:   # threadpoolctl is pinned in requirements.txt; without it NumPy keeps its default
+        pass
     if "open3d" in sys.modules:
         if n > 0 and os.environ.get("OMP_NUM_THREADS") != str(n):
             log.warning("geometry.num_threads=%d ignored: Open3D was imported already", n)
