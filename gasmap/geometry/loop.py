@@ -158,15 +158,15 @@ def rigid_ransac(src: np.ndarray, dst: np.ndarray, threshold: float, seed: int =
     return T, inl
 
 
-def feature_ransac(color_s, depth_s, K_s, color_t, depth_t, K_t, conf, seed: int = 0):
+def feature_ransac(color_s, depth_s, K_s, color_t, depth_t, K_t, conf, seed: int = 0, orb=None):
     """Relative pose ``cam_t_from_cam_s`` from ORB matches lifted to 3D with depth and RANSAC.
 
     Returns ``(T 4×4, inliers, "")`` or ``(None, 0, reason)``.  Used to verify loops and to initialise
-    wide-baseline RGB-D odometry (dense odometry only converges from a nearby start)."""
+    wide-baseline RGB-D odometry (dense odometry only converges from a nearby start).  ``orb``: the two
+    images' ``(keypoints, descriptors)`` when already detected."""
     import cv2
     lc = conf.loop
-    kps_s, des_s = _orb(color_s, lc.orb_features)
-    kps_t, des_t = _orb(color_t, lc.orb_features)
+    (kps_s, des_s), (kps_t, des_t) = orb or (_orb(color_s, lc.orb_features), _orb(color_t, lc.orb_features))
     if des_s is None or des_t is None or len(kps_s) < lc.min_inliers or len(kps_t) < lc.min_inliers:
         return None, 0, "too few ORB features"
     p_s, i_s = _lift(kps_s, depth_s, K_s)
@@ -186,7 +186,8 @@ def feature_ransac(color_s, depth_s, K_s, color_t, depth_t, K_t, conf, seed: int
     return T0, inliers, ""
 
 
-def verify_pair(kf_source, kf_target, conf, voxel_m: float = 0.025, seed: int = 0) -> tuple[LoopEdge | None, str]:
+def verify_pair(kf_source, kf_target, conf, voxel_m: float = 0.025, seed: int = 0,
+                orb=None) -> tuple[LoopEdge | None, str]:
     """Geometric verification of a loop candidate between two :class:`gasmap.io.Keyframe` objects.
 
     Returns ``(edge, "")`` with ``target_from_source`` = ``cam_target_from_cam_source``, or
@@ -195,7 +196,7 @@ def verify_pair(kf_source, kf_target, conf, voxel_m: float = 0.025, seed: int = 
     reg = o3d.pipelines.registration
     lc = conf.loop
     T0, inliers, reason = feature_ransac(kf_source.color, kf_source.depth_m, kf_source.K, kf_target.color,
-                                         kf_target.depth_m, kf_target.K, conf, seed)
+                                         kf_target.depth_m, kf_target.K, conf, seed, orb)
     if T0 is None:
         return None, reason
     # dense refinement with the front end's own RGB-D odometry (hybrid photometric + geometric), which on
@@ -362,6 +363,7 @@ class LoopSearch:
         self._last_accept = -10 ** 9
         self._kfs: dict[int, object] = {}
         self._imgs: dict[int, tuple] = {}
+        self._orbs: dict[int, tuple] = {}
 
     def _keyframe(self, i: int):
         if i not in self._kfs:
@@ -369,6 +371,14 @@ class LoopSearch:
                 self._kfs.pop(next(iter(self._kfs)))
             self._kfs[i] = read_keyframe(self.paths[i])
         return self._kfs[i]
+
+    def _orb(self, i: int):
+        """ORB features of keyframe ``i`` (cached: a keyframe is a candidate of many later ones)."""
+        if i not in self._orbs:
+            if len(self._orbs) > 64:
+                self._orbs.pop(next(iter(self._orbs)))
+            self._orbs[i] = _orb(self._keyframe(i).color, self.conf.loop.orb_features)
+        return self._orbs[i]
 
     def add(self, path, world_from_cam, segment: int, descriptor: np.ndarray, edges=()) -> None:
         k = len(self.paths)
@@ -388,7 +398,8 @@ class LoopSearch:
                 continue
             if len(self.loops) >= self.conf.loop.max_loops:
                 break
-            edge, reason = verify_pair(self._keyframe(j), self._keyframe(k), self.conf)
+            edge, reason = verify_pair(self._keyframe(j), self._keyframe(k), self.conf,
+                                       orb=(self._orb(j), self._orb(k)))
             if edge is not None and self._segs[j] == self._segs[k]:
                 # a loop corrects drift; one that turns the camera by more than drift can (symmetric rooms,
                 # repeated texture) is a false match, whatever its inliers
