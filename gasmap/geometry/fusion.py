@@ -132,17 +132,18 @@ def read_map_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return pcd.point.positions.numpy().astype(np.float64), rgb, pcd.point.confidence.numpy().reshape(-1)
 
 
-def write_glb(path: str | Path, mesh_vertices, mesh_faces, mesh_colors, points=None, point_colors=None) -> Path:
-    """GLB (binary glTF) of the coloured mesh, or of the points when there is no mesh (trimesh)."""
-    import trimesh
-    if mesh_faces is not None and len(mesh_faces):
-        colors = np.concatenate([mesh_colors, np.full((len(mesh_colors), 1), 255, np.uint8)], 1)
-        geom = trimesh.Trimesh(vertices=mesh_vertices, faces=mesh_faces, vertex_colors=colors, process=False)
-    else:
-        geom = trimesh.PointCloud(points if points is not None else np.zeros((0, 3)), colors=point_colors)
-    scene = trimesh.Scene(geom)
+def write_glb(path: str | Path, mesh=None, points=None, point_colors=None) -> Path:
+    """GLB (binary glTF) of an Open3D triangle mesh with vertex colours (Open3D's own glTF writer: ~0.1 s
+    for a 130k-vertex mesh, without importing trimesh), or of the points (trimesh) when the mesh is empty."""
     with atomic_path(path) as tmp:
-        tmp.write_bytes(scene.export(file_type="glb"))
+        if mesh is not None and len(mesh.triangles):
+            import open3d as o3d
+            if not o3d.io.write_triangle_mesh(str(tmp), mesh):   # tmp keeps the .glb suffix
+                raise OSError(f"Open3D could not write {path}")
+        else:
+            import trimesh
+            geom = trimesh.PointCloud(points if points is not None else np.zeros((0, 3)), colors=point_colors)
+            tmp.write_bytes(trimesh.Scene(geom).export(file_type="glb"))
     return Path(path)
 
 
@@ -203,8 +204,7 @@ def fuse(scratch_paths: list[Path], world_from_cam: np.ndarray, out: Path, conf)
     map_path = write_map_ply(out / "map.ply", xyz, rgb, cf)
     v = np.asarray(mesh.vertices)
     f = np.asarray(mesh.triangles)
-    vc = np.clip(np.round(np.asarray(mesh.vertex_colors) * 255), 0, 255).astype(np.uint8) if len(v) else None
-    glb_path = write_glb(out / "map.glb", v, f, vc, xyz, rgb)
+    glb_path = write_glb(out / "map.glb", mesh, xyz, rgb)
     log.info("fusion: %d keyframes, mesh %d vertices / %d triangles, map %d points",
              len(written), len(v), len(f), len(xyz))
     return FusionResult(mesh_path, map_path, glb_path, written, len(xyz), len(v), len(f), xyz, rgb)

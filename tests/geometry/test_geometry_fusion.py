@@ -64,6 +64,8 @@ def test_fuse_plane_keyframes(tmp_path):
     import trimesh
     scene = trimesh.load(res.glb_path)
     assert sum(len(g.vertices) for g in scene.geometry.values()) == res.mesh_vertices
+    g = next(iter(scene.geometry.values()))            # the mesh's vertex colours survive the GLB
+    assert g.visual.kind == "vertex" and (np.abs(g.visual.vertex_colors[:, :3].astype(int) - 120) <= 1).all()
 
 
 def test_voxel_map_incremental_merge_equals_one_batch():
