@@ -110,6 +110,16 @@ def resolve_predictor(conf, modality: str, has_depth: bool) -> str:
     return name
 
 
+def _prepared(predictor, frame):
+    """``frame`` after ``predictor.prepare(frame)``; a failure there is left for ``predict`` to raise (and
+    the engine to handle) in the window it belongs to."""
+    try:
+        predictor.prepare(frame)
+    except Exception as exc:   # noqa: BLE001 — re-raised by predict, with the window's context
+        log.debug("prepare(%s) failed: %s", frame.frame_id, exc)
+    return frame
+
+
 def _select(seq, rows, frames_csv: Path):
     infos = []
     for lineno, row in enumerate(rows, 2):
@@ -251,8 +261,10 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
 
         engine = TripletEngine(predictor, conf, work / "keyframes", K, on_keyframe=on_keyframe)
         with timed("frontend", seconds, cpu):
-            # the next frame decodes on a thread while this one is processed
-            res = engine.run(prefetch(seq.load(i) for i in infos), total=len(infos))
+            # the next frames are decoded and prepared (features, clean depth) on a thread while this
+            # window is predicted
+            res = engine.run(prefetch((_prepared(predictor, seq.load(i)) for i in infos),
+                                      ahead=getattr(predictor, "PREPARE_AHEAD", 2)), total=len(infos))
         rss = {"frontend": _peak_rss_mb()}
         seconds.update({f"frontend_{k}": v for k, v in res.seconds.items()})
         before = np.stack([k.world_from_cam for k in res.keyframes])
