@@ -217,3 +217,19 @@ def test_rigid_ransac_recovers_motion_among_outliers():
     assert np.array_equal(again, est) and np.array_equal(inl, inl2)   # deterministic
     none, inl3 = rigid_ransac(src[:2], dst[:2], 0.03)
     assert np.array_equal(none, np.eye(4)) and not inl3.any()
+
+
+def test_loop_worker_that_cannot_start_falls_back_to_the_in_process_search(synth_store, monkeypatch, caplog):
+    import sys
+
+    from gasmap.geometry.loop import LoopSearch, LoopWorker
+    conf = GeometryConfig(loop=dataclasses.replace(GeometryConfig().loop, min_gap=4, max_candidates=1))
+    monkeypatch.setattr(sys, "executable", "/nonexistent/python")
+    worker, ref = LoopWorker(conf), LoopSearch(conf)
+    for k, (path, T, desc) in enumerate(synth_store[:12]):
+        worker.add(path, T, 0, desc)
+        ref.add(path, T, 0, desc)
+    assert worker._proc is None and "could not start" in caplog.text
+    loops, info, _ = worker.result()
+    assert [(e.source, e.target) for e in loops] == [(e.source, e.target) for e in ref.result()[0]]
+    assert info["loop_candidates"] == ref.info["loop_candidates"] > 0
