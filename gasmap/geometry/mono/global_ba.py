@@ -161,6 +161,59 @@ def covisibility(K: np.ndarray, cam_from_world: np.ndarray, X: np.ndarray, track
     return out
 
 
+def epipolar_band_pairs(lines: np.ndarray, xb: np.ndarray, gate_px: float, desc_a: np.ndarray | None = None,
+                        desc_b: np.ndarray | None = None, *, lines_per_group: int = 32):
+    """All ``(i, j)`` with ``|lines[i] · (xb[j], 1)| < gate_px``: keypoint j of b within ``gate_px`` of
+    epipolar line i (``lines`` N×3, normals of unit length, all through one epipole), without testing
+    all N×M pairs.
+
+    The lines are sorted by the angle of their normal (oriented into [0, π)) and cut into groups of
+    ``lines_per_group``; every line of a group lies in the wedge between the group's first and last
+    line (the points where their signed distances differ in sign; for parallel lines, the strip), so
+    a point within ``gate_px`` of one of them is in that wedge or within ``gate_px`` of its two
+    bounding lines.  Only those points are tested against the group's lines.  ~2·N/group·M + the
+    candidates' tests instead of N·M (2048×2048 SIFT keypoints: ~6x less CPU).
+
+    Returns ``(i, j, d)``: int64 index arrays and, when descriptors ``desc_a`` (N×D) and ``desc_b``
+    (M×D) are given, the L2 descriptor distance of each pair (from one small matrix product per
+    group), else None."""
+    L = np.asarray(lines, np.float64)
+    flip = (L[:, 1] < 0) | ((L[:, 1] == 0) & (L[:, 0] < 0))
+    L = np.where(flip[:, None], -L, L)
+    order = np.argsort(np.arctan2(L[:, 1], L[:, 0]), kind="stable")
+    Xb = np.c_[xb, np.ones(len(xb))]
+    n = len(order)
+    starts = np.arange(0, n, lines_per_group)
+    ends = np.minimum(starts + lines_per_group, n) - 1
+    d_first = L[order[starts]] @ Xb.T                       # G×M signed distances to the bounding lines
+    d_last = L[order[ends]] @ Xb.T
+    slack = gate_px * (1.0 + 1e-6) + 1e-9
+    near = (d_first * d_last <= 0) | (np.abs(d_first) < slack) | (np.abs(d_last) < slack)
+    with_desc = desc_a is not None and desc_b is not None
+    if with_desc:
+        A = np.asarray(desc_a, np.float32)
+        B = np.asarray(desc_b, np.float32)
+        na, nb = np.einsum("ij,ij->i", A, A), np.einsum("ij,ij->i", B, B)
+    out_i, out_j, out_d = [], [], []
+    for g, (s0, e0) in enumerate(zip(starts, ends)):
+        jj = np.nonzero(near[g])[0]
+        if not len(jj):
+            continue
+        ii = order[s0:e0 + 1]
+        hit_i, hit_j = np.nonzero(np.abs(L[ii] @ Xb[jj].T) < gate_px)
+        out_i.append(ii[hit_i])
+        out_j.append(jj[hit_j])
+        if with_desc and len(hit_i):
+            dot = A[ii] @ B[jj].T
+            out_d.append(na[ii[hit_i]] + nb[jj[hit_j]] - 2.0 * dot[hit_i, hit_j])
+    if not out_i:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), (np.zeros(0) if with_desc else None)
+    i, j = np.concatenate(out_i).astype(np.int64), np.concatenate(out_j).astype(np.int64)
+    d = np.sqrt(np.maximum(np.concatenate(out_d), 0.0)) if with_desc and out_d else \
+        (np.zeros(0) if with_desc else None)
+    return i, j, d
+
+
 def guided_match(xa: np.ndarray, desc_a: np.ndarray, xb: np.ndarray, desc_b: np.ndarray, K: np.ndarray,
                  cam_b_from_a: np.ndarray, *, gate_px: float = 3.0, ratio: float = 0.8) -> np.ndarray:
     """Epipolar-guided descriptor matching: for each keypoint of a, the nearest descriptor (L2) among b's
@@ -169,21 +222,21 @@ def guided_match(xa: np.ndarray, desc_a: np.ndarray, xb: np.ndarray, desc_b: np.
     second nearest in the whole image (a lone candidate is not evidence by itself), and when the match
     is mutual (a's keypoint is also the nearest of b's among its band candidates).  Restricting the
     candidates to the band recovers matches that the unguided ratio test loses to repeated texture
-    elsewhere in the image.  Returns M×2 int64 index pairs."""
+    elsewhere in the image.  The band's candidates come from :func:`epipolar_band_pairs`.  Returns M×2
+    int64 index pairs."""
     if len(xa) < 2 or len(xb) < 2:
         return np.zeros((0, 2), np.int64)
     Ki = np.linalg.inv(K)
     t = cam_b_from_a[:3, 3]
-    F = (Ki.T @ _skew(t / (np.linalg.norm(t) + 1e-300)) @ cam_b_from_a[:3, :3] @ Ki).astype(np.float32)
-    lines = np.c_[xa, np.ones(len(xa))].astype(np.float32) @ F.T                   # epipolar lines in b
+    F = Ki.T @ _skew(t / (np.linalg.norm(t) + 1e-300)) @ cam_b_from_a[:3, :3] @ Ki
+    lines = np.c_[xa, np.ones(len(xa))] @ F.T                                     # epipolar lines in b
     lines /= np.linalg.norm(lines[:, :2], axis=1, keepdims=True) + 1e-12
-    i, j = np.nonzero(np.abs(lines @ np.c_[xb, np.ones(len(xb))].astype(np.float32).T) < gate_px)
+    # the band's candidates (~1 % of all pairs) and their descriptor distances
+    i, j, d = epipolar_band_pairs(lines, xb, gate_px, desc_a, desc_b)
     if not len(i):
         return np.zeros((0, 2), np.int64)
     A = np.asarray(desc_a, np.float32)
     B = np.asarray(desc_b, np.float32)
-    # descriptor distances of the band's candidates only (~1 % of all pairs)
-    d = np.sqrt(np.maximum(np.einsum("nd,nd->n", A[i] - B[j], A[i] - B[j]), 0.0))
     order = np.lexsort((d, i))                      # by keypoint of a, then distance
     i, j, d = i[order], j[order], d[order]
     best = np.nonzero(np.r_[True, i[1:] != i[:-1]])[0]
@@ -223,9 +276,30 @@ def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: lis
     Returns counts (pairs tried, added, rejected by reason) and CPU seconds."""
     import time
 
+    t0 = time.process_time()
+    try:    # small matrix products: OpenBLAS's second thread only adds CPU (as in the geometry stage)
+        from threadpoolctl import threadpool_limits
+        limits = threadpool_limits(limits=1, user_api="blas")
+    except ImportError:   # pinned in requirements.txt; without it NumPy keeps its threads
+        limits = None
+    try:
+        stats = _match_more_pairs(K, world_from_cam, frame_index, matches, max_gap=max_gap, loop_pairs=loop_pairs,
+                                  min_covisible=min_covisible, ransac_px=ransac_px,
+                                  epipolar_gate_px=epipolar_gate_px, ratio=ratio,
+                                  max_rotation_diff_deg=max_rotation_diff_deg, min_inliers=min_inliers)
+    finally:
+        if limits is not None:
+            limits.restore_original_limits()
+    stats["seconds_cpu"] = time.process_time() - t0
+    log.info("global BA: %d more pairs matched (%d tried, %d loop candidates)", stats["pairs_added"],
+             stats["pairs_tried"], stats["loop_candidates"])
+    return stats
+
+
+def _match_more_pairs(K, world_from_cam, frame_index, matches, *, max_gap, loop_pairs, min_covisible, ransac_px,
+                      epipolar_gate_px, ratio, max_rotation_diff_deg, min_inliers) -> dict:
     import cv2
 
-    t0 = time.process_time()
     N = len(frame_index)
     pos = {int(f): i for i, f in enumerate(frame_index)}
     by_frame: dict[int, dict] = {}
@@ -279,9 +353,6 @@ def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: lis
                 continue
             matches.add(ka, fa.xy, kb, fb.xy, idx[inl])
             stats["pairs_added"] += 1
-    stats["seconds_cpu"] = time.process_time() - t0
-    log.info("global BA: %d more pairs matched (%d tried, %d loop candidates)", stats["pairs_added"],
-             stats["pairs_tried"], stats["loop_candidates"])
     return stats
 
 
