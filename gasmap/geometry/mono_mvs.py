@@ -70,6 +70,22 @@ def texture_level(rgb: np.ndarray) -> float:
     return float(np.std(np.hypot(gx, gy)) + np.mean(np.hypot(gx, gy)))
 
 
+def _joined_to_first(n: int, pairs: list[tuple[int, int]]) -> bool:
+    """Whether the view graph of ``pairs`` over views ``0..n-1`` has a pair ``(0, j)`` and joins
+    every view to view 0."""
+    if not any(i == 0 for i, _ in pairs):
+        return False
+    seen, todo = {0}, [0]
+    while todo:
+        u = todo.pop()
+        for i, j in pairs:
+            for a, b in ((i, j), (j, i)):
+                if a == u and b not in seen:
+                    seen.add(b)
+                    todo.append(b)
+    return len(seen) == n
+
+
 class MonoMVSPredictor(Predictor):
     """Monocular predictor: learned/classical matching, essential/PnP + window BA, plane-sweep depth."""
 
@@ -263,9 +279,14 @@ class MonoMVSPredictor(Predictor):
         return TrajectoryRefinement(res.world_from_cam, res.depth_scale, {**res.stats, "more_pairs": more})
 
     def _pair_geometry(self, frames, feats, pairs, K):
-        """Essential-matrix inlier matches of every pair; consecutive pairs must pass the checks."""
+        """Essential-matrix inlier matches of every pair; consecutive pairs must pass the checks, except
+        that a consecutive pair with too few inliers is skipped when the window's other pairs still join
+        every view to the first (a short baseline: SUN3D fragment-1 at stride 5, frames 935->940, 1.3 cm
+        at ~2 m, where E-RANSAC's pose put 17 of 341 epipolar inliers in front; the pairs 0-2 and 1-2
+        place the view by PnP instead of a retry with the learned matcher, ~70x the CPU)."""
         m = self.mono
         inlier_pairs, rel, stats = {}, {}, {}
+        too_few: list[TooFewMatches] = []
         for (i, j), idx in pairs.items():
             what = f"frames {frames[i].frame_id}->{frames[j].frame_id}"
             # a pair recurs in the next windows (a window of 3 slides by one): its RANSAC result is cached
@@ -283,13 +304,17 @@ class MonoMVSPredictor(Predictor):
                     self._pair_cache.popitem(last=False)
             r = self._pair_cache[key]
             if isinstance(r, PredictorFailure):
-                if j == i + 1:
+                if j == i + 1 and isinstance(r, TooFewMatches):
+                    too_few.append(r)
+                elif j == i + 1:
                     raise r
                 continue   # a non-consecutive pair only adds tracks; skip it when it fails
             inlier_pairs[(i, j)] = idx[r.inliers]
             rel[(i, j)] = r
             stats[f"{i}-{j}"] = {"matches": r.n_matches, "inliers": int(r.inliers.sum()),
                                  "parallax_px": round(r.parallax_px, 2)}
+        if too_few and not _joined_to_first(len(frames), list(rel)):
+            raise too_few[0]
         return inlier_pairs, rel, stats
 
     def _poses(self, frames, feats, pairs, K, refine_focal: bool):

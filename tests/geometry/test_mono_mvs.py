@@ -305,3 +305,30 @@ def test_recover_pose_and_batched_dlt_match_opencv():
     assert inl.sum() == int((m_cv.ravel() > 0).sum()) > 250
     assert rotation_angle_deg(R.T @ T[:3, :3]) < 0.05
     assert np.degrees(np.arccos(t @ T[:3, 3] / np.linalg.norm(T[:3, 3]))) < 0.5
+
+
+def test_consecutive_pair_with_too_few_inliers_is_bridged_by_the_window(shared_data):
+    """SUN3D fragment-1 frames 935/940/945: the pair 935->940 (1.3 cm baseline at ~2 m) leaves too few
+    essential-matrix inliers in front of the cameras, the pairs 935->945 and 940->945 are good: the
+    window places 940 by PnP on SIFT alone (no retry matcher configured), close to the ground truth."""
+    fragment = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-1-rgbd-frames"
+    if not fragment.is_dir():
+        pytest.skip(f"{fragment} not found")
+    frames, poses, _, K = _sun3d(fragment, [935, 940, 945], size=(640, 480))
+    pred = _predictor(retry_features="none", stereo_width=160)
+    out = pred.predict(frames, K)
+    assert out.info["features"] == "sift" and "retried" not in out.info
+    assert "0-1" not in out.info["pairs"] and {"0-2", "1-2"} <= set(out.info["pairs"])
+    for j in (1, 2):
+        gt = invert(poses[j]) @ poses[0]
+        assert rotation_angle_deg(gt[:3, :3].T @ out.cam_from_first[j][:3, :3]) < 1.5   # measured 1.0, 1.2 deg
+    with pytest.raises(PredictorFailure, match="too few essential-matrix inliers"):
+        pred.predict(frames[:2], K)     # the pair alone cannot be bridged
+
+
+def test_joined_to_first():
+    from gasmap.geometry.mono_mvs import _joined_to_first
+    assert _joined_to_first(3, [(0, 2), (1, 2)])
+    assert not _joined_to_first(3, [(1, 2)])          # view 0 in no pair
+    assert not _joined_to_first(4, [(0, 1), (2, 3)])  # 2 and 3 not reached
+    assert _joined_to_first(2, [(0, 1)])
