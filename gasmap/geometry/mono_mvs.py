@@ -269,9 +269,12 @@ class MonoMVSPredictor(Predictor):
         K = np.asarray(K, np.float64)
         more = match_more_pairs(K, np.asarray(world_from_cam), list(frame_index), self.match_store,
                                 ransac_px=m.ransac_px, min_inliers=m.min_inliers)
+        # Cauchy scale 1.5x the RANSAC threshold: a track joins several pairs' inliers (each within
+        # ransac_px of its own pair's epipolar geometry), so its residuals about one shared point run
+        # larger (window BA RMSE 0.6-0.9 px on SUN3D); at 1x many of them were down-weighted
         res = global_bundle_adjust(K, np.asarray(world_from_cam), list(frame_index),
                                    self.match_store, max_reproj_px=m.global_ba_max_reproj_px,
-                                   loss_scale_px=m.ransac_px, max_iterations=m.global_ba_iterations,
+                                   loss_scale_px=1.5 * m.ransac_px, max_iterations=m.global_ba_iterations,
                                    num_threads=self.conf.colmap.num_threads)
         self.seconds["global_ba"] += time.perf_counter() - t0
         if res is None:

@@ -58,7 +58,8 @@ def test_tracks_join_pairwise_matches_across_windows():
     assert np.abs(uv - first).max() < 1e-3
 
 
-def test_global_ba_removes_accumulated_chain_drift():
+@pytest.mark.parametrize("loss,scale_px", [("cauchy", 1.0), ("cauchy", 1.5), ("huber", 1.5)])
+def test_global_ba_removes_accumulated_chain_drift(loss, scale_px):
     wfc, X = _scene()
     store = _store(wfc, X)
     # the chain: each step's rotation off by 0.3 deg about z and its length off by up to 5 %
@@ -71,7 +72,8 @@ def test_global_ba_removes_accumulated_chain_drift():
         drifted.append(drifted[-1] @ step)
     drifted = np.stack(drifted)
     # COLMAP's gauge fixes the first pose and one coordinate of the second: compare at the refined scale
-    res = global_bundle_adjust(K, drifted, [10 * i for i in range(len(wfc))], store)
+    res = global_bundle_adjust(K, drifted, [10 * i for i in range(len(wfc))], store, loss=loss,
+                               loss_scale_px=scale_px)
     assert res is not None and res.stats["final_rmse_px"] < 0.6 < res.stats["initial_rmse_px"]
     s = np.linalg.norm(res.world_from_cam[1][:3, 3]) / np.linalg.norm(wfc[1][:3, 3])
     err_before = np.linalg.norm(drifted[:, :3, 3] - wfc[:, :3, 3], axis=1).max()

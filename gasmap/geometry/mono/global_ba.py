@@ -242,20 +242,23 @@ def guided_match(xa: np.ndarray, desc_a: np.ndarray, xb: np.ndarray, desc_b: np.
     best = np.nonzero(np.r_[True, i[1:] != i[:-1]])[0]
     n_cand = np.diff(np.r_[best, len(i)])
     second = np.where(n_cand > 1, d[np.minimum(best + 1, len(d) - 1)], np.inf)
-    lone = n_cand == 1
-    if lone.any():   # against the whole image's second nearest
-        ia = i[best[lone]]
-        d2 = (A[ia] * A[ia]).sum(1)[:, None] + (B * B).sum(1)[None, :] - 2.0 * (A[ia] @ B.T)
-        second[lone] = np.sqrt(np.maximum(np.partition(d2, 1, axis=1)[:, 1], 0.0))
-    ok = d[best] < ratio * second
     # mutual: the best keypoint of a for each keypoint of b among its band candidates
     order_b = np.lexsort((d, j))
     first_b = np.r_[True, j[order_b][1:] != j[order_b][:-1]]
     best_a_of_b = np.full(len(xb), -1, np.int64)
     best_a_of_b[j[order_b][first_b]] = i[order_b][first_b]
-    rows, j = i[best], j[best]
-    ok &= best_a_of_b[j] == rows
-    return np.c_[rows[ok], j[ok]].astype(np.int64)
+    rows, cols = i[best], j[best]
+    ok = best_a_of_b[cols] == rows
+    lone = (n_cand == 1) & ok
+    if lone.any():   # against the whole image's second nearest (only where the rest already holds)
+        ia = rows[lone]
+        R = A[ia] @ B.T
+        R *= -2.0
+        R += (B * B).sum(1)[None, :]
+        d2 = np.partition(R, 1, axis=1)[:, 1] + (A[ia] * A[ia]).sum(1)
+        second[lone] = np.sqrt(np.maximum(d2, 0.0))
+    ok &= d[best] < ratio * second
+    return np.c_[rows[ok], cols[ok]].astype(np.int64)
 
 
 def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: list[int], matches: MatchStore, *,
@@ -366,7 +369,7 @@ class GlobalBAResult:
 def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index: list[int], matches: MatchStore,
                          *, max_reproj_px: float = 4.0, min_angle_deg: float = 1.0, loss_scale_px: float = 1.0,
                          max_iterations: int = 50, min_track_views: int = 2, max_points_per_view: int = 400,
-                         num_threads: int = -1) -> GlobalBAResult | None:
+                         num_threads: int = -1, loss: str = "cauchy") -> GlobalBAResult | None:
     """Bundle-adjust ``world_from_cam`` (N×4×4 keyframes of one segment, world = the chain's) on the tracks
     of ``matches``.  Each view keeps its ``max_points_per_view`` longest tracks (0 = all) for the solver.
     Returns None when there is too little to adjust (fewer than 3 keyframes or 50 tracks) or the
@@ -425,7 +428,7 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     if (observed == 0).any():
         stats["views_without_points"] = int((observed == 0).sum())
     o = np.c_[view_k, track_k, xy_k].astype(np.float64)
-    res = colmap.bundle_adjust(K, cfw, o, X_k, loss="cauchy", loss_scale_px=loss_scale_px,
+    res = colmap.bundle_adjust(K, cfw, o, X_k, loss=loss, loss_scale_px=loss_scale_px,
                                max_iterations=max_iterations, num_threads=num_threads)
     # second pass without the gross outliers the first one exposed
     uv1, z1 = project_observations(K, res.cam_from_world, res.points, view_k, track_k)
@@ -434,7 +437,7 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     cnt = np.bincount(track_k[inl], minlength=len(X_k))
     inl &= cnt[track_k] >= 2
     if inl.sum() >= 100 and inl.mean() < 0.999:
-        res = colmap.bundle_adjust(K, res.cam_from_world, o[inl], res.points, loss="cauchy",
+        res = colmap.bundle_adjust(K, res.cam_from_world, o[inl], res.points, loss=loss,
                                    loss_scale_px=loss_scale_px, max_iterations=max_iterations,
                                    num_threads=num_threads)
     stats.update({"initial_rmse_px": res.stats["initial_rmse_px"], "final_rmse_px": res.stats["final_rmse_px"],
