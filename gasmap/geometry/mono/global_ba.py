@@ -237,13 +237,16 @@ def guided_match(xa: np.ndarray, desc_a: np.ndarray, xb: np.ndarray, desc_b: np.
         return np.zeros((0, 2), np.int64)
     A = np.asarray(desc_a, np.float32)
     B = np.asarray(desc_b, np.float32)
-    order = np.lexsort((d, i))                      # by keypoint of a, then distance
+    # by keypoint of a, then distance: one stable argsort of index·S + d (S > max d), ~7x faster than
+    # np.lexsort on the ~10^5 candidates of a wide (loop) gate
+    span = 2.0 * float(d.max()) + 1.0
+    order = np.argsort(i * span + d, kind="stable")
     i, j, d = i[order], j[order], d[order]
     best = np.nonzero(np.r_[True, i[1:] != i[:-1]])[0]
     n_cand = np.diff(np.r_[best, len(i)])
     second = np.where(n_cand > 1, d[np.minimum(best + 1, len(d) - 1)], np.inf)
     # mutual: the best keypoint of a for each keypoint of b among its band candidates
-    order_b = np.lexsort((d, j))
+    order_b = np.argsort(j * span + d, kind="stable")
     first_b = np.r_[True, j[order_b][1:] != j[order_b][:-1]]
     best_a_of_b = np.full(len(xb), -1, np.int64)
     best_a_of_b[j[order_b][first_b]] = i[order_b][first_b]
