@@ -191,6 +191,7 @@ semantics:
   floor_tol_sigmas: 3.0  # floor tolerance = this many times the floor's measured height spread (1.4826 MAD of the points near the plane), within [floor_tol_min_m, floor_tol_m]: a 3 cm stand base on a clean floor is kept, a noisy sensor's floor is still removed; 0 = always floor_tol_m
   floor_tol_min_m: 0.01  # the least floor tolerance (plane fit and pose errors)
   cluster_keep_ratio: 0.2  # keep_largest_cluster also keeps clusters at least this fraction of the largest (a pot under a plant, the legs under a seat)
+  cluster_link_step_m: 0.08  # keep_largest_cluster also keeps a smaller cluster whose pixels lie in one mask region with a kept cluster's, no depth step larger than this (m) between them, when it stands under or within their floor footprint and not above their top: a TV's pole 4.5 cm behind its screen, not the wall behind it; 0 = off
   floor_supported_classes: [chair, sofa, bed, dining table, toilet, refrigerator, oven, potted plant, bench]  # classes that stand on the floor: their boxes/height ranges are extended down to the floor (legs and pots are thin or hidden); needs a floor plane
   floor_support_gap_m: 1.0  # extend only when the object's lowest point is this close to the floor (above a dining table's top, ~0.75 m: often all that survives of a table whose legs are thin) and it does not rest on another instance
   max_depth_m: 8.0  # ignore depth beyond this

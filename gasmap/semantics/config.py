@@ -82,6 +82,12 @@ class SemanticsConfig:
     cluster_keep_ratio: float = field(
         default=0.2, metadata={"help": "keep_largest_cluster also keeps clusters at least this fraction of "
                                        "the largest (a pot under a plant, the legs under a seat)"})
+    cluster_link_step_m: float = field(
+        default=0.08, metadata={"help": "keep_largest_cluster also keeps a smaller cluster whose pixels lie "
+                                        "in one mask region with a kept cluster's, no depth step larger than "
+                                        "this (m) between them, when it stands under or within their floor "
+                                        "footprint and not above their top: a TV's pole 4.5 cm behind its "
+                                        "screen, not the wall behind it; 0 = off"})
     floor_supported_classes: tuple[str, ...] = field(
         default=("chair", "sofa", "bed", "dining table", "toilet", "refrigerator", "oven", "potted plant",
                  "bench"),
@@ -118,6 +124,8 @@ class SemanticsConfig:
             raise ValueError("merge_iou and merge_overlap must be in (0, 1]")
         if self.floor_tol_sigmas < 0 or not 0 <= self.floor_tol_min_m <= self.floor_tol_m:
             raise ValueError("floor_tol_sigmas must be >= 0 and 0 <= floor_tol_min_m <= floor_tol_m")
+        if self.cluster_link_step_m < 0:
+            raise ValueError(f"cluster_link_step_m must be >= 0, got {self.cluster_link_step_m}")
         if self.grabcut_grow_step_m < 0:
             raise ValueError(f"grabcut_grow_step_m must be >= 0, got {self.grabcut_grow_step_m}")
         if self.frame_step < 1:

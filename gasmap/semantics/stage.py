@@ -273,7 +273,7 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
                 if mask.sum() < conf.min_mask_fraction * box_area:
                     pts, reason = np.zeros((0, 3)), "mask covers too little of its box (occluded)"
                 else:
-                    pts, reason = lift_mask(mask, kf.depth_m, kf.K, world_from_cam, conf, edges)
+                    pts, reason = lift_mask(mask, kf.depth_m, kf.K, world_from_cam, conf, edges, up)
                 t_lift += time.perf_counter() - t3
                 if reason:
                     skipped["too few 3D points" if reason.startswith("only") else reason] += 1

@@ -9,6 +9,7 @@ from gasmap.semantics.lift import erode_at_depth_edges, lift_mask
 from gasmap.semantics.segmenters import depth_edges
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+UP_CAM = np.array([0.0, -1.0, 0.0])   # "up" when the world is the (OpenCV) camera frame: image rows run down
 
 
 def rot_z(deg):
@@ -50,9 +51,10 @@ def test_no_bleed_into_background_behind():
     mask = np.zeros_like(depth, bool)
     mask[36:84, 56:104] = True
     Kc = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
-    pts, reason = lift_mask(mask, depth, Kc, np.eye(4), SemanticsConfig(min_points=10))
-    assert reason == ""
-    assert pts[:, 2].max() < 1.01          # nothing from the wall behind
+    for up in (None, UP_CAM):
+        pts, reason = lift_mask(mask, depth, Kc, np.eye(4), SemanticsConfig(min_points=10), up=up)
+        assert reason == ""
+        assert pts[:, 2].max() < 1.01      # nothing from the wall behind
 
 
 def test_erosion_removes_edge_pixels_only():
@@ -78,3 +80,51 @@ def test_skip_reasons():
     assert len(pts) == 0 and reason.startswith("only")
     pts, reason = lift_mask(np.ones((10, 10), bool), depth, K, np.eye(4), conf)
     assert len(pts) == 0 and "differ in size" in reason
+
+
+def _tv_scene():
+    """A 53×27 cm screen at 1 m, an 11 cm pole 4.5 cm behind it below, a wall at 3 m; the mask covers
+    screen and pole and is 4 px too large on every side (the wall's pixels around them).  World = camera."""
+    depth = np.full((120, 160), 3.0, np.float32)
+    depth[20:60, 40:120] = 1.0
+    depth[60:100, 72:88] = 1.045
+    mask = np.zeros_like(depth, bool)
+    mask[16:64, 36:124] = True
+    mask[60:104, 68:92] = True
+    return depth, mask, np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
+
+
+def test_small_cluster_linked_in_the_image_is_kept():
+    # the pole is its own DBSCAN cluster (4.5 cm gap > 3.75 cm radius), 1/6 of the screen's size
+    # (below cluster_keep_ratio); its pixels continue the screen's without a step > 8 cm: kept
+    depth, mask, Kc = _tv_scene()
+    pts, reason = lift_mask(mask, depth, Kc, np.eye(4), SemanticsConfig(min_points=10), up=UP_CAM)
+    assert reason == ""
+    pole = np.abs(pts[:, 2] - 1.045) < 0.005
+    assert pole.sum() > 50 and pts[pole, 1].max() > 0.2    # the pole down to 0.25 m below the axis
+    assert pts[:, 2].max() < 1.06                          # the wall behind stays out
+    # without the image link the pole is dropped as a small cluster
+    pts, _ = lift_mask(mask, depth, Kc, np.eye(4), SemanticsConfig(min_points=10, cluster_link_step_m=0),
+                        up=UP_CAM)
+    assert not (np.abs(pts[:, 2] - 1.045) < 0.005).any()
+
+
+def test_small_cluster_behind_a_step_is_dropped():
+    # a narrower pole 12 cm behind the screen: a step larger than cluster_link_step_m, so not linked
+    depth, mask, Kc = _tv_scene()
+    depth[60:100, 72:88] = 3.0
+    depth[60:100, 74:86] = 1.12
+    pts, reason = lift_mask(mask, depth, Kc, np.eye(4), SemanticsConfig(min_points=10), up=UP_CAM)
+    assert reason == "" and pts[:, 2].max() < 1.01
+
+
+def test_small_cluster_above_the_object_is_dropped():
+    # a 27×6 cm strip 4 cm behind the screen, rising above its top edge (a wall just behind a couch's
+    # back): a small cluster linked in the image without a step, but above the object
+    depth, mask, Kc = _tv_scene()
+    depth[11:20, 60:100] = 1.04
+    mask[7:20, 56:104] = True
+    pts, reason = lift_mask(mask, depth, Kc, np.eye(4), SemanticsConfig(min_points=10), up=UP_CAM)
+    assert reason == ""
+    assert (np.abs(pts[:, 2] - 1.045) < 0.005).sum() > 50       # the pole below is kept
+    assert not (np.abs(pts[:, 2] - 1.04) < 0.003).any()         # the strip above is not

@@ -736,6 +736,13 @@ properties:
         type: number
         description: keep_largest_cluster also keeps clusters at least this fraction
           of the largest (a pot under a plant, the legs under a seat)
+      cluster_link_step_m:
+        type: number
+        description: 'keep_largest_cluster also keeps a smaller cluster whose pixels
+          lie in one mask region with a kept cluster''s, no depth step larger than
+          this (m) between them, when it stands under or within their floor footprint
+          and not above their top: a TV''s pole 4.5 cm behind its screen, not the
+          wall behind it; 0 = off'
       floor_supported_classes:
         type: array
         items:
