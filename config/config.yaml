@@ -193,6 +193,7 @@ semantics:
   cluster_keep_ratio: 0.2  # keep_largest_cluster also keeps clusters at least this fraction of the largest (a pot under a plant, the legs under a seat)
   cluster_link_step_m: 0.08  # keep_largest_cluster also keeps a smaller cluster whose pixels lie in one mask region with a kept cluster's, no depth step larger than this (m) between them, when it stands under or within their floor footprint and not above their top: a TV's pole 4.5 cm behind its screen, not the wall behind it; 0 = off
   floor_supported_classes: [chair, sofa, bed, dining table, toilet, refrigerator, oven, potted plant, bench]  # classes that stand on the floor: their boxes/height ranges are extended down to the floor (legs and pots are thin or hidden); needs a floor plane
+  support_evidence_classes: [tv]  # classes that stand on the floor or hang on a wall (a TV on a stand or on the wall): extended down to the floor like floor_supported_classes only when the processed keyframes' depth does not show the column under the object as free space (rays through it ending beyond it); empty = off
   floor_support_gap_m: 1.0  # extend only when the object's lowest point is this close to the floor (above a dining table's top, ~0.75 m: often all that survives of a table whose legs are thin) and it does not rest on another instance
   max_depth_m: 8.0  # ignore depth beyond this
   grabcut_iters: 3  # depth_grabcut: GrabCut iterations (0 = the depth band alone)

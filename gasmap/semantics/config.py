@@ -93,6 +93,12 @@ class SemanticsConfig:
                  "bench"),
         metadata={"help": "classes that stand on the floor: their boxes/height ranges are extended down to "
                           "the floor (legs and pots are thin or hidden); needs a floor plane"})
+    support_evidence_classes: tuple[str, ...] = field(
+        default=("tv",),
+        metadata={"help": "classes that stand on the floor or hang on a wall (a TV on a stand or on the wall): "
+                          "extended down to the floor like floor_supported_classes only when the processed "
+                          "keyframes' depth does not show the column under the object as free space (rays "
+                          "through it ending beyond it); empty = off"})
     floor_support_gap_m: float = field(
         default=1.0, metadata={"help": "extend only when the object's lowest point is this close to the floor "
                                        "(above a dining table's top, ~0.75 m: often all that survives of a "

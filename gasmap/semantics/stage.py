@@ -45,6 +45,7 @@ from gasmap.semantics.labels import keep_class
 from gasmap.semantics.lift import lift_mask
 from gasmap.semantics.overlays import instance_color, write_overlay
 from gasmap.semantics.segmenters import box_pixels, depth_edges, get_segmenter
+from gasmap.semantics.support import DepthView, supported_by_evidence
 
 log = logging.getLogger(__name__)
 
@@ -230,6 +231,7 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
     t_det = t_seg = t_lift = t_fuse = 0.0
     n_det = n_obs = n_frames_nodet = 0
     per_frame = []
+    views: list[DepthView] = []     # the processed keyframes' depth, for the support evidence
     with staged_dir(out) as tmp:
         overlays_written = 0
         for pos in progress(chosen, desc="semantics", total=len(chosen)):
@@ -245,6 +247,8 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
                 else:
                     kf.depth_m = depth
                     depth_notes["sensor"] += 1
+            if conf.support_evidence_classes:
+                views.append(DepthView.from_keyframe(kf.depth_m, kf.K, kf.cam_from_world))
             t0 = time.perf_counter()
             dets = detector.detect(kf.color, kf.frame_index)
             t1 = time.perf_counter()
@@ -314,8 +318,8 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
         floor_h = None
         if floor is not None and float(floor.up @ up) > np.cos(np.radians(5)):
             floor_h = floor.height_m * float(floor.up @ up)
-        supported = floor_supported(imap.instances, up, floor_h, conf)
-        objects = _write_objects(tmp, imap, up, det_name, conf, supported, floor_h)
+        supported, evidence = floor_supported(imap.instances, up, floor_h, conf, views)
+        objects = _write_objects(tmp, imap, up, det_name, conf, supported, floor_h, evidence)
 
         metrics = {
             "detector": det_name, "segmenter": conf.segmenter, "merge_criterion": conf.merge_criterion,
@@ -364,16 +368,22 @@ def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,
 
 
 def floor_supported(instances: list, up: np.ndarray, floor_h: float | None, conf: SemanticsConfig,
-                    rest_tol_m: float = 0.1, rest_overlap: float = 0.3) -> list[bool]:
-    """Per instance: whether its box is extended down to the floor (``floor_h`` along ``up``).
+                    views: list[DepthView] | None = None, rest_tol_m: float = 0.1,
+                    rest_overlap: float = 0.3) -> tuple[list[bool], list[dict | None]]:
+    """Per instance: whether its box is extended down to the floor (``floor_h`` along ``up``), and the
+    free-space evidence that decided it (None where none was needed).
 
     A ``floor_supported_classes`` instance whose lowest point is less than ``floor_support_gap_m`` above
     the floor, unless it rests on another instance: one whose top lies within ``rest_tol_m`` of its
     bottom under at least ``rest_overlap`` of its footprint (a plant on a table keeps its own bottom).
+    A ``support_evidence_classes`` instance (a TV: on a stand or on the wall) likewise, and only when
+    ``views`` (the keyframes' depth) do not show the column under it as free space
+    (:func:`gasmap.semantics.support.supported_by_evidence`).
     """
     from shapely.geometry import MultiPoint
-    if floor_h is None or conf.floor_supported_classes == ():
-        return [False] * len(instances)
+    evidence: list[dict | None] = [None] * len(instances)
+    if floor_h is None or (conf.floor_supported_classes == () and conf.support_evidence_classes == ()):
+        return [False] * len(instances), evidence
     e1, e2 = plane_basis(up)
     hulls, lo, hi = [], [], []
     for inst in instances:
@@ -383,19 +393,24 @@ def floor_supported(instances: list, up: np.ndarray, floor_h: float | None, conf
         hulls.append(MultiPoint(np.stack([inst.points @ e1, inst.points @ e2], 1)).convex_hull)
     out = []
     for k, inst in enumerate(instances):
-        ok = keep_class(inst.class_name, conf.floor_supported_classes) and lo[k] - floor_h < conf.floor_support_gap_m
+        prior = keep_class(inst.class_name, conf.floor_supported_classes)
+        by_evidence = not prior and bool(conf.support_evidence_classes) and views is not None and \
+            keep_class(inst.class_name, conf.support_evidence_classes)
+        ok = (prior or by_evidence) and lo[k] - floor_h < conf.floor_support_gap_m
         if ok and hulls[k].area > 0:
             for j in range(len(instances)):
                 if j != k and abs(hi[j] - lo[k]) <= rest_tol_m and \
                         hulls[k].intersection(hulls[j]).area >= rest_overlap * hulls[k].area:
                     ok = False
                     break
+        if ok and by_evidence:
+            ok, evidence[k] = supported_by_evidence(inst.points, up, floor_h, views, conf.voxel_size_m)
         out.append(bool(ok))
-    return out
+    return out, evidence
 
 
 def _write_objects(tmp: Path, imap: InstanceMap, up: np.ndarray, det_name: str, conf: SemanticsConfig,
-                   supported: list[bool], floor_h: float | None) -> list:
+                   supported: list[bool], floor_h: float | None, evidence: list[dict | None]) -> list:
     e1, e2 = plane_basis(up)
     objects, all_pts, all_col = [], [], []
     for k, inst in enumerate(imap.instances):
@@ -413,6 +428,7 @@ def _write_objects(tmp: Path, imap: InstanceMap, up: np.ndarray, det_name: str, 
             "obb": {"center": b["center"], "extent": b["extent"], "R": b["R"]},
             "footprint": b["footprint"], "height_range": b["height_range"], "points_file": rel,
             "floor_supported": bool(supported[k]), "points_height_range": raw["height_range"],
+            "support_evidence": evidence[k],
             "class_votes": {c: round(s, 4) for c, s in sorted(inst.class_scores.items(), key=lambda t: -t[1])},
         })
     if all_pts:

@@ -169,7 +169,19 @@ def test_floor_support_extends_a_bare_table_top_but_not_what_rests_on_it():
     imap.add(Observation(slab(0.4, 0.7, 0.3, 0.6, 0.75, 1.2), "potted plant", 64, 1.0))  # on the table
     imap.add(Observation(slab(2, 2.5, 0, 0.5, 0.05, 0.9), "chair", 62, 1.0))
     imap.add(Observation(slab(3, 3.5, 0, 0.5, 1.4, 1.8), "chair", 62, 1.0))             # on a shelf
-    imap.add(Observation(slab(4, 5, 0, 0.1, 0.8, 1.4), "tv", 72, 1.0))                   # not a floor class
+    imap.add(Observation(slab(4, 5, 0, 0.1, 0.8, 1.4), "tv", 72, 1.0))   # a support_evidence class
     conf = SemanticsConfig()
-    assert floor_supported(imap.instances, np.array([0, 0, 1.0]), 0.0, conf) == [True, False, True, False, False]
-    assert floor_supported(imap.instances, np.array([0, 0, 1.0]), None, conf) == [False] * 5
+    up = np.array([0, 0, 1.0])
+    assert floor_supported(imap.instances, up, 0.0, conf)[0] == [True, False, True, False, False]
+    assert floor_supported(imap.instances, up, None, conf)[0] == [False] * 5
+    # the TV: extended when the keyframes do not see the column under it as free space
+    from gasmap.semantics.support import DepthView
+    look_y = np.array([[1.0, 0, 0, -4.5], [0, 0, -1, 0.6], [0, 1, 0, 3.0]] + [[0, 0, 0, 1]])  # at (4.5, -3, .6)
+    K = np.array([[100.0, 0, 80], [0, 100.0, 60], [0, 0, 1]])
+    unseen = DepthView(np.zeros((120, 160), np.float32), K, look_y)
+    wall = DepthView(np.full((120, 160), 6.0, np.float32), K, look_y)
+    supported, evidence = floor_supported(imap.instances, up, 0.0, conf, [unseen])
+    assert supported == [True, False, True, False, True] and evidence[4]["observed"] == 0.0
+    supported, evidence = floor_supported(imap.instances, up, 0.0, conf, [wall])
+    assert supported == [True, False, True, False, False] and evidence[4]["free"] == 1.0
+    assert evidence[:4] == [None] * 4
