@@ -70,7 +70,9 @@ def _linked_clusters(labels: np.ndarray, keep: np.ndarray, down_pts: np.ndarray,
       (convex hull, grown by ``margin_m``) -- a TV's pole and stand base under the screen, legs under a
       seat --, or most of its points project inside that footprint grown by only ``tol_m`` and none
       lies more than ``tol_m`` above their top (the wall 2 cm behind a couch or a toilet continues it
-      without a step in the image, but stands beside it or rises above it).
+      without a step in the image, but stands beside it or rises above it), or it is flat (its height
+      spread, 5-95 %, under a quarter of its horizontal one), touches the grown footprint and is not
+      above their top (a chair's seat behind the back panel it was seen through; a wall is vertical).
 
     Each input point of ``points`` (with its ``regions`` id) takes the cluster of its nearest
     down-sampled point within ``margin_m``; points and ``up`` are in the world frame.
@@ -105,8 +107,12 @@ def _linked_clusters(labels: np.ndarray, keep: np.ndarray, down_pts: np.ndarray,
         for c in cand:
             sel = labels == c
             hc = h[sel].max()
-            if (hc <= bottom and shapely.contains_xy(under, xy[sel, 0], xy[sel, 1]).any()) or \
-                    (hc <= top and shapely.contains_xy(within, xy[sel, 0], xy[sel, 1]).mean() >= 0.5):
+            touch = shapely.contains_xy(under, xy[sel, 0], xy[sel, 1])
+            h5, h95 = np.percentile(h[sel], [5, 95])
+            flat = h95 - h5 < 0.25 * (np.percentile(xy[sel], 95, axis=0) - np.percentile(xy[sel], 5, axis=0)).max()
+            if (hc <= bottom and touch.any()) or \
+                    (hc <= top and shapely.contains_xy(within, xy[sel, 0], xy[sel, 1]).mean() >= 0.5) or \
+                    (hc <= top and flat and touch.any()):
                 kept[c] = True
             else:
                 rejected[c] = True

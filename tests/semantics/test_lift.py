@@ -128,3 +128,22 @@ def test_small_cluster_above_the_object_is_dropped():
     assert reason == ""
     assert (np.abs(pts[:, 2] - 1.045) < 0.005).sum() > 50       # the pole below is kept
     assert not (np.abs(pts[:, 2] - 1.04) < 0.003).any()         # the strip above is not
+
+
+def test_flat_part_behind_is_kept_a_vertical_one_beside_is_not():
+    # a chair seen from behind: the kept cluster is its back panel; a seat (flat, behind it) joins, a
+    # vertical wall strip beside it at the same heights does not; all three linked in the image
+    from gasmap.semantics.lift import _linked_clusters
+    rng = np.random.default_rng(0)
+    back = np.c_[rng.uniform(0, 0.4, 800), np.zeros(800), rng.uniform(0.45, 0.9, 800)]
+    seat = np.c_[rng.uniform(0, 0.4, 150), rng.uniform(0.05, 0.45, 150), np.full(150, 0.45)]
+    wall = np.c_[rng.uniform(0.45, 0.8, 150), np.full(150, 0.02), rng.uniform(0.3, 0.7, 150)]
+    pts = np.concatenate([back, seat, wall])
+    labels = np.repeat([0, 1, 2], [800, 150, 150])
+    kept = _linked_clusters(labels, np.array([0]), pts, pts, np.ones(len(pts), np.int64),
+                            np.array([0, 0, 1.0]), 0.075, 0.0125)
+    assert kept.tolist() == [0, 1]
+    # not linked in the image (another region): the seat stays out
+    kept = _linked_clusters(labels, np.array([0]), pts, pts, np.where(labels == 1, 2, 1),
+                            np.array([0, 0, 1.0]), 0.075, 0.0125)
+    assert kept.tolist() == [0]
