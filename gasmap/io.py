@@ -13,14 +13,12 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator, TypeVar
+from typing import Iterator
 
 import numpy as np
 
 from gasmap.core.transforms import R_to_quat_wxyz, is_rigid, make_T, orthonormalize, quat_wxyz_to_R
 from gasmap.errors import InputError
-
-_Item = TypeVar("_Item")
 
 
 @contextlib.contextmanager
@@ -283,58 +281,3 @@ def read_alignment(path: str | Path) -> tuple[np.ndarray, str]:
     if not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
         raise InputError(f"gt_from_world_{kind}: not a finite 4×4 transform with last row 0 0 0 1", path)
     return T, kind
-
-
-# ----------------------------------------------------------------------------------------------
-# read-ahead
-
-def prefetch(items: Iterable[_Item], ahead: int = 2) -> Iterator[_Item]:
-    """Iterate ``items`` with up to ``ahead`` of them produced in advance by a background thread.
-
-    For loaders whose work releases the GIL (image decoding in OpenCV, file reads, zlib): the next frame
-    is decoded while the caller computes on this one.  Memory stays bounded (``ahead`` items); an
-    exception raised while producing an item is re-raised here, at that item; stopping early (``break``,
-    an exception in the caller) stops the thread after the item it is producing."""
-    import queue
-    import threading
-
-    if ahead <= 0:
-        yield from items
-        return
-    q: queue.Queue = queue.Queue(maxsize=ahead)
-    stop = threading.Event()
-    done = object()
-
-    def produce():
-        try:
-            for it in items:
-                while not stop.is_set():
-                    try:
-                        q.put((True, it), timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-                if stop.is_set():
-                    return
-            q.put((True, done))
-        except BaseException as exc:   # handed to the consumer
-            q.put((False, exc))
-
-    th = threading.Thread(target=produce, name="gasmap-prefetch", daemon=True)
-    th.start()
-    try:
-        while True:
-            ok, it = q.get()
-            if not ok:
-                raise it
-            if it is done:
-                return
-            yield it
-    finally:
-        stop.set()
-        while th.is_alive():   # unblock a producer waiting on a full queue
-            try:
-                q.get_nowait()
-            except queue.Empty:
-                pass
-            th.join(timeout=0.05)

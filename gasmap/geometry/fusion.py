@@ -32,7 +32,7 @@ import numpy as np
 
 from gasmap.core.camera import backproject
 from gasmap.core.transforms import invert, transform_points
-from gasmap.io import atomic_path, prefetch, read_keyframe, write_keyframe
+from gasmap.io import atomic_path, read_keyframe, write_keyframe
 
 log = logging.getLogger(__name__)
 
@@ -176,9 +176,8 @@ def fuse(scratch_paths: list[Path], world_from_cam: np.ndarray, out: Path, conf)
     written: list[Path] = []
     pending = []
     with ThreadPoolExecutor(max_workers=1) as pool:
-        # the next keyframe is read on a thread while this one is integrated
-        for (kf, T) in progress(prefetch((read_keyframe(p), T) for p, T in zip(scratch_paths, world_from_cam)),
-                                desc="fusion", total=len(scratch_paths)):
+        for path, T in progress(list(zip(scratch_paths, world_from_cam)), desc="fusion"):
+            kf = read_keyframe(path)
             kf.cam_from_world = invert(np.asarray(T, dtype=np.float64))
             pending.append(pool.submit(write_keyframe, kf_dir, kf, conf.keyframe_compresslevel))
             if len(pending) > 4:

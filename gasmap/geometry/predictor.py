@@ -71,11 +71,6 @@ class Predictor(abc.ABC):
     def predict(self, frames: Sequence[Frame], K: np.ndarray | None) -> WindowPrediction:
         """Predict geometry for ``frames`` (a window).  ``K``: known 3×3 intrinsics or None."""
 
-    def prepare(self, frame: Frame) -> None:
-        """Optional per-frame work (features, cleaned depth, ...) done ahead of :meth:`predict`: the
-        geometry stage calls it on its read-ahead thread for the next frames while the current window
-        is predicted, so it must be thread-safe.  Errors are ignored here and raised by ``predict``."""
-
     def refine_trajectory(self, frame_index: Sequence[int], world_from_cam: np.ndarray,
                           K: np.ndarray | None) -> TrajectoryRefinement | None:
         """Optional global refinement of one chained segment (keyframes ``frame_index``, poses

@@ -51,7 +51,6 @@ full resolution and about six times faster.
 from __future__ import annotations
 
 import logging
-import threading
 from collections import OrderedDict
 from typing import Sequence
 
@@ -426,8 +425,6 @@ class RGBDPredictor(Predictor):
     name = "rgbd"
     metric = True
     needs_depth = True
-    #: frames the geometry stage prepares ahead (gasmap.io.prefetch): the caches keep room for them
-    PREPARE_AHEAD = 2
 
     def __init__(self, conf):
         import open3d as o3d  # heavy: imported when the predictor is built
@@ -445,8 +442,7 @@ class RGBDPredictor(Predictor):
         self.last_candidates: list = []
         # bounded caches keep memory flat in sequence length
         self._max_pairs = 4 * max(conf.window, 2) + 8
-        self._max_images = max(conf.window, 2) + 2 + self.PREPARE_AHEAD
-        self._lock = threading.Lock()   # the caches are filled by prepare() on the read-ahead thread too
+        self._max_images = max(conf.window, 2) + 2
         self.stats = {"pairs_computed": 0, "pairs_cached": 0}
         self._last_motion: np.ndarray | None = None
 
@@ -454,17 +450,15 @@ class RGBDPredictor(Predictor):
     def _cached(self, cache: OrderedDict, frame: Frame, make):
         """Per-frame cache (each frame is in up to ``window`` windows), bounded like the image cache; keyed by
         the frame index and valid only for the same depth array (a frame rebuilt with other data recomputes)."""
-        with self._lock:
-            hit = cache.get(frame.index)
-            if hit is not None and hit[0] is frame.depth_m:
-                cache.move_to_end(frame.index)
-                return hit[1]
-        value = make()   # outside the lock: prepare() and predict() may both compute it, same result
-        with self._lock:
-            cache[frame.index] = (frame.depth_m, value)
+        hit = cache.get(frame.index)
+        if hit is not None and hit[0] is frame.depth_m:
             cache.move_to_end(frame.index)
-            while len(cache) > self._max_images:
-                cache.popitem(last=False)
+            return hit[1]
+        value = make()
+        cache[frame.index] = (frame.depth_m, value)
+        cache.move_to_end(frame.index)
+        while len(cache) > self._max_images:
+            cache.popitem(last=False)
         return value
 
     def _depth(self, frame: Frame) -> np.ndarray:
@@ -498,20 +492,14 @@ class RGBDPredictor(Predictor):
 
     def _image(self, frame: Frame, depth: np.ndarray):
         """Open3D tensor RGBDImage at odometry resolution (cached per frame index)."""
-        return self._cached(self._images, frame, lambda: make_rgbd_image(frame.color, depth,
-                                                                         self.rconf.odometry_scale))
-
-    def prepare(self, frame: Frame) -> None:
-        """Clean depth, confidence, SIFT features and the odometry image of a frame, ahead of its window
-        (OpenCV and Open3D release the GIL, so this overlaps with the current window's odometry)."""
-        try:
-            depth = self._depth(frame)
-        except PredictorFailure:
-            return
-        self._confidence(frame)
-        if self.rconf.feature_init or self.rconf.window_refine:
-            self._features(frame)
-        self._image(frame, depth)
+        if frame.index in self._images:
+            self._images.move_to_end(frame.index)
+            return self._images[frame.index]
+        img = make_rgbd_image(frame.color, depth, self.rconf.odometry_scale)
+        self._images[frame.index] = img
+        while len(self._images) > self._max_images:
+            self._images.popitem(last=False)
+        return img
 
     def _gray_depth(self, img) -> tuple[np.ndarray, np.ndarray]:
         """Grey [0, 1] and depth (m) arrays of an odometry-resolution RGBDImage."""

@@ -45,7 +45,7 @@ import numpy as np
 
 from gasmap.core.transforms import invert, transform_points
 from gasmap.errors import InputError
-from gasmap.io import prefetch, staged_dir, write_json, write_tum
+from gasmap.io import staged_dir, write_json, write_tum
 from gasmap.scenes import SceneSpec
 
 log = logging.getLogger(__name__)
@@ -108,16 +108,6 @@ def resolve_predictor(conf, modality: str, has_depth: bool) -> str:
         raise InputError("geometry.predictor rgbd needs depth, but the sequence has none",
                          fix="set the scene's modality to mono (or geometry.predictor to mono_mvs)")
     return name
-
-
-def _prepared(predictor, frame):
-    """``frame`` after ``predictor.prepare(frame)``; a failure there is left for ``predict`` to raise (and
-    the engine to handle) in the window it belongs to."""
-    try:
-        predictor.prepare(frame)
-    except Exception as exc:   # noqa: BLE001 — re-raised by predict, with the window's context
-        log.debug("prepare(%s) failed: %s", frame.frame_id, exc)
-    return frame
 
 
 def _select(seq, rows, frames_csv: Path):
@@ -261,10 +251,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
 
         engine = TripletEngine(predictor, conf, work / "keyframes", K, on_keyframe=on_keyframe)
         with timed("frontend", seconds, cpu):
-            # the next frames are decoded and prepared (features, clean depth) on a thread while this
-            # window is predicted
-            res = engine.run(prefetch((_prepared(predictor, seq.load(i)) for i in infos),
-                                      ahead=getattr(predictor, "PREPARE_AHEAD", 2)), total=len(infos))
+            res = engine.run((seq.load(i) for i in infos), total=len(infos))
         rss = {"frontend": _peak_rss_mb()}
         seconds.update({f"frontend_{k}": v for k, v in res.seconds.items()})
         before = np.stack([k.world_from_cam for k in res.keyframes])
