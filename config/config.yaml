@@ -118,7 +118,7 @@ geometry:
     edge_floor_rel: 0.02  # relative depth jumps up to this are smooth surface (confidence 1): conf_percentile then cuts edges only
     edge_rel: 0.05  # confidence = exp(-(relative depth gradient) / edge_rel): depth edges get low confidence
   loop:
-    background: true  # metric predictors (rgbd): search and verify loops in a background process while the front end runs (same loops; the work moves to the second core)
+    background: false  # metric predictors (rgbd): search and verify loops in a background process while the front end runs (same loops). Off by default: on a 2-core machine the front end already keeps both cores busy and the worker slowed it more than it saved (synthetic 100 kf: 3.20 vs 3.44 kf/s); for jobs with cores to spare
     min_gap: 15  # only keyframes at least this many keyframes apart
     radius_m: 1.5  # proximity: candidates within this camera-centre distance (current estimate)
     min_similarity: 0.6  # appearance: cosine similarity of the global descriptors needed (with proximity: either)

@@ -202,9 +202,11 @@ class LoopConfig:
     """Loop closure (appearance + proximity candidates, feature RANSAC + ICP verification) and the
     Open3D pose-graph optimisation."""
 
-    background: bool = field(default=True, metadata={
+    background: bool = field(default=False, metadata={
         "help": "metric predictors (rgbd): search and verify loops in a background process while the front end "
-                "runs (same loops; the work moves to the second core)"})
+                "runs (same loops). Off by default: on a 2-core machine the front end already keeps both cores "
+                "busy and the worker slowed it more than it saved (synthetic 100 kf: 3.20 vs 3.44 kf/s); for jobs "
+                "with cores to spare"})
     min_gap: int = field(default=15, metadata={"help": "only keyframes at least this many keyframes apart"})
     radius_m: float = field(default=1.5, metadata={
         "help": "proximity: candidates within this camera-centre distance (current estimate)"})

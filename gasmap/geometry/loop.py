@@ -480,7 +480,12 @@ class LoopWorker:
     :mod:`multiprocessing`, whose spawn re-runs the caller's main module) fed pickled messages through
     its stdin by a feeder thread, so the front end never blocks on it; it starts once the sequence is
     long enough to hold a candidate, so short sequences never pay for it.  Any failure in it is logged
-    and the search re-run in-process.  Same loops as the in-process search (``tests/geometry/test_loop.py``)."""
+    and the search re-run in-process.  Same loops as the in-process search (``tests/geometry/test_loop.py``).
+
+    Measured on the idle 2-core box (synthetic, 100 keyframes at stride 10): whole stage 3.20 kf/s with the
+    worker vs 3.44 in-process — the front end already uses ~1.6 cores (Open3D OpenMP, OpenCV threads), so
+    the worker's core is not free; with Open3D on one thread 3.39.  Hence off by default; for jobs with
+    cores to spare."""
 
     def __init__(self, conf):
         self.conf = conf

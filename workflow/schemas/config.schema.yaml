@@ -438,8 +438,10 @@ properties:
           background:
             type: boolean
             description: 'metric predictors (rgbd): search and verify loops in a background
-              process while the front end runs (same loops; the work moves to the
-              second core)'
+              process while the front end runs (same loops). Off by default: on a
+              2-core machine the front end already keeps both cores busy and the worker
+              slowed it more than it saved (synthetic 100 kf: 3.20 vs 3.44 kf/s);
+              for jobs with cores to spare'
           min_gap:
             type: integer
             description: only keyframes at least this many keyframes apart
