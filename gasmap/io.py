@@ -219,7 +219,8 @@ class Keyframe:
 
 def write_keyframe(folder: str | Path, kf: Keyframe, compresslevel: int = 6) -> Path:
     """``folder/kf_NNNNNN.npz`` (zip-deflated .npy members, as ``np.savez_compressed`` writes them);
-    ``compresslevel`` 1 compresses about twice as fast for files ~10% larger."""
+    ``compresslevel`` 1 compresses about twice as fast for files ~10% larger; 0 stores the members
+    uncompressed (as ``np.savez``: the geometry engine's working store)."""
     import zipfile
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -229,7 +230,9 @@ def write_keyframe(folder: str | Path, kf: Keyframe, compresslevel: int = 6) -> 
               "meta": np.array([kf.kf, kf.frame_index, kf.timestamp], dtype=np.float64),
               "frame_id": np.array(kf.frame_id)}
     with atomic_path(path) as tmp:
-        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=int(compresslevel)) as zf:
+        level = int(compresslevel)
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED if level else zipfile.ZIP_STORED,
+                             compresslevel=level if level else None) as zf:
             for name, arr in arrays.items():
                 with zf.open(f"{name}.npy", "w", force_zip64=True) as fh:
                     np.lib.format.write_array(fh, np.asanyarray(arr), allow_pickle=False)

@@ -92,7 +92,7 @@ from gasmap.core.transforms import invert, make_T, rotation_angle_deg
 from gasmap.datasets.base import Frame
 from gasmap.errors import InputError, PredictorFailure
 from gasmap.geometry.predictor import Predictor, WindowPrediction
-from gasmap.io import Keyframe, atomic_path
+from gasmap.io import Keyframe, atomic_path, write_keyframe
 
 log = logging.getLogger(__name__)
 
@@ -709,17 +709,9 @@ class TripletEngine:
 
 
 def write_scratch_keyframe(folder: str | Path, kf: Keyframe) -> Path:
-    """Like :func:`gasmap.io.write_keyframe` but uncompressed (fast): the engine's working store, read
-    back with :func:`gasmap.io.read_keyframe` and rewritten compressed, with refined poses, at the end."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"kf_{kf.kf:06d}.npz"
-    with open(path, "wb") as fh:
-        np.savez(fh, color=kf.color, depth_m=kf.depth_m.astype(np.float32), conf=kf.conf.astype(np.float32),
-                 K=kf.K, cam_from_world=kf.cam_from_world,
-                 meta=np.array([kf.kf, kf.frame_index, kf.timestamp], dtype=np.float64),
-                 frame_id=np.array(kf.frame_id))
-    return path
+    """:func:`gasmap.io.write_keyframe` uncompressed (fast): the engine's working store, read back with
+    :func:`gasmap.io.read_keyframe` and rewritten compressed, with refined poses, at the end."""
+    return write_keyframe(folder, kf, compresslevel=0)
 
 
 def write_windows_csv(path: str | Path, windows: list[WindowRecord]) -> Path:
