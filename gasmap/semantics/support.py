@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gasmap.core.camera import project
 from gasmap.core.transforms import transform_points
 from gasmap.semantics.boxes import plane_basis
 
@@ -79,9 +80,9 @@ def free_space_evidence(samples: np.ndarray, views: list[DepthView], tol_m: floa
         p = transform_points(v.cam_from_world, samples)
         z = p[:, 2]
         ok = z > min_depth_m
-        uv = (p[ok] @ v.K.T)
-        u = np.round(uv[:, 0] / uv[:, 2]).astype(np.int64)
-        w = np.round(uv[:, 1] / uv[:, 2]).astype(np.int64)
+        uv, _ = project(p[ok], v.K)
+        u = np.round(uv[:, 0]).astype(np.int64)
+        w = np.round(uv[:, 1]).astype(np.int64)
         H, W = v.depth_m.shape
         inimg = (u >= 0) & (u < W) & (w >= 0) & (w < H)
         idx = np.flatnonzero(ok)[inimg]

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from gasmap.core.camera import project
 from gasmap.core.transforms import make_T
 from gasmap.errors import PredictorFailure
 
@@ -240,9 +241,8 @@ def pose_from_pair(cam_a_from_first: np.ndarray, cam_b_from_a: np.ndarray, X: np
         raise TooFewMatches(f"{what}: too few points in front of the pair's cameras to scale its pose")
     s = float(np.median(s_pt))
     Z = RY + s * t
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = (Z / Z[:, 2:3]) @ K.T
-    err = np.linalg.norm(uv[:, :2] - x_b, axis=1)
+    uv, _ = project(Z, K)
+    err = np.linalg.norm(uv - x_b, axis=1)
     inl = (Z[:, 2] > 0) & (err < ransac_px)
     if int(inl.sum()) < min_inliers:
         raise TooFewMatches(f"{what}: scaled pair pose has {int(inl.sum())} of {len(X)} points within "
