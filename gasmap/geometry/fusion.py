@@ -11,8 +11,8 @@ One pass over the working keyframe store (each keyframe read once, with its refi
 3. its points go into a voxel grid (``geometry.map_voxel_m``) that keeps, per voxel, the mean position,
    mean colour and mean confidence of every observation that fell in it: the **duplicate removal** — each
    surface patch seen by many keyframes becomes one point -> ``map.ply`` (x, y, z, red, green, blue and a
-   float ``confidence`` property, written with Open3D's tensor point cloud) and ``map.glb`` (trimesh:
-   the coloured mesh, or the points when the mesh is empty).
+   float ``confidence`` property, written with Open3D's tensor point cloud) and ``map.glb`` (the
+   coloured mesh by Open3D's glTF writer, or the points by trimesh when the mesh is empty).
 
 Memory: the TSDF and the voxel grid grow with the scanned surface, not with the number of keyframes
 (measured: 100 keyframes spread over a 1000-frame synthetic sequence peak within 3% of all 1000).  The

@@ -345,8 +345,8 @@ class LoopSearch:
     same ``loop.skip_after_loop`` / ``loop.max_loops`` rules as a search over the finished trajectory, so
     feeding it during the front end (:class:`LoopWorker`) or afterwards gives the same loops.  With
     ``edge_information`` the odometry edges' information matrices are computed as the edges arrive
-    (the background worker: its core is otherwise idle); else :meth:`edge_information` computes them
-    when a loop needs the pose graph."""
+    (the background worker, overlapping the front end); else :meth:`edge_information` computes them
+    only when a loop needs the pose graph."""
 
     def __init__(self, conf, edge_information: bool = False):
         self.conf = conf
@@ -473,13 +473,14 @@ class LoopWorker:
     """:class:`LoopSearch` in a background process fed while the front end runs (``loop.background``).
 
     Loop verification (ORB RANSAC, dense refinement, ICP check) and the odometry edges' information
-    matrices then run on the second core, overlapping the front end, as SLAM systems run loop closing in
-    their own thread (a process here: Open3D holds the GIL).  Only for metric predictors, whose keyframe
-    poses and depth are final when placed; up-to-scale ones are bundle-adjusted after the front end and
-    searched afterwards.  The worker is a fresh interpreter (``python -c``, Open3D on one thread; not
-    :mod:`multiprocessing`, whose spawn re-runs the caller's main module) fed pickled messages through
-    its stdin by a feeder thread, so the front end never blocks on it; it starts once the sequence is
-    long enough to hold a candidate, so short sequences never pay for it.  Any failure in it is logged
+    matrices then run beside the front end, as SLAM systems run loop closing in their own thread (a
+    process here: Open3D's legacy pipelines, e.g. the ICP check, hold the GIL).  Only for metric
+    predictors, whose keyframe poses and depth are final when placed; up-to-scale ones are
+    bundle-adjusted after the front end and searched afterwards.  The worker is a fresh interpreter
+    (``python -c``, Open3D on one thread; not :mod:`multiprocessing`, whose spawn re-runs the caller's
+    main module) fed pickled messages through its stdin by a feeder thread, so the front end never
+    blocks on it; it starts once the sequence is long enough to hold a candidate, so short sequences
+    never pay for it.  Any failure in it is logged
     and the search re-run in-process.  Same loops as the in-process search (``tests/geometry/test_loop.py``).
 
     Measured on the idle 2-core box (synthetic, 100 keyframes at stride 10): whole stage 3.20 kf/s with the

@@ -59,7 +59,7 @@ def set_threads(n: int) -> None:
     NumPy's BLAS runs on one thread here: the stage's matrix products are tall and thin (N×3 points
     times a 3×3 rotation), where OpenBLAS's threads cost far more than they give — measured 14 ms CPU
     per 77k-point transform with 2 threads vs 1.7 ms with one, and the fusion of 20 keyframes 3.5 vs
-    2.2 CPU s — and the second core is better used by Open3D, the loop worker and the writer thread."""
+    2.2 CPU s — and the second core is better used by Open3D's threads and the keyframe writer thread."""
     os.environ["OPENBLAS_NUM_THREADS"] = "1"   # BLAS libraries loaded from now on (scipy's, Open3D's)
     try:                                        # and those loaded already (NumPy's)
         from threadpoolctl import threadpool_limits
@@ -237,7 +237,8 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
     with staged_dir(out) as tmp:
         work = tmp / "_work"
         descriptors: list[np.ndarray] = []
-        # metric predictors' keyframes are final when placed: loops are searched meanwhile, in a worker
+        # loop.background: metric predictors' keyframes are final when placed, so loops can be searched
+        # meanwhile, in a worker
         worker = (LoopWorker(conf) if conf.loop_closure and conf.loop.background
                   and getattr(predictor, "metric", True) else None)
         sent = [0]
