@@ -1,6 +1,6 @@
 """Benchmarks of the semantics stage (not a test; numbers go in the report, never in assertions).
 
-    .venv/bin/python bench/bench_semantics.py detector   [--frames 10]   # ssd_coco ms/frame (SUN3D)
+    .venv/bin/python bench/bench_semantics.py detector   [--frames 10] [--tiles '[[2, 2]]' ...]  # ssd_coco ms/frame
     .venv/bin/python bench/bench_semantics.py segmenter  [--frames 5]    # ms/object per segmenter (SUN3D)
     .venv/bin/python bench/bench_semantics.py fusion     [--objects 5 10 20 40]  # fusion ms/frame vs instances
     .venv/bin/python bench/bench_semantics.py sun3d -o /tmp/sem_sun3d  # whole stage on SUN3D fragment 2
@@ -57,16 +57,20 @@ def write_sun3d_keyframes(geometry_dir: Path, step: int = 1) -> int:
 
 
 def bench_detector(args):
+    """ssd_coco per frame on the first ``--frames`` SUN3D frames, the whole image alone and with each
+    ``--tiles`` setting (JSON lists of [columns, rows] grids); wall and CPU seconds."""
     from gasmap.semantics.config import SemanticsConfig
     from gasmap.semantics.detectors import get_detector
     frames = [f[2] for _, f in zip(range(args.frames), sun3d_frames())]
-    for tiles in (0, args.tiles):
-        det = get_detector("ssd_coco", SemanticsConfig(ssd_tiles=tiles))
+    for tiles in ["[]"] + args.tiles:
+        det = get_detector("ssd_coco", SemanticsConfig(ssd_tiles=tuple(map(tuple, json.loads(tiles)))))
         det.detect(frames[0])
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         n = sum(len(det.detect(f)) for f in frames)
         ms = 1000 * (time.perf_counter() - t) / len(frames)
-        print(f"ssd_coco ssd_tiles={tiles}: {ms:.1f} ms/frame ({n} detections in {len(frames)} frames)")
+        cpu = 1000 * (time.process_time() - c) / len(frames)
+        print(f"ssd_coco ssd_tiles={tiles}: {ms:.1f} ms/frame wall, {cpu:.1f} ms/frame CPU "
+              f"({n} detections in {len(frames)} frames)")
 
 
 def bench_segmenter(args):
@@ -211,7 +215,7 @@ def main():
     sub = ap.add_subparsers(dest="what", required=True)
     p = sub.add_parser("detector")
     p.add_argument("--frames", type=int, default=10)
-    p.add_argument("--tiles", type=int, default=2)
+    p.add_argument("--tiles", nargs="+", default=["[[2, 2]]"], help="ssd_tiles settings as JSON")
     p = sub.add_parser("segmenter")
     p.add_argument("--frames", type=int, default=5)
     p = sub.add_parser("fusion")

@@ -169,7 +169,11 @@ semantics:
   min_score: 0.5  # detection score threshold (GAS: 0.5)
   classes: [chair, sofa, bed, dining table, toilet, tv, laptop, potted plant, refrigerator, oven, microwave, sink, book, clock, vase, bottle, cup, bench, keyboard, mouse, backpack, suitcase, teddy bear, bowl, toaster, hair drier, umbrella, handbag]  # COCO classes kept (after synonyms: couch->sofa, tvmonitor->tv, ...); empty = all
   frame_step: 10  # process a keyframe when its frame index is >= this many frames after the last processed one (GAS: every 10th frame); 1 = every keyframe
-  ssd_tiles: 2  # ssd_coco: also run on an N×N grid of overlapping tiles (0 = whole image only); finds small/far objects the 300×300 input misses
+  ssd_tiles: []  # ssd_coco: also run on these grids of overlapping tiles, [columns, rows] each, every tile at the net's 300×300 input, for small/far objects the whole image misses; [] = whole image only, the default: through the workflow on SUN3D fragment 2 (5 keyframes) no grid found another object, at 6-15x the detector's CPU; [[4, 3]] (12 tiles) found the middle far chair in 4 of its 25 even frames
+  ssd_tile_overlap: 0.5  # ssd_coco: fraction of a tile's width/height its neighbour shares
+  ssd_border_px: 3.0  # ssd_coco: a tile box within this of an inner tile border is cut (the object goes on beyond the tile)
+  ssd_cut_cover: 0.5  # ssd_coco: drop a cut tile box when an uncut box of its class (the whole image's or another tile's) holds at least this fraction of its area
+  ssd_tile_max_box: 0.3  # ssd_coco: drop a tile box wider/taller than this fraction of the image's width/height: the whole image sees objects that large, and a tile seeing a part of one out of context often gives it a wrong class
   ssd_nms_iou: 0.5  # ssd_coco: NMS IoU over whole-image + tile boxes
   min_box_px: 16  # drop boxes whose shorter side is below this (pixels)
   voxel_size_m: 0.05  # voxel size for instance IoU (GAS: 5 cm)

@@ -34,9 +34,25 @@ class SemanticsConfig:
     frame_step: int = field(
         default=10, metadata={"help": "process a keyframe when its frame index is >= this many frames after "
                                       "the last processed one (GAS: every 10th frame); 1 = every keyframe"})
-    ssd_tiles: int = field(
-        default=2, metadata={"help": "ssd_coco: also run on an N×N grid of overlapping tiles (0 = whole image "
-                                     "only); finds small/far objects the 300×300 input misses"})
+    ssd_tiles: tuple[tuple[int, int], ...] = field(
+        default=(), metadata={"help": "ssd_coco: also run on these grids of overlapping tiles, [columns, rows] "
+                                      "each, every tile at the net's 300×300 input, for small/far objects the "
+                                      "whole image misses; [] = whole image only, the default: through the "
+                                      "workflow on SUN3D fragment 2 (5 keyframes) no grid found another object, "
+                                      "at 6-15x the detector's CPU; [[4, 3]] (12 tiles) found the middle far "
+                                      "chair in 4 of its 25 even frames"})
+    ssd_tile_overlap: float = field(
+        default=0.5, metadata={"help": "ssd_coco: fraction of a tile's width/height its neighbour shares"})
+    ssd_border_px: float = field(
+        default=3.0, metadata={"help": "ssd_coco: a tile box within this of an inner tile border is cut "
+                                       "(the object goes on beyond the tile)"})
+    ssd_cut_cover: float = field(
+        default=0.5, metadata={"help": "ssd_coco: drop a cut tile box when an uncut box of its class (the whole "
+                                       "image's or another tile's) holds at least this fraction of its area"})
+    ssd_tile_max_box: float = field(
+        default=0.3, metadata={"help": "ssd_coco: drop a tile box wider/taller than this fraction of the image's "
+                                       "width/height: the whole image sees objects that large, and a tile "
+                                       "seeing a part of one out of context often gives it a wrong class"})
     ssd_nms_iou: float = field(default=0.5, metadata={"help": "ssd_coco: NMS IoU over whole-image + tile boxes"})
     min_box_px: int = field(default=16, metadata={"help": "drop boxes whose shorter side is below this (pixels)"})
     voxel_size_m: float = field(default=0.05, metadata={"help": "voxel size for instance IoU (GAS: 5 cm)"})
@@ -136,5 +152,13 @@ class SemanticsConfig:
             raise ValueError(f"grabcut_grow_step_m must be >= 0, got {self.grabcut_grow_step_m}")
         if self.frame_step < 1:
             raise ValueError(f"frame_step must be >= 1, got {self.frame_step}")
-        if self.ssd_tiles < 0 or self.ssd_tiles == 1:
-            raise ValueError(f"ssd_tiles must be 0 (off) or >= 2, got {self.ssd_tiles}")
+        if any(not isinstance(g, (tuple, list)) or len(g) != 2 or min(g) < 1 or max(g) < 2
+               for g in self.ssd_tiles):
+            raise ValueError(f"ssd_tiles: each grid is [columns, rows], both >= 1 and not [1, 1], got "
+                             f"{self.ssd_tiles!r}")
+        if not 0.0 <= self.ssd_tile_overlap < 1.0:
+            raise ValueError(f"ssd_tile_overlap must be in [0, 1), got {self.ssd_tile_overlap}")
+        if not 0.0 < self.ssd_tile_max_box <= 1.0:
+            raise ValueError(f"ssd_tile_max_box must be in (0, 1], got {self.ssd_tile_max_box}")
+        if not 0.0 < self.ssd_cut_cover <= 1.0:
+            raise ValueError(f"ssd_cut_cover must be in (0, 1], got {self.ssd_cut_cover}")

@@ -98,7 +98,7 @@ def test_cli_on_a_frame_without_objects(tmp_path):
                                                              np.eye(4)))
     scene = json.dumps({"scene": "grey", "path": str(tmp_path / "none")})
     assert main(["--scene", scene, "--geometry", str(tmp_path / "geo"), "-o", str(tmp_path / "out"),
-                 "--conf", '{"detector": "ssd_coco", "floor": false}', "--set", "ssd_tiles=0"]) == 0
+                 "--conf", '{"detector": "ssd_coco", "floor": false}', "--set", "ssd_tiles=[]"]) == 0
     objs = json.loads((tmp_path / "out" / "objects.json").read_text())
     m = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert objs["objects"] == [] and m["keyframes_without_detections"] == 1 and m["detector"] == "ssd_coco"

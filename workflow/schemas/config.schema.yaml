@@ -657,9 +657,34 @@ properties:
         description: 'process a keyframe when its frame index is >= this many frames
           after the last processed one (GAS: every 10th frame); 1 = every keyframe'
       ssd_tiles:
-        type: integer
-        description: "ssd_coco: also run on an N\xD7N grid of overlapping tiles (0\
-          \ = whole image only); finds small/far objects the 300\xD7300 input misses"
+        type: array
+        items:
+          type: array
+          items:
+            type: integer
+        description: "ssd_coco: also run on these grids of overlapping tiles, [columns,\
+          \ rows] each, every tile at the net's 300\xD7300 input, for small/far objects\
+          \ the whole image misses; [] = whole image only, the default: through the\
+          \ workflow on SUN3D fragment 2 (5 keyframes) no grid found another object,\
+          \ at 6-15x the detector's CPU; [[4, 3]] (12 tiles) found the middle far\
+          \ chair in 4 of its 25 even frames"
+      ssd_tile_overlap:
+        type: number
+        description: 'ssd_coco: fraction of a tile''s width/height its neighbour shares'
+      ssd_border_px:
+        type: number
+        description: 'ssd_coco: a tile box within this of an inner tile border is
+          cut (the object goes on beyond the tile)'
+      ssd_cut_cover:
+        type: number
+        description: 'ssd_coco: drop a cut tile box when an uncut box of its class
+          (the whole image''s or another tile''s) holds at least this fraction of
+          its area'
+      ssd_tile_max_box:
+        type: number
+        description: 'ssd_coco: drop a tile box wider/taller than this fraction of
+          the image''s width/height: the whole image sees objects that large, and
+          a tile seeing a part of one out of context often gives it a wrong class'
       ssd_nms_iou:
         type: number
         description: 'ssd_coco: NMS IoU over whole-image + tile boxes'
