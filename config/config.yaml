@@ -123,6 +123,7 @@ geometry:
     radius_m: 1.5  # proximity: candidates within this camera-centre distance (current estimate)
     min_similarity: 0.6  # appearance: cosine similarity of the global descriptors needed (with proximity: either)
     max_candidates: 3  # candidates verified per keyframe
+    min_view_overlap: 0.25  # a candidate in the new keyframe's segment is verified only when at least this fraction of the new keyframe's depth points, placed with the current poses, falls inside the candidate's image in front of its camera (frustum test: close cameras looking elsewhere share nothing; on the synthetic 100-kf scan 206 of 252 candidates failed at ORB matching); other segments' candidates are not tested (their poses are unrelated); 0 = off
     skip_after_loop: 5  # after an accepted loop, skip this many keyframes before verifying again (bounds the cost)
     max_loops: 200  # verified loop edges at most
     max_graph_nodes: 300  # optimise the pose graph on at most this many anchor keyframes (Open3D's solver is dense: memory grows with the square of the node count); the others follow their anchor

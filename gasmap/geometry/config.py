@@ -213,6 +213,12 @@ class LoopConfig:
     min_similarity: float = field(default=0.6, metadata={
         "help": "appearance: cosine similarity of the global descriptors needed (with proximity: either)"})
     max_candidates: int = field(default=3, metadata={"help": "candidates verified per keyframe"})
+    min_view_overlap: float = field(default=0.25, metadata={
+        "help": "a candidate in the new keyframe's segment is verified only when at least this fraction of the new "
+                "keyframe's depth points, placed with the current poses, falls inside the candidate's image in front "
+                "of its camera (frustum test: close cameras looking elsewhere share nothing; on the synthetic 100-kf "
+                "scan 206 of 252 candidates failed at ORB matching); other segments' candidates are not tested (their "
+                "poses are unrelated); 0 = off"})
     skip_after_loop: int = field(default=5, metadata={
         "help": "after an accepted loop, skip this many keyframes before verifying again (bounds the cost)"})
     max_loops: int = field(default=200, metadata={"help": "verified loop edges at most"})

@@ -158,6 +158,8 @@ class FusionResult:
     mesh_triangles: int
     map_xyz: np.ndarray
     map_rgb: np.ndarray
+    keyframe_K: np.ndarray           # N×3×3, in keyframe order
+    image_size: tuple[int, int]      # (width, height) of the keyframes' images
 
 
 def fuse(scratch_paths: list[Path], world_from_cam: np.ndarray, out: Path, conf) -> FusionResult:
@@ -174,6 +176,8 @@ def fuse(scratch_paths: list[Path], world_from_cam: np.ndarray, out: Path, conf)
         volume_unit_resolution=int(conf.tsdf_block_voxels))
     vmap = VoxelMap(conf.map_voxel_m)
     written: list[Path] = []
+    Ks: list[np.ndarray] = []
+    size = (0, 0)
     pending = []
     with ThreadPoolExecutor(max_workers=1) as pool:
         for path, T in progress(list(zip(scratch_paths, world_from_cam)), desc="fusion"):
@@ -183,6 +187,8 @@ def fuse(scratch_paths: list[Path], world_from_cam: np.ndarray, out: Path, conf)
             if len(pending) > 4:
                 written.append(pending.pop(0).result())
             H, W = kf.depth_m.shape
+            Ks.append(np.asarray(kf.K, np.float64))
+            size = (W, H)
             depth = np.ascontiguousarray(kf.depth_m.astype(np.float32))
             intr = o3d.camera.PinholeCameraIntrinsic(W, H, kf.K[0, 0], kf.K[1, 1], kf.K[0, 2], kf.K[1, 2])
             rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
@@ -206,4 +212,5 @@ def fuse(scratch_paths: list[Path], world_from_cam: np.ndarray, out: Path, conf)
     glb_path = write_glb(out / "map.glb", mesh, xyz, rgb)
     log.info("fusion: %d keyframes, mesh %d vertices / %d triangles, map %d points",
              len(written), len(v), len(f), len(xyz))
-    return FusionResult(mesh_path, map_path, glb_path, written, len(xyz), len(v), len(f), xyz, rgb)
+    return FusionResult(mesh_path, map_path, glb_path, written, len(xyz), len(v), len(f), xyz, rgb,
+                        np.stack(Ks) if Ks else np.zeros((0, 3, 3)), size)

@@ -225,17 +225,51 @@ def verify_pair(kf_source, kf_target, conf, voxel_m: float = 0.025, seed: int = 
     return LoopEdge(kf_source.kf, kf_target.kf, T, info, inliers, float(ev.fitness), 0.0), ""
 
 
+def view_points(depth_m: np.ndarray, K: np.ndarray, step_px: int = 32) -> np.ndarray:
+    """A sparse grid (every ``step_px`` pixels) of a keyframe's depth as camera points (M×3 float32): what
+    :func:`view_overlap` places in the other cameras."""
+    pts, _ = backproject(depth_m, K, stride=step_px)
+    return pts
+
+
+def view_overlap(points_world: np.ndarray, cam_from_world: np.ndarray, K: np.ndarray,
+                 size: np.ndarray) -> np.ndarray:
+    """Fraction of ``points_world`` (M×3) that each of n cameras (``cam_from_world`` n×4×4, ``K`` n×3×3,
+    ``size`` n×2 width, height) sees in front of it inside its image (frustum test, no occlusion: an upper
+    bound of the two views' overlap)."""
+    if len(points_world) == 0 or len(cam_from_world) == 0:
+        return np.zeros(len(cam_from_world))
+    P = np.einsum("nij,mj->nmi", cam_from_world[:, :3, :3], points_world) + cam_from_world[:, None, :3, 3]
+    z = P[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[:, None, 0, 0] * P[..., 0] / z + K[:, None, 0, 2]
+        v = K[:, None, 1, 1] * P[..., 1] / z + K[:, None, 1, 2]
+    W, H = size[:, None, 0], size[:, None, 1]
+    inside = (z > 1e-6) & (u >= -0.5) & (u < W - 0.5) & (v >= -0.5) & (v < H - 0.5)
+    return inside.mean(axis=1)
+
+
 def candidates_of(k: int, centres: np.ndarray, descriptors: np.ndarray, segments: np.ndarray,
-                  conf) -> list[tuple[int, int, float]]:
+                  conf, overlap=None) -> list[tuple[int, int, float]]:
     """Loop candidates ``(older, k, similarity)`` of keyframe ``k`` among the keyframes before it (only
-    rows ``<= k`` of the arrays are read), most similar first (see the module docstring)."""
+    rows ``<= k`` of the arrays are read), most similar first (see the module docstring).  ``overlap``:
+    a function of older keyframe indices giving their view overlap with ``k`` (:func:`view_overlap`);
+    candidates in ``k``'s segment need ``loop.min_view_overlap`` of it."""
     lc = conf.loop
     if k < lc.min_gap:
         return []
     j = np.arange(0, k - lc.min_gap + 1)
     sim = descriptors[j] @ descriptors[k]      # one row at a time: memory linear in n
     close = (np.linalg.norm(centres[j] - centres[k], axis=1) <= lc.radius_m) & (segments[j] == segments[k])
-    ok = np.flatnonzero(close | (sim >= lc.min_similarity))
+    similar = sim >= lc.min_similarity
+    ok = close | similar
+    if overlap is not None and lc.min_view_overlap > 0:
+        # same segment: the poses are comparable, so a candidate the new view cannot see is dropped;
+        # another segment's poses say nothing, so its appearance candidates stay
+        test = np.flatnonzero(ok & (segments[j] == segments[k]))
+        if len(test):
+            ok[test[overlap(j[test]) < lc.min_view_overlap]] = False
+    ok = np.flatnonzero(ok)
     order = ok[np.argsort(-sim[ok])][:lc.max_candidates]
     return [(int(j[jj]), int(k), float(sim[jj])) for jj in order]
 
@@ -353,9 +387,15 @@ class LoopSearch:
         self.eager = bool(edge_information)
         self.paths: list = []
         self._poses: list[np.ndarray] = []
-        self._centres: list[np.ndarray] = []
-        self._desc: list[np.ndarray] = []
         self._segs: list[int] = []
+        # per keyframe, in growing buffers (doubling: no O(n) copy per keyframe)
+        self._n = 0
+        self._centres = np.zeros((0, 3))
+        self._desc = np.zeros((0, 0), np.float32)
+        self._segarr = np.zeros(0, np.int64)
+        self._cam_from_world = np.zeros((0, 4, 4))
+        self._K = np.zeros((0, 3, 3))
+        self._size = np.zeros((0, 2))
         self.loops: list[LoopEdge] = []
         self.info = {"loop_candidates": 0, "loop_verified": 0, "loop_rejections": {}}
         self.edges: list[dict] = []
@@ -380,18 +420,59 @@ class LoopSearch:
             self._orbs[i] = _orb(self._keyframe(i).color, self.conf.loop.orb_features)
         return self._orbs[i]
 
-    def add(self, path, world_from_cam, segment: int, descriptor: np.ndarray, edges=()) -> None:
+    def _grow(self, descriptor_dim: int) -> None:
+        if self._n < len(self._centres):
+            return
+        cap = max(16, 2 * len(self._centres))
+
+        def grown(a, shape, fill=0.0):
+            b = np.full((cap,) + shape, fill, dtype=a.dtype)
+            b[:self._n] = a[:self._n]
+            return b
+        self._centres = grown(self._centres, (3,))
+        self._desc = grown(self._desc if self._desc.shape[1] == descriptor_dim
+                           else np.zeros((0, descriptor_dim), np.float32), (descriptor_dim,))
+        self._segarr = grown(self._segarr, ())
+        self._cam_from_world = grown(self._cam_from_world, (4, 4))
+        self._K = grown(self._K, (3, 3), np.nan)
+        self._size = grown(self._size, (2,))
+
+    def _overlap_with(self, k: int, world_from_cam: np.ndarray, view):
+        """View-overlap function of keyframe ``k`` for :func:`candidates_of` (None without its view)."""
+        if view is None:
+            return None
+        pts_cam, K, size = view
+        self._K[k], self._size[k] = np.asarray(K, np.float64), np.asarray(size, np.float64)
+        pts = np.asarray(pts_cam, np.float64) @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+
+        def overlap(js: np.ndarray) -> np.ndarray:
+            known = np.isfinite(self._K[js, 0, 0])      # older keyframes added without a view: no test
+            out = np.ones(len(js))
+            if known.any():
+                jk = js[known]
+                out[known] = view_overlap(pts, self._cam_from_world[jk], self._K[jk], self._size[jk])
+            return out
+        return overlap
+
+    def add(self, path, world_from_cam, segment: int, descriptor: np.ndarray, edges=(), view=None) -> None:
+        """``view``: ``(camera points M×3 (:func:`view_points`), K, (width, height))`` of the keyframe, for
+        the view-overlap test of proximity candidates (``loop.min_view_overlap``); None skips the test."""
         k = len(self.paths)
+        T = np.asarray(world_from_cam, dtype=np.float64)
+        descriptor = np.asarray(descriptor, dtype=np.float32).ravel()
         self.paths.append(path)
-        self._poses.append(np.asarray(world_from_cam, dtype=np.float64))
-        self._centres.append(self._poses[-1][:3, 3])
-        self._desc.append(np.asarray(descriptor, dtype=np.float32))
+        self._poses.append(T)
         self._segs.append(int(segment))
+        self._grow(len(descriptor))
+        self._centres[k], self._desc[k], self._segarr[k] = T[:3, 3], descriptor, int(segment)
+        self._cam_from_world[k] = invert(T)
+        self._n = k + 1
         self.edges.extend(edges)
         if self.eager:
             for e in edges:
                 self._edge_information(e)
-        cands = candidates_of(k, np.stack(self._centres), np.stack(self._desc), np.array(self._segs), self.conf)
+        cands = candidates_of(k, self._centres, self._desc, self._segarr, self.conf,
+                              overlap=self._overlap_with(k, T, view))
         self.info["loop_candidates"] += len(cands)
         for j, _, sim in cands:
             if k - self._last_accept < self.conf.loop.skip_after_loop and k != self._last_accept:
@@ -494,9 +575,9 @@ class LoopWorker:
         self._proc = None
         self._start_at = max(conf.loop.min_gap // 2, 1)
 
-    def add(self, path, world_from_cam, segment: int, descriptor: np.ndarray, edges=()) -> None:
+    def add(self, path, world_from_cam, segment: int, descriptor: np.ndarray, edges=(), view=None) -> None:
         msg = (Path(path), np.asarray(world_from_cam, dtype=np.float64), int(segment), np.asarray(descriptor),
-               [dict(e) for e in edges])
+               [dict(e) for e in edges], view)
         self._queued.append(msg)
         if self._proc is not None:
             self._send.put(msg)
@@ -576,12 +657,14 @@ class LoopWorker:
 
 
 def close_loops(keyframes, odometry_edges: list[dict], descriptors: np.ndarray, conf,
-                found: tuple[list[LoopEdge], dict, dict] | None = None) -> tuple[np.ndarray, dict]:
+                found: tuple[list[LoopEdge], dict, dict] | None = None,
+                views: list | None = None) -> tuple[np.ndarray, dict]:
     """Detect and verify loops among ``keyframes`` (engine KeyframeRecords with ``path`` to the store),
     then optimise the pose graph.  Returns ``(world_from_cam N×4×4 refined, info)``.
 
     ``found``: the result of a :class:`LoopWorker` / :class:`LoopSearch` already fed with these keyframes
-    during the front end; without it the search runs here.  Odometry edges get information matrices
+    during the front end; without it the search runs here (``views``: each keyframe's ``view`` for
+    :meth:`LoopSearch.add`).  Odometry edges get information matrices
     from their depth correspondences (the loop edges' estimator)."""
     poses = np.stack([k.world_from_cam for k in keyframes])
     segments = np.array([k.segment for k in keyframes])
@@ -591,19 +674,17 @@ def close_loops(keyframes, odometry_edges: list[dict], descriptors: np.ndarray, 
         for e in odometry_edges:
             by_target.setdefault(int(e["target"]), []).append(e)
         for i, k in enumerate(keyframes):
-            search.add(k.path, poses[i], segments[i], descriptors[i], by_target.get(i, []))
+            search.add(k.path, poses[i], segments[i], descriptors[i], by_target.get(i, []),
+                       views[i] if views is not None else None)
         found = search.result()
     loops, search_info, edge_infos = found
     info = {**search_info, "loop_kept": 0}
     if not loops:
         return poses, info
     missing = [e for e in odometry_edges if (int(e["source"]), int(e["target"])) not in edge_infos]
-    if missing:   # an edge the worker was never sent: compute it here
-        search = LoopSearch(conf)
-        search.paths = [k.path for k in keyframes]
-        search.edges = missing
-        edge_infos = {**edge_infos, **{(int(e["source"]), int(e["target"])): e["information"]
-                                       for e in search.edge_information()}}
+    if missing:   # every edge reaches the search with its target keyframe: a gap is a bug, not a fallback
+        raise RuntimeError(f"loop search returned no information matrix for {len(missing)} odometry edge(s), "
+                           f"e.g. {missing[0]['source']} -> {missing[0]['target']}")
     edges = [dict(e, information=edge_infos[(int(e["source"]), int(e["target"]))]) for e in odometry_edges]
     refined, kept = optimise_anchored(poses, edges, loops, segments, conf)
     info["loop_kept"] = kept

@@ -211,7 +211,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
     """Run the geometry stage on the frames of ``frames_csv``; returns ``out``."""
     from gasmap.geometry.engine import TripletEngine, write_windows_csv
     from gasmap.geometry.fusion import fuse
-    from gasmap.geometry.loop import LoopWorker, close_loops, global_descriptor
+    from gasmap.geometry.loop import LoopWorker, close_loops, global_descriptor, view_points
     from gasmap.geometry.predictor import get_predictor
     from gasmap.config import to_dict
     from gasmap.subsample import read_frames_csv
@@ -237,6 +237,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
     with staged_dir(out) as tmp:
         work = tmp / "_work"
         descriptors: list[np.ndarray] = []
+        views: list[tuple] = []   # per keyframe: sparse depth points, K, size (loop.min_view_overlap)
         # loop.background: metric predictors' keyframes are final when placed, so loops can be searched
         # meanwhile, in a worker
         worker = (LoopWorker(conf) if conf.loop_closure and conf.loop.background
@@ -245,9 +246,10 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
 
         def on_keyframe(fr, rec, depth, K_):
             descriptors.append(global_descriptor(fr.color))
+            views.append((view_points(depth, K_), np.asarray(K_, np.float64), depth.shape[::-1]))
             if worker is not None:
                 worker.add(rec.path, rec.world_from_cam, rec.segment, descriptors[-1],
-                           engine.edges[sent[0]:])
+                           engine.edges[sent[0]:], views[-1])
                 sent[0] = len(engine.edges)
 
         engine = TripletEngine(predictor, conf, work / "keyframes", K, on_keyframe=on_keyframe)
@@ -262,7 +264,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
         with timed("loop_closure", seconds, cpu):
             if conf.loop_closure:
                 after, li = close_loops(res.keyframes, res.edges, np.stack(descriptors), conf,
-                                        found=worker.result() if worker is not None else None)
+                                        found=worker.result() if worker is not None else None, views=views)
                 if "worker_cpu_s" in li:   # the worker's own CPU time counts towards the stage's
                     cpu["loop_worker"] = li.pop("worker_cpu_s")
                 loop_info.update(li)
@@ -342,16 +344,12 @@ def _write_colmap(folder: Path, seq, infos, keyframes, cam_from_world, fused, K)
         names.append(info.color_path.name if info.color_path is not None else f"{k.frame_id}.png")
     if len(set(names)) != len(names):
         names = [f"{k.kf:06d}_{n}" for k, n in zip(keyframes, names)]
-    Ks = []
-    for p in fused.keyframe_paths:
-        with np.load(p) as z:
-            Ks.append(z["K"])
-            H, W = z["depth_m"].shape
+    W, H = fused.image_size
     xyz, rgb = fused.map_xyz, fused.map_rgb
     if len(xyz) > 200_000:
         sel = np.random.default_rng(0).choice(len(xyz), 200_000, replace=False)
         xyz, rgb = xyz[sel], rgb[sel]
-    write_text_model(folder, np.stack(Ks), cam_from_world, names, W, H, xyz, rgb)
+    write_text_model(folder, fused.keyframe_K, cam_from_world, names, W, H, xyz, rgb)
     return "ok"
 
 

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from gasmap.core.transforms import invert, make_T, rotation_angle_deg
 from gasmap.geometry.config import GeometryConfig
-from gasmap.geometry.loop import LoopEdge, build_pose_graph, find_candidates, optimise, verify_pair
+from gasmap.geometry.loop import LoopEdge, build_pose_graph, candidates_of, find_candidates, optimise, verify_pair
 from gasmap.io import Keyframe
 
 
@@ -80,6 +80,53 @@ def test_find_candidates_by_appearance_and_proximity():
     assert (2, 9) in pairs                        # appearance
     assert (0, 11) in pairs                       # proximity
     assert all(k - j >= 5 for j, k in pairs)
+
+
+def _look_at(centre, target):
+    """world_from_cam of an OpenCV camera at ``centre`` looking at ``target`` (y down)."""
+    z = np.asarray(target, float) - centre
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, -1.0, 0.0], z) if abs(z[1]) < 0.99 else np.array([1.0, 0, 0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+    T[:3, 3] = centre
+    return T
+
+
+def test_view_overlap_frustum():
+    from gasmap.geometry.loop import view_overlap, view_points
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    depth = np.full((240, 320), 2.0, np.float32)            # a wall 2 m in front of camera 0
+    pts = view_points(depth, K, step_px=16).astype(np.float64)
+    assert len(pts) == 20 * 15
+    cams = np.stack([np.eye(4), invert(_look_at(np.zeros(3), [0, 0, -1.0])),     # same view / turned round
+                     invert(_look_at(np.array([0.0, 0, 0.5]), [1.5, 0, 2.0]))])     # turned 45 deg right
+    o = view_overlap(pts, cams, np.tile(K, (3, 1, 1)), np.tile([320, 240], (3, 1)))
+    assert o[0] == 1.0 and o[1] == 0.0
+    assert 0.1 < o[2] < 0.5                       # the right part of the wall
+
+
+def test_candidates_need_view_overlap_within_a_segment():
+    conf = GeometryConfig(loop=dataclasses.replace(GeometryConfig().loop, min_gap=5, radius_m=2.0,
+                                                   min_similarity=0.9, max_candidates=5, min_view_overlap=0.25))
+    n = 12
+    centres = np.zeros((n, 3))                    # all close
+    rng = np.random.default_rng(1)
+    desc = rng.normal(size=(n, 16))
+    desc[3] = desc[11] + 0.01 * rng.normal(size=16)   # 3 looks like 11
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    overlap = np.zeros(n)
+    overlap[[1, 4]] = [0.6, 0.3]                  # only 1 and 4 see what 11 sees
+    segs = np.zeros(n, int)
+    got = {j for j, _, _ in candidates_of(11, centres, desc, segs, conf, overlap=lambda js: overlap[js])}
+    assert got == {1, 4}                          # 3 looks alike but is out of view
+    segs[:6] = 1                                  # 0-5 in an earlier segment: their poses say nothing
+    got = {j for j, _, _ in candidates_of(11, centres, desc, segs, conf, overlap=lambda js: overlap[js])}
+    assert got == {3}                             # appearance across segments; proximity needs a segment
+    conf0 = GeometryConfig(loop=dataclasses.replace(conf.loop, min_view_overlap=0.0))
+    segs[:] = 0
+    assert len(candidates_of(11, centres, desc, segs, conf0, overlap=lambda js: overlap[js])) == 5
 
 
 @pytest.fixture(scope="module")

@@ -456,6 +456,15 @@ properties:
           max_candidates:
             type: integer
             description: candidates verified per keyframe
+          min_view_overlap:
+            type: number
+            description: 'a candidate in the new keyframe''s segment is verified only
+              when at least this fraction of the new keyframe''s depth points, placed
+              with the current poses, falls inside the candidate''s image in front
+              of its camera (frustum test: close cameras looking elsewhere share nothing;
+              on the synthetic 100-kf scan 206 of 252 candidates failed at ORB matching);
+              other segments'' candidates are not tested (their poses are unrelated);
+              0 = off'
           skip_after_loop:
             type: integer
             description: after an accepted loop, skip this many keyframes before verifying
