@@ -241,29 +241,44 @@ def _pose_exp(x: np.ndarray) -> np.ndarray:
     return T
 
 
-def feature_tracks(matches: dict[tuple[int, int], np.ndarray], n_keypoints: Sequence[int]
-                   ) -> list[list[tuple[int, int]]]:
-    """Tracks ``[(frame, keypoint), ...]`` (sorted) from pairwise matches ``{(a, b): M×2 (i_a, i_b)}`` by
-    union-find; ``n_keypoints[f]`` is frame f's keypoint count.  A track that sees one frame twice
-    (inconsistent matches) is dropped."""
+def track_arrays(matches: dict[tuple[int, int], np.ndarray], n_keypoints: Sequence[int]
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Feature tracks from pairwise matches ``{(a, b): M×2 (i_a, i_b)}`` as observation arrays
+    ``(track, frame, keypoint)``, sorted by track and, within a track, by frame: connected components of the
+    match graph (``n_keypoints[f]`` is frame f's keypoint count); a track that sees one frame twice
+    (inconsistent matches) or only once is dropped.  Tracks are numbered 0.. in the order of their smallest
+    (frame, keypoint)."""
+    empty = np.zeros(0, np.int64)
     offset = np.concatenate([[0], np.cumsum(n_keypoints)]).astype(np.int64)
     pairs = [(a, b, m) for (a, b), m in matches.items() if len(m)]
     if not pairs:
-        return []
+        return empty, empty, empty
     ia = np.concatenate([offset[a] + m[:, 0] for a, _, m in pairs])
     ib = np.concatenate([offset[b] + m[:, 1] for _, b, m in pairs])
     nodes = np.unique(np.r_[ia, ib]).astype(np.int64)
     label = components(int(offset[-1]), ia, ib)[nodes]
+    order = np.argsort(label, kind="stable")            # nodes are sorted, so each track comes out sorted
+    nodes, label = nodes[order], label[order]
     frame = np.searchsorted(offset, nodes, side="right") - 1
     kp = nodes - offset[frame]
-    order = np.argsort(label, kind="stable")            # nodes are sorted, so each track comes out sorted
-    bounds = np.flatnonzero(np.diff(label[order])) + 1
-    tracks = []
-    for sel in np.split(order, bounds):
-        f = frame[sel]
-        if len(sel) >= 2 and len(np.unique(f)) == len(sel):
-            tracks.append([(int(a), int(k)) for a, k in zip(f, kp[sel])])
-    return tracks
+    first = np.r_[True, label[1:] != label[:-1]]
+    track = np.cumsum(first) - 1                        # 0.. per component, in label order
+    size = np.bincount(track)
+    bad = np.zeros(len(size), bool)
+    bad[track[1:][(~first[1:]) & (frame[1:] == frame[:-1])]] = True   # a frame twice in one track
+    keep_track = (size >= 2) & ~bad
+    keep = keep_track[track]
+    renumber = np.cumsum(keep_track) - 1
+    return renumber[track[keep]], frame[keep], kp[keep]
+
+
+def feature_tracks(matches: dict[tuple[int, int], np.ndarray], n_keypoints: Sequence[int]
+                   ) -> list[list[tuple[int, int]]]:
+    """:func:`track_arrays` as lists: ``[[(frame, keypoint), ...] per track]``."""
+    track, frame, kp = track_arrays(matches, n_keypoints)
+    bounds = np.flatnonzero(np.diff(track)) + 1
+    return [list(zip(f.tolist(), k.tolist())) for f, k in zip(np.split(frame, bounds), np.split(kp, bounds))
+            if len(f)]
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -288,8 +303,9 @@ def window_bundle_adjust(tracks: list[list[tuple[int, int]]], uv: Sequence[np.nd
     (Schur complement, 3×3 blocks), written here because a window is tiny (6 (n-1) pose unknowns) and
     scipy's sparse trust-region solver converged too slowly along the rotation/translation valley.
 
-    ``uv[f]`` keypoint pixels (N_f×2) and ``z[f]`` their depths (N_f, NaN = none) of frame ``f``; tracks from
-    :func:`feature_tracks`; only tracks with depth somewhere are used (they are initialised from it).
+    ``uv[f]`` keypoint pixels (N_f×2) and ``z[f]`` their depths (N_f, NaN = none) of frame ``f``; ``tracks``
+    as lists (:func:`feature_tracks`) or observation arrays (:func:`track_arrays`); only tracks with depth
+    somewhere are used (they are initialised from it).
     ``optimise_poses=False`` keeps the poses and refines the points only (the cost of given poses).
     Returns ``(refined cam_from_first n×4×4, points P×3 in the first camera's frame, info)``; info has the
     track and observation counts, the mean robust cost (``log(1 + (r / loss_scale)^2)`` per residual) before
@@ -297,26 +313,32 @@ def window_bundle_adjust(tracks: list[list[tuple[int, int]]], uv: Sequence[np.nd
     ``residual_px`` (median reprojection error after, pixels)."""
     n = len(cam_from_first)
     C = np.asarray(cam_from_first, np.float64).copy()
-    first_from = [invert(T) for T in C]
-    X, o_pt, o_f, o_uv, o_z = [], [], [], [], []
-    for obs in tracks:
-        with_z = [(f, k) for f, k in obs if np.isfinite(z[f][k])]
-        if not with_z:
-            continue
-        f, k = with_z[0]
-        p_cam = np.array([(uv[f][k, 0] - K[0, 2]) / K[0, 0], (uv[f][k, 1] - K[1, 2]) / K[1, 1], 1.0]) * z[f][k]
-        pid = len(X)
-        X.append(first_from[f][:3, :3] @ p_cam + first_from[f][:3, 3])
-        for f, k in obs:
-            o_pt.append(pid)
-            o_f.append(f)
-            o_uv.append(uv[f][k])
-            o_z.append(z[f][k])
+    first_from = np.stack([invert(T) for T in C])
+    if isinstance(tracks, tuple):          # (track, frame, keypoint) arrays (:func:`track_arrays`)
+        t_id, o_f, o_k = (np.asarray(a, np.int64) for a in tracks)
+    else:                                   # [[(frame, keypoint), ...], ...]
+        t_id = np.repeat(np.arange(len(tracks)), [len(t) for t in tracks]).astype(np.int64)
+        fk = np.array([o for t in tracks for o in t], np.int64).reshape(-1, 2)
+        o_f, o_k = fk[:, 0], fk[:, 1]
+    offset = np.concatenate([[0], np.cumsum([len(u) for u in uv])]).astype(np.int64)
+    at = offset[o_f] + o_k
+    o_uv = np.concatenate([np.asarray(u, np.float64).reshape(-1, 2) for u in uv])[at]
+    o_z = np.concatenate([np.asarray(d, np.float64).ravel() for d in z])[at]
+    has_z = np.isfinite(o_z)
+    # one point per track with depth somewhere, lifted from its first observation with depth
+    with_z, first = np.unique(t_id[has_z], return_index=True)
+    first = np.flatnonzero(has_z)[first]
+    f0, uv0, z0 = o_f[first], o_uv[first], o_z[first]
+    p_cam = np.stack([(uv0[:, 0] - K[0, 2]) / K[0, 0], (uv0[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(z0))],
+                     1) * z0[:, None]
+    X = np.einsum("pij,pj->pi", first_from[f0, :3, :3], p_cam) + first_from[f0, :3, 3]
+    keep = np.isin(t_id, with_z)
+    pid_of = np.full(int(t_id.max(initial=-1)) + 1, -1, np.int64)
+    pid_of[with_z] = np.arange(len(with_z))
+    o_pt, o_f, o_uv, o_z = pid_of[t_id[keep]], o_f[keep], o_uv[keep], o_z[keep]
     info: dict = {"tracks": len(X), "observations": len(o_pt)}
     if len(X) < 6 or n < 2:
         return C, np.asarray(X, np.float64).reshape(-1, 3), info
-    X = np.asarray(X)
-    o_pt, o_f, o_uv, o_z = np.asarray(o_pt), np.asarray(o_f), np.asarray(o_uv), np.asarray(o_z)
     P, m = len(X), len(o_pt)
     valid = np.ones((m, 3))
     valid[:, 2] = np.isfinite(o_z)
@@ -646,7 +668,7 @@ class RGBDPredictor(Predictor):
         n = len(frames)
         feats = [self._features(f) for f in frames]
         matches = {(a, b): self._pair_matches(frames[a], frames[b]) for a in range(n) for b in range(a + 1, n)}
-        tracks = feature_tracks(matches, [len(f[0]) for f in feats])
+        tracks = track_arrays(matches, [len(f[0]) for f in feats])
         uv = [f[0] for f in feats]
         z = [lift_keypoints(u, d, K)[:, 2] for u, d in zip(uv, depths)]
         return window_bundle_adjust(tracks, uv, z, K, cam_from_first, self.rconf.window_refine_px,

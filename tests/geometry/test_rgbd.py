@@ -178,6 +178,35 @@ def test_feature_tracks_join_pairs_and_drop_inconsistent():
     assert tracks == [[(0, 0), (1, 5), (2, 3)], [(0, 1), (1, 6)]]
 
 
+def test_track_arrays_match_the_list_form_and_give_the_same_adjustment():
+    from gasmap.geometry.rgbd import feature_tracks, track_arrays, window_bundle_adjust
+    rng = np.random.default_rng(3)
+    K = np.array([[570.0, 0, 320], [0, 570.0, 240], [0, 0, 1]])
+    C, uv, z = _synthetic_window(rng, K, n_pts=120)
+    for f in range(3):
+        z[f][rng.random(120) < 0.3] = np.nan
+    perm = [rng.permutation(120) for _ in range(3)]                # keypoint order differs per frame
+    uv = [u[p] for u, p in zip(uv, perm)]
+    z = [d[p] for d, p in zip(z, perm)]
+    inv = [np.argsort(p) for p in perm]
+    matches = {}
+    for a, b in ((0, 1), (1, 2), (0, 2)):
+        pts = rng.choice(120, 90, replace=False)
+        matches[(a, b)] = np.stack([inv[a][pts], inv[b][pts]], 1)
+    matches[(1, 2)] = np.vstack([matches[(1, 2)], [[inv[1][0], inv[2][1]]]])   # an inconsistent match
+    lists = feature_tracks(matches, [120, 120, 120])
+    t, f, k = track_arrays(matches, [120, 120, 120])
+    assert len(lists) == t.max() + 1 and np.all(np.diff(t) >= 0)
+    assert [(int(a), int(b)) for a, b in zip(f, k)] == [o for tr in lists for o in tr]
+    assert all(len({fr for fr, _ in tr}) == len(tr) >= 2 for tr in lists)
+    start = C.copy()
+    start[2, 0, 3] += 0.05
+    out_l, X_l, info_l = window_bundle_adjust(lists, uv, z, K, start, 1.0, 0.003)
+    out_a, X_a, info_a = window_bundle_adjust((t, f, k), uv, z, K, start, 1.0, 0.003)
+    assert info_l["tracks"] == info_a["tracks"] and info_l["observations"] == info_a["observations"]
+    assert np.allclose(out_l, out_a, atol=1e-12) and np.allclose(X_l, X_a, atol=1e-9)
+
+
 def test_reprojection_shift_hand_computed():
     from gasmap.geometry.rgbd import reprojection_shift_px
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
