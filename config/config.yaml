@@ -106,6 +106,8 @@ geometry:
     residual_intensity: 0.02  # grey scale (0..1) of the candidate ranking
     agreement_m: 0.005  # consecutive pairs: when dense odometry from the feature pose and from the motion prior agree within this (and agreement_deg), the other starts (rest, point-to-plane) are skipped; 0 = always try all
     agreement_deg: 0.25  # rotation tolerance of agreement_m
+    start_agreement_m: 0.01  # consecutive pairs: when the feature (PnP) pose and the constant-velocity prior already agree within this (and start_agreement_deg), both starts lie in one basin of the dense odometry and it runs once, from the feature pose (synthetic: 82% of pairs, dense results from the two starts there agreeing to 0.5 mm median); 0 = always run both
+    start_agreement_deg: 0.5  # rotation tolerance of start_agreement_m
     direct_pairs: true  # also align the window's first frame directly with each later frame (initialised by the chain of consecutive pairs); off = chain the consecutive pairs only
     window_refine: true  # bundle-adjust each window on the SIFT tracks of all its frame pairs (reprojection + depth residuals, robust) and use the result where it contradicts the odometry (window_refine_gate_px)
     window_refine_px: 1.0  # window_refine: keypoint pixel noise (sigma, px at full resolution)

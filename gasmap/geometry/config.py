@@ -156,6 +156,12 @@ class RGBDConfig:
         "help": "consecutive pairs: when dense odometry from the feature pose and from the motion prior agree within "
                 "this (and agreement_deg), the other starts (rest, point-to-plane) are skipped; 0 = always try all"})
     agreement_deg: float = field(default=0.25, metadata={"help": "rotation tolerance of agreement_m"})
+    start_agreement_m: float = field(default=0.01, metadata={
+        "help": "consecutive pairs: when the feature (PnP) pose and the constant-velocity prior already agree within "
+                "this (and start_agreement_deg), both starts lie in one basin of the dense odometry and it runs once, "
+                "from the feature pose (synthetic: 82% of pairs, dense results from the two starts there agreeing to "
+                "0.5 mm median); 0 = always run both"})
+    start_agreement_deg: float = field(default=0.5, metadata={"help": "rotation tolerance of start_agreement_m"})
     direct_pairs: bool = field(default=True, metadata={
         "help": "also align the window's first frame directly with each later frame (initialised by the chain "
                 "of consecutive pairs); off = chain the consecutive pairs only"})

@@ -570,8 +570,9 @@ class RGBDPredictor(Predictor):
 
         if init is None:
             # two independent starts first: the feature pose and the motion prior (constant velocity, else
-            # rest).  When dense odometry from both lands on the same pose it is the basin both lead to and
-            # the remaining starts (rest, point-to-plane) are skipped; otherwise they all compete.
+            # rest) — one dense run when the two starts already agree (rgbd.start_agreement_m).  When dense
+            # odometry from both lands on the same pose it is the basin both lead to and the remaining starts
+            # (rest, point-to-plane) are skipped; otherwise they all compete.
             T_fh = None
             if self.rconf.feature_init:
                 T_f, n_inl, reason = feature_pose(self._features(src), depth_s, self._features(dst), K, self.rconf,
@@ -582,15 +583,21 @@ class RGBDPredictor(Predictor):
                     cands.append(("features", T_f, None))
                     T_fh = dense("features + hybrid", T_f)
             prior = self._last_motion is not None
-            T_m = dense("constant velocity" if prior else "rest", self._last_motion if prior else np.eye(4))
-            if T_fh is not None and T_m is not None and self._agree(T_fh, T_m):
-                self.stats["pairs_early_exit"] = self.stats.get("pairs_early_exit", 0) + 1
+            if (T_fh is not None and prior and self.rconf.start_agreement_m > 0
+                    and self._agree(T_f, self._last_motion, self.rconf.start_agreement_m,
+                                    self.rconf.start_agreement_deg)):
+                # the feature pose and the motion prior are one start already: one dense run settles it
+                self.stats["pairs_one_start"] = self.stats.get("pairs_one_start", 0) + 1
             else:
-                if prior:
-                    dense("rest", np.eye(4))
-                T_g = dense("point-to-plane", np.eye(4), method="point_to_plane")
-                if T_g is not None:
-                    dense("point-to-plane + hybrid", T_g)
+                T_m = dense("constant velocity" if prior else "rest", self._last_motion if prior else np.eye(4))
+                if T_fh is not None and T_m is not None and self._agree(T_fh, T_m):
+                    self.stats["pairs_early_exit"] = self.stats.get("pairs_early_exit", 0) + 1
+                else:
+                    if prior:
+                        dense("rest", np.eye(4))
+                    T_g = dense("point-to-plane", np.eye(4), method="point_to_plane")
+                    if T_g is not None:
+                        dense("point-to-plane + hybrid", T_g)
         else:   # a direct pair starts from the feature-backed chain
             cands.append(("init", np.asarray(init, np.float64), None))
             dense("from init", np.asarray(init, np.float64))
@@ -627,11 +634,13 @@ class RGBDPredictor(Predictor):
             self._pairs.popitem(last=False)
         return T, fitness
 
-    def _agree(self, T_a: np.ndarray, T_b: np.ndarray) -> bool:
-        """Two poses within ``rgbd.agreement_m`` / ``rgbd.agreement_deg`` of each other."""
+    def _agree(self, T_a: np.ndarray, T_b: np.ndarray, tol_m: float | None = None,
+               tol_deg: float | None = None) -> bool:
+        """Two poses within ``tol_m`` / ``tol_deg`` (default ``rgbd.agreement_m`` / ``rgbd.agreement_deg``)
+        of each other."""
         D = invert(T_a) @ T_b
-        return (float(np.linalg.norm(D[:3, 3])) <= self.rconf.agreement_m
-                and rotation_angle_deg(D[:3, :3]) <= self.rconf.agreement_deg)
+        return (float(np.linalg.norm(D[:3, 3])) <= (self.rconf.agreement_m if tol_m is None else tol_m)
+                and rotation_angle_deg(D[:3, :3]) <= (self.rconf.agreement_deg if tol_deg is None else tol_deg))
 
     def _score(self, geo_m: float, photo: float) -> float:
         """Lower is better: median depth disagreement plus median grey disagreement, each over its scale
