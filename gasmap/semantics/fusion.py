@@ -2,8 +2,9 @@
 ``voxel_size_m`` and merged into the existing instance of the same class with the highest overlap
 above the threshold, else it starts a new instance.
 
-Voxel sets are sorted unique int64 keys (``i, j, k`` packed 21 bits each), so intersections are one
-``np.searchsorted`` per candidate and nothing loops over voxels in Python.  Candidates are pre-filtered
+Voxel sets are sorted unique int64 keys (``i, j, k`` packed 21 bits each), so an intersection (and the
+union an instance absorbs) is one merge of two sorted arrays (a stable sort of their concatenation) or,
+for a much smaller set, binary searches, and nothing loops over voxels in Python.  Candidates are pre-filtered
 with the instances' voxel bounding boxes (one vectorised test over all instances).
 
 Two criteria (``semantics.merge_criterion``):
@@ -145,14 +146,39 @@ def voxel_keys(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
 
 
 def intersection_count(a: np.ndarray, b: np.ndarray) -> int:
-    """|A∩B| of two sorted unique key arrays (searches the smaller one in the larger)."""
+    """|A∩B| of two sorted unique key arrays: by binary searches of the smaller in the larger when it is
+    much smaller, else by one merge (:func:`sorted_union`)."""
     if len(a) == 0 or len(b) == 0:
         return 0
     if len(a) > len(b):
         a, b = b, a
-    idx = np.searchsorted(b, a)
-    idx[idx == len(b)] = len(b) - 1
-    return int(np.count_nonzero(b[idx] == a))
+    if _SEARCH_RATIO * len(a) < len(b):
+        idx = np.searchsorted(b, a)
+        idx[idx == len(b)] = len(b) - 1
+        return int(np.count_nonzero(b[idx] == a))
+    return _merged(a, b)[2]
+
+
+#: :func:`intersection_count` searches the smaller set in the larger when it is this many times smaller
+#: (|A| log |B| comparisons against a merge's |A| + |B|)
+_SEARCH_RATIO = 8
+
+
+def _merged(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Both sorted unique arrays ``a`` and ``b`` in one sorted array, the mask of its first elements of
+    runs of equal values, and |A∩B| (the values that occur twice).  A stable sort of two sorted runs
+    is one merge pass (timsort): several times cheaper than ``len(a)`` binary searches in ``b`` when
+    the two are of similar size, as an observation and the instance it lands on."""
+    c = np.concatenate((a, b))
+    c.sort(kind="stable")
+    starts = _run_starts(c)
+    return c, starts, len(c) - int(np.count_nonzero(starts))
+
+
+def sorted_union(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, int]:
+    """The sorted union of two sorted unique key arrays and |A∩B|."""
+    c, starts, inter = _merged(a, b)
+    return c[starts], inter
 
 
 _NEIGHBOURS = np.array([[i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], dtype=np.int64)
@@ -169,22 +195,6 @@ def dilate_keys(keys: np.ndarray) -> np.ndarray:
 def contact_count(a: np.ndarray, b: np.ndarray) -> int:
     """Voxels of B that touch (share a face, edge or corner with, or coincide with) a voxel of A."""
     return intersection_count(dilate_keys(a), b)
-
-
-def in_sorted(values: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
-    """Boolean mask: which of ``values`` occur in the sorted array ``sorted_keys``."""
-    if len(sorted_keys) == 0:
-        return np.zeros(len(values), dtype=bool)
-    idx = np.searchsorted(sorted_keys, values)
-    np.minimum(idx, len(sorted_keys) - 1, out=idx)
-    return sorted_keys[idx] == values
-
-
-def merge_sorted(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Sorted union of two sorted arrays with no common element (linear insert, no re-sort of ``a``)."""
-    if len(b) == 0:
-        return a
-    return np.insert(a, np.searchsorted(a, b), b)
 
 
 def _iou_from(inter: int, na: int, nb: int) -> float:
@@ -376,48 +386,62 @@ class InstanceMap:
         if any(len(o.points) == 0 for o in obs_list):
             raise ValueError("observation without points")
         n0, n = len(self.instances), len(obs_list)
-        blo = np.zeros((n0 + n, 3), np.int64)
-        bhi = np.zeros((n0 + n, 3), np.int64)
-        bcls = np.full(n0 + n, -1, np.int64)
+        # per instance: voxel box as [lo, -hi] (an observation's [hi, -lo] >= it on all six: the boxes
+        # touch), class index and whether this frame fused into it (plain lists: a handful of
+        # candidates is looked up per observation, and each NumPy call costs more than the lookup)
+        box = np.zeros((n0 + n, 6), np.int64)
         names: dict[str, int] = {}
+        cls_of: list[int] = []
+        seen: list[bool] = [False] * n0
         if n0:
-            blo[:n0] = np.stack([i.lo for i in self.instances])
-            bhi[:n0] = np.stack([i.hi for i in self.instances])
-            bcls[:n0] = [names.setdefault(i.class_name, len(names)) for i in self.instances]
-        seen = np.zeros(n0 + n, bool)            # instances this frame fused into
+            box[:n0, :3] = np.stack([i.lo for i in self.instances])
+            box[:n0, 3:] = np.stack([i.hi for i in self.instances])
+            np.negative(box[:n0, 3:], out=box[:n0, 3:])
+            cls_of = [names.setdefault(i.class_name, len(names)) for i in self.instances]
         out: list[Fused] = []
         for obs in obs_list:
             keys, lo, hi = obs.voxels(self.voxel_size_m)
             m = len(self.instances)
-            touch = ((blo[:m] <= hi) & (bhi[:m] >= lo)).all(1)
+            touching = np.flatnonzero((box[:m] <= np.concatenate((hi, -lo))).all(1)).tolist()
             if exclusive:
                 # an instance whose voxel box misses the observation shares no voxel with it and cannot
                 # score above the (non-negative) threshold: only the touching ones are scored
                 target, best_s = None, self.threshold
-                for c in np.flatnonzero(touch & seen[:m]).tolist():
-                    sc = self.score(keys, self.instances[c].keys)
-                    if sc > best_s:
-                        target, best_s = self.instances[c], sc
+                for c in touching:
+                    if seen[c]:
+                        sc = self.score(keys, self.instances[c].keys)
+                        if sc > best_s:
+                            target, best_s = self.instances[c], sc
                 if target is not None:
                     out.append(Fused(None, 0.0, target.id))
                     continue
             cid = names.setdefault(obs.class_name, len(names))
-            best, best_s, best_found = None, 0.0, None
-            for c in np.flatnonzero(touch & (bcls[:m] == cid)).tolist():   # map order, as _candidates
-                found = in_sorted(keys, self.instances[c].keys)
-                sc = self._score_from(int(np.count_nonzero(found)), len(keys), len(self.instances[c].keys))
+            best, best_s, best_merge = None, 0.0, None
+            for c in touching:                   # map order, as _candidates
+                if cls_of[c] != cid:
+                    continue
+                ikeys = self.instances[c].keys
+                # the intersection by one merge, which also gives the union the instance would absorb
+                merged = _merged(ikeys, keys)
+                sc = self._score_from(merged[2], len(keys), len(ikeys))
                 if sc > best_s:
-                    best, best_s, best_found = c, sc, found
+                    best, best_s, best_merge = c, sc, merged
             if best is not None and best_s > self.threshold:
                 inst = self.instances[best]
+                merged, starts, inter = best_merge
+                # every voxel already in the instance (a view it has seen): the union is the instance
+                union = inst.keys if inter == len(keys) else merged[starts]
                 self._absorb(inst, keys, obs.points, {obs.class_name: obs.score}, {obs.class_name: obs.coco_id},
-                             [obs.score], [obs.kf], lo, hi, new_keys=keys[~best_found])
+                             [obs.score], [obs.kf], lo, hi, union=union)
                 out.append(Fused(inst.id, best_s))
             else:
                 best = m
                 out.append(Fused(self._new_instance(obs, keys, lo, hi).id, 0.0))
-                bcls[best] = cid
-            blo[best], bhi[best] = self.instances[best].lo, self.instances[best].hi
+                cls_of.append(cid)
+                seen.append(False)
+            inst = self.instances[best]
+            box[best, :3] = inst.lo
+            np.negative(inst.hi, out=box[best, 3:])
             seen[best] = True
         return out
 
@@ -433,10 +457,10 @@ class InstanceMap:
 
     def _absorb(self, inst: Instance, keys, points, class_scores, class_ids, scores, kfs,
                 lo: np.ndarray | None = None, hi: np.ndarray | None = None,
-                new_keys: np.ndarray | None = None) -> None:
-        # incremental unions: search the new keys in the instance's sorted keys and insert the missing
-        # ones (no re-sort of the instance, which only grows); ``new_keys``: those, when known already
-        inst.keys = merge_sorted(inst.keys, keys[~in_sorted(keys, inst.keys)] if new_keys is None else new_keys)
+                union: np.ndarray | None = None) -> None:
+        # incremental unions by one merge of the two sorted key sets (no re-sort); ``union``: the result,
+        # when known already
+        inst.keys = sorted_union(inst.keys, keys)[0] if union is None else union
         inst.chunks.append(np.asarray(points, np.float32))
         if len(inst.chunks) > 32:  # bound memory: compact every so often (amortised)
             _ = inst.points

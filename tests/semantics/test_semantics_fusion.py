@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from gasmap.semantics.fusion import (Fused, InstanceMap, Observation, contact_count, dilate_keys, intersection_count,
+                                     sorted_union,
                                      overlap_ratio, pack_keys, sorted_unique, unpack_keys, voxel_iou, voxel_keys,
                                      unique_first, voxelise)
 
@@ -238,3 +239,17 @@ def test_add_frame_across_the_key_range_and_edge_cases():
     assert imap.add_frame([]) == []
     with pytest.raises(ValueError):
         imap.add_frame([Observation(np.zeros((0, 3)), "chair", 62, 0.9)])
+
+
+def test_intersection_and_union_by_merge_and_by_search():
+    rng = np.random.default_rng(3)
+    for na, nb in [(1, 1), (5, 3000), (800, 1000), (2000, 50), (0, 10), (300, 300)]:
+        a = np.unique(rng.integers(-5000, 5000, na)).astype(np.int64)
+        b = np.unique(rng.integers(-5000, 5000, nb)).astype(np.int64)
+        expected = len(np.intersect1d(a, b))
+        assert intersection_count(a, b) == intersection_count(b, a) == expected   # both paths
+        union, inter = sorted_union(a, b)
+        np.testing.assert_array_equal(union, np.union1d(a, b))
+        assert inter == expected
+    union, inter = sorted_union(np.array([1, 4]), np.array([2, 4, 9]))
+    assert union.tolist() == [1, 2, 4, 9] and inter == 1
