@@ -3,7 +3,8 @@
 For a window of frames ``f0 .. f(n-1)`` it returns ``cam_from_first[j] = cam_j_from_cam_0`` from Open3D's
 multi-scale RGB-D odometry (:func:`open3d.t.pipelines.odometry.rgbd_odometry_multi_scale`, hybrid
 photometric + geometric Jacobian with Huber losses, coarse-to-fine iteration schedule
-``geometry.rgbd.iterations``).  Open3D's result maps the *source* camera into the *target* camera,
+``geometry.rgbd.iterations``; run on per-frame pyramids built once, :mod:`gasmap.geometry.odometry`, with
+identical results).  Open3D's result maps the *source* camera into the *target* camera,
 so odometry with source ``f0`` and target ``fj`` is exactly ``cam_j_from_cam_0``.
 
 - Consecutive pairs ``(f(j-1), fj)`` get up to five candidate poses: hybrid odometry from rest, from
@@ -117,8 +118,22 @@ def odometry(img_s, img_t, K_scaled: np.ndarray, init: np.ndarray, rconf, max_de
                                             criteria, meth, params)
     except RuntimeError as exc:  # Open3D raises when the system is singular (no texture/geometry)
         raise PredictorFailure(f"{where} failed: {exc}") from None
-    T = res.transformation.numpy().astype(np.float64)
-    fitness = float(res.fitness)
+    return _checked(res.transformation.numpy().astype(np.float64), float(res.fitness), rconf, where)
+
+
+def odometry_on_pyramids(source, target, init: np.ndarray, rconf, where: str = "RGB-D odometry"
+                         ) -> tuple[np.ndarray, float]:
+    """:func:`odometry` (hybrid) on pyramids from :func:`gasmap.geometry.odometry.build_pyramid`: the same
+    iterations and result, without rebuilding both images' pyramids per call."""
+    from gasmap.geometry.odometry import hybrid_odometry
+    try:
+        T, fitness = hybrid_odometry(source, target, init, rconf.iterations, rconf)
+    except RuntimeError as exc:  # Open3D raises when no pixel is left (no texture/geometry/overlap)
+        raise PredictorFailure(f"{where} failed: {exc}") from None
+    return _checked(T, fitness, rconf, where)
+
+
+def _checked(T: np.ndarray, fitness: float, rconf, where: str) -> tuple[np.ndarray, float]:
     if not is_rigid(T, tol=1e-4):
         raise PredictorFailure(f"{where}: result is not a finite rigid transform")
     if fitness < rconf.min_fitness:
@@ -456,6 +471,7 @@ class RGBDPredictor(Predictor):
         self.rconf = conf.rgbd
         self._pairs: OrderedDict[tuple[int, int], tuple[np.ndarray, float]] = OrderedDict()
         self._images: OrderedDict[int, object] = OrderedDict()
+        self._pyramids: OrderedDict[int, tuple] = OrderedDict()   # frame index: (its RGBDImage, pyramid)
         # per frame index: (the frame's depth array, value): SIFT features, clean depth, confidence
         self._feats: OrderedDict[int, tuple] = OrderedDict()
         self._depths: OrderedDict[int, tuple] = OrderedDict()
@@ -523,6 +539,21 @@ class RGBDPredictor(Predictor):
             self._images.popitem(last=False)
         return img
 
+    def _pyramid(self, frame: Frame, img, Ko: np.ndarray):
+        """Odometry pyramid of a frame's RGBDImage (:func:`gasmap.geometry.odometry.build_pyramid`), built
+        once per frame (cached by index, bounded like the image cache) and shared by all its pairs."""
+        from gasmap.geometry.odometry import build_pyramid
+        hit = self._pyramids.get(frame.index)
+        if hit is not None and hit[0] is img:
+            self._pyramids.move_to_end(frame.index)
+            return hit[1]
+        pyr = build_pyramid(img, Ko, len(self.rconf.iterations), 2 * self.rconf.depth_outlier_trunc_m,
+                            self.conf.max_depth_m)
+        self._pyramids[frame.index] = (img, pyr)
+        while len(self._pyramids) > self._max_images:
+            self._pyramids.popitem(last=False)
+        return pyr
+
     def _gray_depth(self, img) -> tuple[np.ndarray, np.ndarray]:
         """Grey [0, 1] and depth (m) arrays of an odometry-resolution RGBDImage."""
         c = img.color.as_tensor().numpy()
@@ -559,8 +590,12 @@ class RGBDPredictor(Predictor):
 
         def dense(name, start, method="hybrid"):
             try:
-                T_, f_ = odometry(img_s, img_d, Ko, start, self.rconf, self.conf.max_depth_m, f"{where} ({name})",
-                                  method=method)
+                if method == "hybrid":   # Open3D's hybrid odometry on the frames' cached pyramids
+                    T_, f_ = odometry_on_pyramids(self._pyramid(src, img_s, Ko), self._pyramid(dst, img_d, Ko),
+                                                  start, self.rconf, f"{where} ({name})")
+                else:
+                    T_, f_ = odometry(img_s, img_d, Ko, start, self.rconf, self.conf.max_depth_m,
+                                      f"{where} ({name})", method=method)
             except PredictorFailure as exc:
                 errors.append(str(exc))
                 return None
