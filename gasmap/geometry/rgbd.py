@@ -471,7 +471,7 @@ class RGBDPredictor(Predictor):
         self.rconf = conf.rgbd
         self._pairs: OrderedDict[tuple[int, int], tuple[np.ndarray, float]] = OrderedDict()
         self._images: OrderedDict[int, object] = OrderedDict()
-        self._pyramids: OrderedDict[int, tuple] = OrderedDict()   # frame index: (its RGBDImage, pyramid)
+        self._pyramids: OrderedDict[int, tuple] = OrderedDict()   # frame index: (its RGBDImage, K, pyramid)
         # per frame index: (the frame's depth array, value): SIFT features, clean depth, confidence
         self._feats: OrderedDict[int, tuple] = OrderedDict()
         self._depths: OrderedDict[int, tuple] = OrderedDict()
@@ -544,12 +544,12 @@ class RGBDPredictor(Predictor):
         once per frame (cached by index, bounded like the image cache) and shared by all its pairs."""
         from gasmap.geometry.odometry import build_pyramid
         hit = self._pyramids.get(frame.index)
-        if hit is not None and hit[0] is img:
+        if hit is not None and hit[0] is img and np.array_equal(hit[1], Ko):
             self._pyramids.move_to_end(frame.index)
-            return hit[1]
+            return hit[2]
         pyr = build_pyramid(img, Ko, len(self.rconf.iterations), 2 * self.rconf.depth_outlier_trunc_m,
                             self.conf.max_depth_m)
-        self._pyramids[frame.index] = (img, pyr)
+        self._pyramids[frame.index] = (img, np.array(Ko, np.float64), pyr)
         while len(self._pyramids) > self._max_images:
             self._pyramids.popitem(last=False)
         return pyr
