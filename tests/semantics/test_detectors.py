@@ -8,7 +8,7 @@ from gasmap.errors import ConfigError, InputError
 from gasmap.semantics.config import SemanticsConfig
 from gasmap.semantics.detectors import (Detection, Detector, SSDCocoDetector, box_iou, covered_fraction,
                                         cut_by_inner_border, detections_from_masks, get_detector, grid_starts,
-                                        merge_tiled, nms, resolve_detector_name, ssd_model_files, tile_grid)
+                                        merge_tiled, nms, resolve_detector_name, tile_grid)
 from gasmap.semantics.labels import COCO_LABELS, canonical, class_name, coco_id, keep_class
 
 
@@ -161,11 +161,10 @@ def test_registry_and_auto():
         get_detector("gt", SemanticsConfig())
 
 
-def test_ssd_finds_the_chair_in_a_real_sun3d_frame(sun3d_fragment):
+def test_ssd_finds_the_chair_in_a_real_sun3d_frame(sun3d_fragment, ssd_model):
     import cv2
     bgr = cv2.imread(str(sun3d_fragment / "frame-003160.color.png"))
     rgb = np.ascontiguousarray(bgr[:, :, ::-1])
-    ssd_model_files()
     dets = get_detector("ssd_coco", SemanticsConfig(ssd_tiles=())).detect(rgb)
     chairs = [d for d in dets if d.class_name == "chair"]
     # the office chair in the left foreground (pixels ~85..240 × 127..364), score ~0.98
@@ -175,13 +174,12 @@ def test_ssd_finds_the_chair_in_a_real_sun3d_frame(sun3d_fragment):
     assert all(d.score >= 0.5 for d in dets)
 
 
-def test_ssd_tiled_on_a_real_sun3d_frame(sun3d_fragment):
+def test_ssd_tiled_on_a_real_sun3d_frame(sun3d_fragment, ssd_model):
     """Tiled ssd_coco on frame 3160: still the one office chair, as the whole image finds it; the
     cubicle panel that 2×2 tiles call a 0.7-0.8 'refrigerator' (too large for a tile box) is dropped."""
     import cv2
     bgr = cv2.imread(str(sun3d_fragment / "frame-003160.color.png"))
     rgb = np.ascontiguousarray(bgr[:, :, ::-1])
-    ssd_model_files()
     det = get_detector("ssd_coco", SemanticsConfig(ssd_tiles=((2, 2),)))
     dets = det.detect(rgb)
     assert [d.class_name for d in dets] == ["chair"]

@@ -90,7 +90,7 @@ def test_bad_inputs(tmp_path, room):
         parse_section("semantics", {"merge_criterion": "dice"})
 
 
-def test_cli_on_a_frame_without_objects(tmp_path):
+def test_cli_on_a_frame_without_objects(tmp_path, ssd_model):
     """ssd_coco through the CLI on a keyframe of plain grey: no detections, empty but valid outputs."""
     img = np.full((120, 160, 3), 128, np.uint8)
     depth = np.full((120, 160), 2.0, np.float32)
@@ -104,7 +104,7 @@ def test_cli_on_a_frame_without_objects(tmp_path):
     assert objs["objects"] == [] and m["keyframes_without_detections"] == 1 and m["detector"] == "ssd_coco"
 
 
-def test_sun3d_fragment_with_ssd(sun3d_fragment, tmp_path):
+def test_sun3d_fragment_with_ssd(sun3d_fragment, tmp_path, ssd_model):
     """SUN3D fragment 2, keyframes from GT poses + depth, ssd_coco: the foreground office chair is one
     chair instance, seen in every processed keyframe, with a chair-sized box standing on the floor."""
     import cv2
