@@ -156,7 +156,7 @@ def intersection_count(a: np.ndarray, b: np.ndarray) -> int:
         idx = np.searchsorted(b, a)
         idx[idx == len(b)] = len(b) - 1
         return int(np.count_nonzero(b[idx] == a))
-    return _merged(a, b)[2]
+    return _merged(a, b)[1]
 
 
 #: :func:`intersection_count` searches the smaller set in the larger when it is this many times smaller
@@ -164,21 +164,20 @@ def intersection_count(a: np.ndarray, b: np.ndarray) -> int:
 _SEARCH_RATIO = 8
 
 
-def _merged(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """Both sorted unique arrays ``a`` and ``b`` in one sorted array, the mask of its first elements of
-    runs of equal values, and |A∩B| (the values that occur twice).  A stable sort of two sorted runs
-    is one merge pass (timsort): several times cheaper than ``len(a)`` binary searches in ``b`` when
-    the two are of similar size, as an observation and the instance it lands on."""
+def _merged(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, int]:
+    """Both sorted unique arrays ``a`` and ``b`` in one sorted array and |A∩B| (the values that occur
+    twice in it).  A stable sort of two sorted runs is one merge pass (timsort): several times cheaper
+    than ``len(a)`` binary searches in ``b`` when the two are of similar size, as an observation and
+    the instance it lands on."""
     c = np.concatenate((a, b))
     c.sort(kind="stable")
-    starts = _run_starts(c)
-    return c, starts, len(c) - int(np.count_nonzero(starts))
+    return c, int(np.count_nonzero(c[1:] == c[:-1]))
 
 
 def sorted_union(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, int]:
     """The sorted union of two sorted unique key arrays and |A∩B|."""
-    c, starts, inter = _merged(a, b)
-    return c[starts], inter
+    c, inter = _merged(a, b)
+    return (c[_run_starts(c)] if inter else c), inter
 
 
 _NEIGHBOURS = np.array([[i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], dtype=np.int64)
@@ -394,8 +393,8 @@ class InstanceMap:
         cls_of: list[int] = []
         seen: list[bool] = [False] * n0
         if n0:
-            box[:n0, :3] = np.stack([i.lo for i in self.instances])
-            box[:n0, 3:] = np.stack([i.hi for i in self.instances])
+            box[:n0, :3] = [i.lo for i in self.instances]
+            box[:n0, 3:] = [i.hi for i in self.instances]
             np.negative(box[:n0, 3:], out=box[:n0, 3:])
             cls_of = [names.setdefault(i.class_name, len(names)) for i in self.instances]
         out: list[Fused] = []
@@ -423,14 +422,14 @@ class InstanceMap:
                 ikeys = self.instances[c].keys
                 # the intersection by one merge, which also gives the union the instance would absorb
                 merged = _merged(ikeys, keys)
-                sc = self._score_from(merged[2], len(keys), len(ikeys))
+                sc = self._score_from(merged[1], len(keys), len(ikeys))
                 if sc > best_s:
                     best, best_s, best_merge = c, sc, merged
             if best is not None and best_s > self.threshold:
                 inst = self.instances[best]
-                merged, starts, inter = best_merge
+                merged, inter = best_merge
                 # every voxel already in the instance (a view it has seen): the union is the instance
-                union = inst.keys if inter == len(keys) else merged[starts]
+                union = inst.keys if inter == len(keys) else merged[_run_starts(merged)]
                 self._absorb(inst, keys, obs.points, {obs.class_name: obs.score}, {obs.class_name: obs.coco_id},
                              [obs.score], [obs.kf], lo, hi, union=union)
                 out.append(Fused(inst.id, best_s))
