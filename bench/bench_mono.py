@@ -1,7 +1,8 @@
 """Benchmark of the monocular predictor ``mono_mvs`` on sequences with ground truth.
 
     .venv/bin/python bench/bench_mono.py SCENE [SCENE ...] [--stride 10] [--max-keyframes 30]
-        [--features disk_lightglue] [--no-engine] [--no-sfm] [--set mono.key=value ...] [-o results.json]
+        [--features disk_lightglue] [--no-engine] [--no-sfm] [--sfm-repeats 3] [--set mono.key=value ...]
+        [-o results.json]
 
 For each scene (any layout gasmap reads; it needs GT poses, GT depth is used only for the depth
 metrics and is never given to the predictor):
@@ -12,8 +13,11 @@ metrics and is never given to the predictor):
   error of every frame relative to the window's first frame, and the window's scale consistency
   (|t_02| / |t_01| predicted over GT, 1 = consistent);
 * the whole sequence through the triplet engine: Sim(3) ATE RMSE of the keyframe trajectory;
-* pycolmap SfM (``colmap.run_sfm``) on the same keyframes with the same K: Sim(3) ATE RMSE; and both
-  on only the keyframes both placed (``engine_on_sfm_keyframes``, ``sfm_on_common_keyframes``).
+* pycolmap SfM (``colmap.run_sfm``) on the same keyframes with the same K (a fixed PINHOLE camera, no
+  distortion refined: the same model as ours): Sim(3) ATE RMSE; both on only the keyframes both placed
+  (``engine_on_sfm_keyframes``, ``sfm_on_common_keyframes``); the distance between the two trajectories
+  (``engine_vs_sfm``, metres); with ``--sfm-repeats N`` pycolmap runs N times and its ATE's
+  min/median/max is reported (``sfm_ate_sim3_rmse_m_stats``), since it varies from run to run.
 """
 
 from __future__ import annotations
@@ -92,6 +96,32 @@ def predictor_chain(windows: list[dict], order: list[int]) -> tuple[list[int], n
         poses.append(poses[-1] @ invert(rel))
         ids.append(order[k + 2])
     return ids, np.stack(poses)
+
+
+def sfm_summary(sfm, gt_T: np.ndarray, frames: list, engine_poses: dict, seconds: float,
+                cpu_seconds: float) -> dict:
+    """One pycolmap SfM run scored against GT, and against the engine's trajectory on the keyframes
+    both placed: ``engine_on_sfm_keyframes`` / ``sfm_on_common_keyframes`` (each vs GT), and
+    ``engine_vs_sfm`` (the engine's camera centres Sim(3)-aligned to pycolmap's, after pycolmap's were
+    brought into GT's metric frame by their own Sim(3) fit: how far apart the two image-only solutions
+    are, in metres, whatever the reference poses' own error)."""
+    reg = np.asarray(sfm.registered, bool)
+    if reg.sum() < 3:
+        return {"registered": int(reg.sum()), "failure": sfm.stats.get("failure"), "seconds": seconds}
+    est = np.stack([invert(T) for T in sfm.cam_from_world[reg]])
+    out = {**sim3_ate(est, gt_T[reg]), "registered": int(reg.sum()), "seconds": seconds,
+           "cpu_seconds_main": cpu_seconds}
+    both = [i for i in np.nonzero(reg)[0] if frames[i].index in engine_poses]
+    if len(both) >= 3:
+        out["engine_on_sfm_keyframes"] = sim3_ate(np.stack([engine_poses[frames[i].index] for i in both]),
+                                                  gt_T[both])
+        sfm_wfc = np.stack([invert(sfm.cam_from_world[i]) for i in both])
+        out["sfm_on_common_keyframes"] = sim3_ate(sfm_wfc, gt_T[both])
+        s, R, t = umeyama(sfm_wfc[:, :3, 3], gt_T[both][:, :3, 3], with_scale=True)
+        metric = sfm_wfc.copy()
+        metric[:, :3, 3] = (sfm_wfc[:, :3, 3] @ R.T) * s + t
+        out["engine_vs_sfm"] = sim3_ate(np.stack([engine_poses[frames[i].index] for i in both]), metric)
+    return out
 
 
 def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
@@ -240,28 +270,33 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
         from gasmap.geometry import colmap
         paths = [f.info.color_path for f in frames]
         if all(p is not None for p in paths):
-            with tempfile.TemporaryDirectory(prefix="bench_mono_sfm_") as tmp:
-                t0 = time.perf_counter()
-                try:
-                    sfm = colmap.run_sfm(paths, K, tmp, conf.colmap)
-                    reg = np.asarray(sfm.registered, bool)
-                    if reg.sum() >= 3:
-                        est = np.stack([invert(T) for T in sfm.cam_from_world[reg]])
-                        summary["sfm"] = {**sim3_ate(est, gt_T[reg]), "registered": int(reg.sum()),
-                                          "seconds": time.perf_counter() - t0}
-                        # ours on the same keyframes (pycolmap may register only part of the sequence)
-                        both = [i for i in np.nonzero(reg)[0] if frames[i].index in engine_poses]
-                        if len(both) >= 3:
-                            summary["engine_on_sfm_keyframes"] = sim3_ate(
-                                np.stack([engine_poses[frames[i].index] for i in both]), gt_T[both])
-                            # and pycolmap on the keyframes both placed (the engine may drop some too)
-                            sfm_wfc = {i: invert(sfm.cam_from_world[i]) for i in both}
-                            summary["sfm_on_common_keyframes"] = sim3_ate(
-                                np.stack([sfm_wfc[i] for i in both]), gt_T[both])
-                    else:
-                        summary["sfm"] = {"registered": int(reg.sum()), "failure": sfm.stats.get("failure")}
-                except GasmapError as exc:
-                    summary["sfm"] = {"error": str(exc)}
+            runs = []
+            for rep in range(max(1, args.sfm_repeats)):
+                with tempfile.TemporaryDirectory(prefix="bench_mono_sfm_") as tmp:
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    try:
+                        sfm = colmap.run_sfm(paths, K, tmp, conf.colmap)
+                    except GasmapError as exc:
+                        runs.append({"error": str(exc)})
+                        continue
+                    runs.append(sfm_summary(sfm, gt_T, frames, engine_poses, time.perf_counter() - t0,
+                                            time.process_time() - c0))
+            first = runs[0]
+            summary["sfm"] = {k: v for k, v in first.items() if k not in ("engine_on_sfm_keyframes",
+                                                                          "sfm_on_common_keyframes",
+                                                                          "engine_vs_sfm")}
+            for k in ("engine_on_sfm_keyframes", "sfm_on_common_keyframes", "engine_vs_sfm"):
+                if k in first:
+                    summary[k] = first[k]
+            if len(runs) > 1:
+                # pycolmap is not deterministic run to run (multi-threaded matching and mapping): the
+                # parity claim is against a stated statistic of several runs
+                ate = [r["ate_sim3_rmse_m"] for r in runs if r.get("ate_sim3_rmse_m") is not None]
+                summary["sfm_runs"] = [{k: r.get(k) for k in ("ate_sim3_rmse_m", "registered", "seconds",
+                                                              "cpu_seconds_main")} for r in runs]
+                if ate:
+                    summary["sfm_ate_sim3_rmse_m_stats"] = {"min": float(np.min(ate)), "median": float(np.median(ate)),
+                                                            "max": float(np.max(ate)), "runs": len(ate)}
     return result
 
 
@@ -275,6 +310,9 @@ def main(argv=None) -> int:
     parser.add_argument("--set", action="append", default=[], help="geometry config override key=value")
     parser.add_argument("--no-engine", action="store_true")
     parser.add_argument("--no-sfm", action="store_true")
+    parser.add_argument("--sfm-repeats", type=int, default=1,
+                        help="run pycolmap's SfM this many times (it is not deterministic) and report "
+                             "min/median/max of its ATE")
     parser.add_argument("-o", "--out", default=None, help="write the full JSON here")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
