@@ -2,10 +2,16 @@
 
 The initial up comes from the cameras: the mean of their −y axes (OpenCV cameras: y points down in the
 image, so a roughly level camera's −y is up), or, when the camera turned enough, the direction
-orthogonal to all camera x axes (immune to a camera pitched down; see :func:`up_from_cameras`).  Horizontal surfaces are then found by Open3D RANSAC
-(``segment_plane``) on the points whose normal is close to that up, removing each plane's inliers and
+orthogonal to all camera x axes (immune to a camera pitched down; see :func:`up_from_cameras`).  Horizontal surfaces are then found by RANSAC
+(:func:`ransac_plane`) on the points whose normal is close to that up, removing each plane's inliers and
 trying again; the floor is the largest such plane below the cameras, the ceiling the largest above
 them.  The floor normal is the refined up.
+
+The plane RANSAC is written here in NumPy rather than taken from Open3D: ``PointCloud.segment_plane``
+runs its iterations on OpenMP threads, so even with ``o3d.utility.random.seed`` its plane changes from
+call to call (micrometres in the floor height, and so in everything placed on the floor).  Ours draws
+its samples from one seeded generator in a fixed order and scores them in batches, and its result does
+not depend on the thread count.
 
 The floor frame (``floor_from_world``, 4×4): metres, z up, floor at z = 0.  It is the smallest
 rotation taking the floor normal to +z, then a shift along z; an optional yaw about z (see
@@ -14,6 +20,8 @@ rotation taking the floor normal to +z, then a shift along z; an optional yaw ab
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import logging
 from dataclasses import dataclass
 
@@ -130,36 +138,121 @@ def largest_run(points: np.ndarray, normal: np.ndarray, gap_m: float) -> np.ndar
     return mask
 
 
+@functools.lru_cache(maxsize=None)
+def _blas_controller():
+    """threadpoolctl's view of the loaded BLAS libraries (found once: a scan costs ~1.5 ms), or None."""
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:   # threadpoolctl is pinned in requirements.txt
+        return None
+    return ThreadpoolController()
+
+
+def _single_thread_blas():
+    """Context in which NumPy's BLAS runs on one thread: products and reductions over many points (the
+    SVD of a refit) then add up in one fixed order whatever ``OMP_NUM_THREADS`` says."""
+    controller = _blas_controller()
+    return contextlib.nullcontext() if controller is None else controller.limit(limits=1, user_api="blas")
+
+
+def ransac_plane(points: np.ndarray, dist_m: float, iterations: int, probability: float = 0.9999,
+                 seed: int | np.random.Generator = 0,
+                 batch: int = 256) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """Plane of M×3 ``points`` by RANSAC on minimal 3-point samples (Open3D's ``segment_plane``, made
+    deterministic).
+
+    Samples are drawn from ``np.random.default_rng(seed)`` (a Generator is used as it is, continuing its
+    stream) ``batch`` at a time; samples with a repeated point or collinear points are skipped but count
+    as iterations.  Each batch's planes are scored at once against all ``points``: the inliers are the
+    points within ``dist_m`` (computed in float32 on centred coordinates, 1e-7 m precision at 5 m).  The
+    best hypothesis has the most inliers; ties go to the first drawn.  Stops after ``iterations``
+    hypotheses, or earlier (at the end of a batch) once ``probability`` says an all-inlier sample has been
+    drawn: ``log(1 - probability) / log(1 - w³)`` hypotheses for the best inlier ratio ``w`` so far.  As in
+    Open3D, the result is the least-squares plane of the best hypothesis's inliers.
+
+    Returns ``(unit normal, offset, inlier mask M)`` of ``normal · p + offset = 0`` (inliers of the
+    returned plane, float64), or ``None`` when there are fewer than 3 points or every sample was
+    degenerate.  Deterministic for a seed and the same input, whatever the thread count.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    m = len(pts)
+    if m < 3 or iterations < 1:
+        return None
+    rng = np.random.default_rng(seed)
+    centre = pts.mean(axis=0)
+    local = pts - centre
+    local_t32 = np.ascontiguousarray(local.T, dtype=np.float32)        # 3×M
+    best_count, best_n, best_off = 0, None, 0.0
+    limit, drawn = int(iterations), 0
+    with _single_thread_blas():
+        while drawn < limit:
+            k = min(int(batch), limit - drawn)
+            idx = rng.integers(0, m, size=(k, 3))
+            drawn += k
+            a, b, c = local[idx[:, 0]], local[idx[:, 1]], local[idx[:, 2]]
+            n = np.cross(b - a, c - a)
+            norm = np.linalg.norm(n, axis=1)
+            ok = ((idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])
+                  & (norm > 1e-12))
+            if not ok.any():
+                continue
+            n = n[ok] / norm[ok, None]
+            off = -np.einsum("ij,ij->i", n, a[ok])                       # planes n·(p - centre) + off = 0
+            proj = n.astype(np.float32) @ local_t32                      # K×M
+            lo = (-dist_m - off).astype(np.float32)[:, None]
+            hi = (dist_m - off).astype(np.float32)[:, None]
+            count = np.count_nonzero((proj >= lo) & (proj <= hi), axis=1)
+            j = int(np.argmax(count))                                    # the first of equal counts
+            if count[j] > best_count:
+                best_count, best_n, best_off = int(count[j]), n[j], float(off[j])
+                w = best_count / m
+                if w >= 1.0:
+                    limit = drawn
+                elif probability < 1.0:
+                    needed = np.log(1.0 - probability) / np.log(1.0 - w ** 3)
+                    limit = int(min(iterations, max(drawn, np.ceil(needed))))
+        if best_n is None:
+            return None
+        inl = np.abs(local @ best_n + best_off) <= dist_m
+    if inl.sum() < 3:
+        return best_n, best_off - float(best_n @ centre), inl
+    n, d = fit_plane_lsq(pts[inl])
+    return n, d, np.abs(pts @ n + d) <= dist_m
+
+
 def segment_planes(points: np.ndarray, dist_m: float, iterations: int, min_points: int, max_planes: int,
                    accept=None, seed: int = 0, max_sample: int = 20000,
                    coherent_gap_m: float | None = None) -> list[tuple[Plane, np.ndarray]]:
-    """Iterative Open3D RANSAC: fit a plane, remove its inliers, repeat.
+    """Iterative RANSAC (:func:`ransac_plane`): fit a plane, remove its inliers, repeat.
 
     The RANSAC hypothesis is found on at most ``max_sample`` random points (speed); inliers are then
     taken from all remaining points and the plane refitted to them by least squares.
     ``accept(normal) -> bool`` decides whether a plane is returned; rejected planes are removed too, so
     the next round sees the rest.  Stops after ``max_planes`` rounds or when fewer than ``min_points``
     points (or inliers) remain.  Returns ``[(plane, inlier points M×3), ...]`` in the order found.
+    All random draws (subsamples and RANSAC samples) come from one ``np.random.default_rng(seed)`` in a
+    fixed order: the same input gives the same planes.
 
     ``coherent_gap_m`` (vertical planes): the first refit uses only the largest piece of the inliers
     (:func:`largest_run`), so two parallel faces a few centimetres apart that RANSAC joined into one
     slightly turned plane (a wall on one side of a door, the other face of the wall on the other) are
     told apart; the final inliers are all points near the refitted plane.
     """
-    import open3d as o3d
-    o3d.utility.random.seed(seed)
-    rng = np.random.default_rng(seed)
-    rest = np.asarray(points, dtype=np.float64)
+    with _single_thread_blas():
+        return _segment_planes(np.asarray(points, dtype=np.float64), dist_m, iterations, min_points,
+                               max_planes, accept, np.random.default_rng(seed), max_sample, coherent_gap_m)
+
+
+def _segment_planes(rest, dist_m, iterations, min_points, max_planes, accept, rng, max_sample, coherent_gap_m):
     found = []
     for _ in range(max_planes):
         if len(rest) < max(min_points, 3):
             break
         sample = rest if len(rest) <= max_sample else rest[rng.choice(len(rest), max_sample, replace=False)]
-        model, _ = _o3d_cloud(sample).segment_plane(distance_threshold=dist_m, ransac_n=3,
-                                                    num_iterations=iterations, probability=0.9999)
-        n = np.asarray(model[:3], dtype=np.float64)
-        s = np.linalg.norm(n)
-        n, d = n / s, float(model[3] / s)
+        model = ransac_plane(sample, dist_m, iterations, probability=0.9999, seed=rng)
+        if model is None:
+            break
+        n, d, _ = model
         inl = np.abs(rest @ n + d) <= dist_m
         if inl.sum() < max(min_points, 3):
             break
