@@ -10,7 +10,10 @@ Pose graph (Open3D :class:`~open3d.pipelines.registration.PoseGraph`):
 - **loop edges** (``uncertain = True``, prunable by the line process of Choi et al. 2015):
   candidates are keyframes at least ``loop.min_gap`` keyframes apart whose global appearance descriptors
   are similar (cosine >= ``loop.min_similarity``) or whose current camera centres are within
-  ``loop.radius_m``; the most similar ``loop.max_candidates`` per keyframe are verified geometrically:
+  ``loop.radius_m``, and — within one segment, where the poses are comparable — whose image would see
+  at least ``loop.min_view_overlap`` of the new keyframe's depth (a frustum test with the current poses:
+  nearby cameras looking elsewhere share nothing); the most similar ``loop.max_candidates`` per keyframe
+  are verified geometrically:
   ORB matches (Lowe ratio test) lifted to 3D with the keyframes' depth, RANSAC on the 3D-3D
   correspondences (:func:`rigid_ransac`, deterministic, >= ``loop.min_inliers``), then
   dense refinement with the front end's RGB-D odometry (hybrid photometric + geometric, initialised by
@@ -387,7 +390,6 @@ class LoopSearch:
         self.eager = bool(edge_information)
         self.paths: list = []
         self._poses: list[np.ndarray] = []
-        self._segs: list[int] = []
         # per keyframe, in growing buffers (doubling: no O(n) copy per keyframe)
         self._n = 0
         self._centres = np.zeros((0, 3))
@@ -456,13 +458,12 @@ class LoopSearch:
 
     def add(self, path, world_from_cam, segment: int, descriptor: np.ndarray, edges=(), view=None) -> None:
         """``view``: ``(camera points M×3 (:func:`view_points`), K, (width, height))`` of the keyframe, for
-        the view-overlap test of proximity candidates (``loop.min_view_overlap``); None skips the test."""
+        the view-overlap test of same-segment candidates (``loop.min_view_overlap``); None skips it."""
         k = len(self.paths)
         T = np.asarray(world_from_cam, dtype=np.float64)
         descriptor = np.asarray(descriptor, dtype=np.float32).ravel()
         self.paths.append(path)
         self._poses.append(T)
-        self._segs.append(int(segment))
         self._grow(len(descriptor))
         self._centres[k], self._desc[k], self._segarr[k] = T[:3, 3], descriptor, int(segment)
         self._cam_from_world[k] = invert(T)
@@ -481,7 +482,7 @@ class LoopSearch:
                 break
             edge, reason = verify_pair(self._keyframe(j), self._keyframe(k), self.conf,
                                        orb=(self._orb(j), self._orb(k)))
-            if edge is not None and self._segs[j] == self._segs[k]:
+            if edge is not None and self._segarr[j] == self._segarr[k]:
                 # a loop corrects drift; one that turns the camera by more than drift can (symmetric rooms,
                 # repeated texture) is a false match, whatever its inliers
                 D = invert(invert(self._poses[k]) @ self._poses[j]) @ edge.target_from_source
