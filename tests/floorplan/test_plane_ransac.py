@@ -98,6 +98,30 @@ def test_one_iteration_is_the_plane_of_the_first_sample(scene):
     assert d_got == pytest.approx(d_exp, abs=1e-9)
 
 
+def _draws_after(gen_used, m, sizes):
+    """Whether ``gen_used`` is where a fresh seed-0 generator is after drawing index batches ``sizes``."""
+    ref = np.random.default_rng(0)
+    for k in sizes:
+        ref.integers(0, m, size=(k, 3))
+    return gen_used.integers(0, 1 << 62) == ref.integers(0, 1 << 62)
+
+
+def test_stopping_rule():
+    """All points on one plane (inlier ratio 1): one batch is enough.  A plane of 20% of the points: the
+    rule asks for ~1150 hypotheses, so exactly ``iterations`` are drawn (256 + 256 + 88)."""
+    rng = np.random.default_rng(2)
+    flat = np.c_[rng.uniform(0, 3, (500, 2)), np.zeros(500)]
+    gen = np.random.default_rng(0)
+    n, d, inl = gravity.ransac_plane(flat, 0.01, 600, seed=gen, batch=256)
+    assert inl.all() and abs(n[2]) == pytest.approx(1.0) and d == pytest.approx(0.0, abs=1e-12)
+    assert _draws_after(gen, 500, [256])
+    sparse = np.concatenate([flat[:400], rng.uniform(-3, 3, (1600, 3))])
+    gen = np.random.default_rng(0)
+    n, d, inl = gravity.ransac_plane(sparse, 0.01, 600, seed=gen, batch=256)
+    assert inl[:400].all() and inl.sum() < 450 and abs(n[2]) == pytest.approx(1.0, abs=1e-6)
+    assert _draws_after(gen, 2000, [256, 256, 88])
+
+
 def test_degenerate_input():
     assert gravity.ransac_plane(np.zeros((2, 3)), 0.01, 100) is None
     line = np.outer(np.linspace(0, 1, 50), [1.0, 2.0, 3.0])
