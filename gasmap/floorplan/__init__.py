@@ -2,7 +2,7 @@
 
 Modules, in the order the stage uses them (:func:`gasmap.floorplan.stage.build_floorplan`):
 
-- :mod:`~gasmap.floorplan.gravity`: up from the cameras, floor and ceiling by Open3D RANSAC, ``floor_from_world``
+- :mod:`~gasmap.floorplan.gravity`: up from the cameras, floor and ceiling by seeded RANSAC, ``floor_from_world``
 - :mod:`~gasmap.floorplan.walls`: vertical planes by iterative RANSAC, reduced to 2D segments split at doors
 - :mod:`~gasmap.floorplan.occupancy`: the top-down grid (free / occupied / unknown)
 - :mod:`~gasmap.floorplan.visibility`: free space the cameras saw through, at their height
