@@ -207,3 +207,55 @@ def test_relative_pose_reruns_ransac_when_its_essential_matrix_puts_points_behin
     answers[0] = answers[1]
     relpose.relative_pose(xa, xb, K)
     assert len(calls) == 1
+
+
+def test_sampson_distance_by_hand():
+    """Sideways motion, no rotation: epipolar lines are the image rows, and a match whose row differs by
+    d px lies d / sqrt(2) px (Sampson, both images' first-order error) from the epipolar geometry."""
+    from gasmap.geometry.mono.relpose import sampson_px
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    xa = np.array([[100.0, 50.0], [300.0, 200.0], [10.0, 400.0]])
+    xb = xa + [[-40.0, 0.0], [-25.0, 3.0], [-5.0, -2.0]]
+    e = sampson_px(np.eye(3), np.array([1.0, 0.0, 0.0]), xa, xb, K)
+    assert np.allclose(e, [0.0, 3.0 / np.sqrt(2.0), 2.0 / np.sqrt(2.0)])
+
+
+def _planar_pair(n_plane: int = 300, n_off: int = 30, seed: int = 3):
+    """Matches of a tilted plane (plus ``n_off`` points off it) seen from two views: K, T (b from a), xa, xb."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    x, y = rng.uniform(-1.5, 1.5, n_plane), rng.uniform(-1.0, 1.0, n_plane)
+    plane = np.c_[x, y, 3.0 + 0.4 * x + 0.2 * y]
+    off = np.c_[rng.uniform(-1.5, 1.5, n_off), rng.uniform(-1, 1, n_off), rng.uniform(1.5, 2.5, n_off)]
+    X = np.r_[plane, off]
+    T = make_T(cv2.Rodrigues(np.array([0.02, 0.21, -0.03]))[0], [-0.28, 0.03, 0.04])
+    Xb = X @ T[:3, :3].T + T[:3, 3]
+    return K, T, X[:, :2] / X[:, 2:] * 500 + [320, 240], Xb[:, :2] / Xb[:, 2:] * 500 + [320, 240]
+
+
+def test_homography_motions_hold_the_true_motion_of_a_plane():
+    from gasmap.geometry.mono.relpose import homography_motions
+    K, T, xa, xb = _planar_pair(n_off=0)
+    motions, n_inl = homography_motions(xa, xb, K, 1.0)
+    assert n_inl == len(xa) and 1 <= len(motions) <= 4
+    t_true = T[:3, 3] / np.linalg.norm(T[:3, 3])
+    assert min(rotation_angle_deg(R.T @ T[:3, :3]) + np.degrees(np.arccos(min(1.0, abs(t @ t_true))))
+               for R, t in motions) < 1e-3    # t up to sign
+
+
+def test_relative_pose_on_a_plane_replaces_ransacs_twin_motion(monkeypatch):
+    """On a (nearly) planar scene RANSAC may keep the homography's other motion (synthetic seed 2,
+    frames 120->130: 6.4 deg wrong); the motion with the lowest Sampson cost over all matches wins."""
+    import gasmap.geometry.mono.relpose as relpose
+    K, T, xa, xb = _planar_pair()
+    n_plane = 300
+    motions, _ = relpose.homography_motions(xa[:n_plane], xb[:n_plane], K, 1.0)
+    twin = max(motions, key=lambda m: rotation_angle_deg(m[0].T @ T[:3, :3]))
+    assert rotation_angle_deg(twin[0].T @ T[:3, :3]) > 2.0      # the ambiguity this test is about
+    tw = twin[1]
+    twin_E = np.array([[0, -tw[2], tw[1]], [tw[2], 0, -tw[0]], [-tw[1], tw[0], 0]]) @ twin[0]
+    monkeypatch.setattr(relpose.cv2, "findEssentialMat",
+                        lambda *a, **k: (twin_E, np.ones((len(xa), 1), np.uint8)))
+    r = relpose.relative_pose(xa, xb, K)
+    assert rotation_angle_deg(r.cam_b_from_a[:3, :3].T @ T[:3, :3]) < 0.01
+    assert r.inliers.sum() >= len(xa) - 1

@@ -7,8 +7,8 @@ scale taken from the shared frames) accumulate along the sequence.  After chaini
    keyframe is now also matched against the keyframes up to ``max_gap`` (4) back and against its best
    covisible farther keyframes (loop candidates), on the features the windows kept
    (:attr:`MatchStore.features`), by epipolar-guided matching under the chained poses
-   (:func:`guided_match`), each pair verified by an essential matrix (RANSAC) whose rotation must agree
-   with the chain;
+   (:func:`guided_match`), each pair verified by an essential matrix (OpenCV's USAC: the best model
+   locally optimised before its inliers are taken) whose rotation must agree with the chain;
 2. all pairwise matches are joined into tracks across the whole segment (connected components; a view
    holding two keypoints of one track loses those observations, the rest of the track stays),
    triangulated with the chained poses and refined, poses and points together, by pycolmap's (Ceres)
@@ -276,7 +276,7 @@ def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: lis
     for every feature set both frames have (a window's matcher, its retry matcher) by
     :func:`guided_match` within ``epipolar_gate_px`` of the chained epipolar geometry (four times wider
     for a loop candidate, whose chain may have drifted); the matches are kept when an essential matrix
-    on them (RANSAC, ``ransac_px``) agrees with the chained relative rotation within
+    on them (USAC, ``ransac_px``) agrees with the chained relative rotation within
     ``max_rotation_diff_deg`` (so a wrong loop candidate adds nothing), as its inliers, if there are
     at least ``min_inliers``.  Only the images and the chain decide; no ground truth.
     Returns counts (pairs tried, added, rejected by reason) and CPU seconds."""
@@ -344,7 +344,10 @@ def _match_more_pairs(K, world_from_cam, frame_index, matches, *, max_gap, loop_
                 stats["rejected_few_matches"] += 1
                 continue
             xa, xb = fa.xy[idx[:, 0]].astype(np.float64), fb.xy[idx[:, 1]].astype(np.float64)
-            E, mask = cv2.findEssentialMat(xa, xb, K, method=cv2.RANSAC, prob=0.999, threshold=ransac_px,
+            # USAC rather than plain RANSAC: these inliers go straight into the global BA, and USAC locally
+            # optimises the winning sample's E before taking them, so they depend less on which minimal
+            # sample won (measured in bench_mono, see the commit that made it the default)
+            E, mask = cv2.findEssentialMat(xa, xb, K, method=cv2.USAC_DEFAULT, prob=0.999, threshold=ransac_px,
                                            maxIters=1000)
             if E is None or E.shape[0] < 3 or E.shape[1] != 3 or mask is None:
                 stats["rejected_few_inliers"] += 1

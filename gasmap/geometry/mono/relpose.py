@@ -3,8 +3,10 @@
 Conventions: poses are ``cam_from_first`` (4×4, OpenCV camera frame, x right / y down / z forward);
 ``cam_b_from_a`` maps points of camera ``a`` into camera ``b``.  Pixel coordinates are OpenCV's
 (pixel centres at integers).  OpenCV provides the estimators (5-point essential matrix with RANSAC,
-``recoverPose``, ``solvePnPRansac``); this module adds the checks that turn a bad pair into a
-:class:`~gasmap.errors.PredictorFailure` with a reason instead of a silently wrong pose.
+``recoverPose``, ``solvePnPRansac``, homography RANSAC and its decomposition); this module adds the
+checks that turn a bad pair into a :class:`~gasmap.errors.PredictorFailure` with a reason instead of a
+silently wrong pose, and the choice between the two motions a planar scene leaves to the five-point
+solver (:func:`_essential_pose`).
 """
 
 from __future__ import annotations
@@ -111,8 +113,27 @@ def recover_pose(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, K: np.ndarray, m
     return R, tt, inl
 
 
+def sampson_px(R: np.ndarray, t: np.ndarray, xa: np.ndarray, xb: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Sampson distance (px, first-order geometric error) of each match ``xa[i] <-> xb[i]`` (N×2 pixels)
+    to the epipolar geometry of ``cam_b_from_a = (R, t)`` under intrinsics ``K``.  Returns N."""
+    Ki = np.linalg.inv(K)
+    t = np.asarray(t, np.float64).ravel()
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    F = Ki.T @ tx @ R @ Ki
+    ha, hb = np.c_[xa, np.ones(len(xa))], np.c_[xb, np.ones(len(xb))]
+    Fa, Fb = ha @ F.T, hb @ F
+    den = Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Fb[:, 0] ** 2 + Fb[:, 1] ** 2
+    return np.abs(np.einsum("ij,ij->i", hb, Fa)) / np.sqrt(np.maximum(den, 1e-300))
+
+
+def _msac_cost(R, t, xa, xb, K, ransac_px: float) -> float:
+    e = sampson_px(R, t, xa, xb, K)
+    return float(np.sum(np.minimum(e, ransac_px) ** 2))
+
+
 def _essential_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, ransac_px: float, what: str,
-                    attempts: int = 4, min_front_ratio: float = 0.9) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    attempts: int = 4, min_front_ratio: float = 0.9,
+                    planar_ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """RANSAC essential matrix, decomposed by :func:`recover_pose`; ``(R, t, inliers)``.
 
     RANSAC scores an E by its epipolar inliers only.  Under a strong rotation with a short baseline a
@@ -120,8 +141,17 @@ def _essential_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, ransac_px: fl
     (synthetic seed 1, frames 240->250: 779 epipolar inliers, 435 in front, 7 deg rotation error,
     against 779 / 779 / 0.4 deg for the true E).  When fewer than ``min_front_ratio`` of the epipolar
     inliers end up in front, RANSAC is rerun on the matches in another (seeded, so deterministic) order,
-    up to ``attempts`` times, and the decomposition with the most points in front is kept."""
-    best = None
+    up to ``attempts`` times, and the decomposition with the most points in front is kept.
+
+    On a (nearly) planar scene the five-point solutions come in pairs that explain the plane's matches
+    equally well (the two motions of a homography's decomposition), and RANSAC keeps whichever it
+    sampled first: synthetic seed 2, frames 120->130 (a wall and floor, 640 matches, a homography
+    explains 626): the E kept was 6.4 deg wrong, 630 inliers.  So where a homography explains at
+    least ``planar_ratio`` of the epipolar inliers (COLMAP's test for a planar or panoramic pair, 0.8
+    as its default), the motions of the homography's decomposition (:func:`homography_motions`)
+    compete with RANSAC's: the one with the lowest truncated-quadratic (MSAC) Sampson cost over all
+    matches whose points lie in front is kept (120->130: 0.07 deg, 639 inliers; 140->150: 9.7 -> 0.07 deg)."""
+    best, best_epipolar = None, None
     order = np.arange(len(xa))
     rng = np.random.default_rng(0)
     for _ in range(attempts):
@@ -133,13 +163,54 @@ def _essential_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, ransac_px: fl
         m[order] = mask.ravel().astype(bool)
         R, t, inl = recover_pose(E, xa, xb, K, m)
         if best is None or inl.sum() > best[2].sum():
-            best = (R, t, inl)
+            best, best_epipolar = (R, t, inl), m
         if inl.sum() >= min_front_ratio * m.sum():
             break
         order = rng.permutation(len(xa))
     if best is None:
         raise PredictorFailure(f"{what}: essential matrix estimation failed ({len(xa)} matches)")
+    # the homography is fitted to the epipolar inliers only: a planar pair has >= planar_ratio of them on
+    # it, which 100 four-point samples find with > 99.9 % confidence (on all matches of a non-planar pair
+    # RANSAC ran its 2000 iterations: 60 ms a pair)
+    motions, h_inliers = homography_motions(xa[best_epipolar], xb[best_epipolar], K, ransac_px, max_iters=100)
+    if h_inliers < planar_ratio * best_epipolar.sum():
+        return best     # not planar: the five-point solution is unambiguous
+    cost = _msac_cost(best[0], best[1], xa, xb, K, ransac_px)
+    for Rh, th in motions:
+        mask = sampson_px(Rh, th, xa, xb, K) < ransac_px
+        if mask.sum() < 8:
+            continue
+        tx = np.array([[0.0, -th[2], th[1]], [th[2], 0.0, -th[0]], [-th[1], th[0], 0.0]])
+        R, t, inl = recover_pose(tx @ Rh, xa, xb, K, mask)
+        if inl.sum() < min_front_ratio * mask.sum():
+            continue
+        c = _msac_cost(R, t, xa, xb, K, ransac_px)
+        if c < cost:
+            best, cost = (R, t, inl), c
     return best
+
+
+def homography_motions(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, ransac_px: float,
+                       max_iters: int = 2000) -> tuple[list, int]:
+    """The distinct motions ``(R, t unit, up to sign)`` of the decomposition of the RANSAC homography of the matches
+    (``cv2.findHomography`` + ``cv2.decomposeHomographyMat``) and the homography's inlier count;
+    ``([], 0)`` when there is no homography."""
+    if len(xa) < 8:
+        return [], 0
+    H, mask = cv2.findHomography(xa, xb, cv2.RANSAC, ransac_px, maxIters=max_iters, confidence=0.999)
+    if H is None or H.shape != (3, 3) or not np.all(np.isfinite(H)) or mask is None:
+        return [], 0
+    _, Rs, ts, _ = cv2.decomposeHomographyMat(H, K)
+    out = []
+    for R, t in zip(Rs, ts):
+        t = np.asarray(t, np.float64).ravel()
+        n = np.linalg.norm(t)
+        if n < 1e-9:
+            continue    # no translation: a rotation-only homography says nothing about the baseline
+        t = t / n
+        if not any(np.allclose(R, R2, atol=1e-6) and abs(float(t @ t2)) > 1 - 1e-6 for R2, t2 in out):
+            out.append((R, t))
+    return out, int(mask.sum())
 
 
 def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: float = 1.0,
