@@ -88,3 +88,28 @@ def test_global_ba_needs_enough_keyframes_and_tracks():
     assert global_bundle_adjust(K, wfc, [0, 10], _store(wfc, X)) is None
     wfc, X = _scene(n_views=4, n_points=20)
     assert global_bundle_adjust(K, wfc, [0, 10, 20, 30], _store(wfc, X)) is None
+
+
+def test_global_ba_first_pass_on_long_tracks_falls_back_without_them():
+    """The first pass adjusts only points seen >= 3 times when every keyframe has enough of them; with
+    two-view tracks only (each pair's matches on keypoints of their own) it adjusts all of them."""
+    wfc, X = _scene()
+    res = global_bundle_adjust(K, wfc, [10 * i for i in range(len(wfc))], _store(wfc, X))
+    assert res is not None and res.stats["first_pass_long_tracks_only"]
+    assert np.abs(res.world_from_cam[:, :3, 3] - wfc[:, :3, 3]).max() < 0.01
+    # pairs (i, i+1) only, each on points of its own: every track has two views
+    rng = np.random.default_rng(4)
+    store = MatchStore()
+    n_views = len(wfc)
+    for i in range(n_views - 1):
+        P = X[i::n_views - 1]
+        kps = []
+        for v in (i, i + 1):
+            pc = P @ invert(wfc[v])[:3, :3].T + invert(wfc[v])[:3, 3]
+            kps.append(pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2] + rng.normal(0, 0.3, (len(P), 2)))
+        store.add((f"pair{i}", 10 * i), kps[0], (f"pair{i}", 10 * (i + 1)), kps[1], np.c_[np.arange(len(P)),
+                                                                                         np.arange(len(P))])
+    obs, _ = store.tracks({10 * i: i for i in range(n_views)})
+    assert np.all(np.bincount(obs[:, 0]) == 2)
+    res2 = global_bundle_adjust(K, wfc, [10 * i for i in range(n_views)], store)
+    assert res2 is not None and not res2.stats["first_pass_long_tracks_only"]

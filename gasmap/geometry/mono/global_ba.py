@@ -13,7 +13,9 @@ scale taken from the shared frames) accumulate along the sequence.  After chaini
    holding two keypoints of one track loses those observations, the rest of the track stays),
    triangulated with the chained poses and refined, poses and points together, by pycolmap's (Ceres)
    bundle adjustment (:func:`gasmap.geometry.colmap.bundle_adjust`, K fixed, Cauchy loss in pixels),
-   twice, the second time without the gross outliers of the first;
+   twice: first only the points seen three or more times (a wrong two-view match fits its pair's
+   epipolar gate and cannot show itself; a longer track can), then every observation within the
+   inlier gate of the first pass's poses, the two-view points triangulated again under them;
 3. the result is kept only when it lowers the reprojection RMSE of the final inlier observations
    below the chained poses' (the only yardstick without ground truth).
 
@@ -375,9 +377,13 @@ class GlobalBAResult:
 def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index: list[int], matches: MatchStore,
                          *, max_reproj_px: float = 4.0, min_angle_deg: float = 1.0, loss_scale_px: float = 1.0,
                          max_iterations: int = 50, min_track_views: int = 2, max_points_per_view: int = 400,
-                         num_threads: int = -1, loss: str = "cauchy") -> GlobalBAResult | None:
+                         num_threads: int = -1, loss: str = "cauchy",
+                         min_long_obs_per_view: int = 30) -> GlobalBAResult | None:
     """Bundle-adjust ``world_from_cam`` (N×4×4 keyframes of one segment, world = the chain's) on the tracks
     of ``matches``.  Each view keeps its ``max_points_per_view`` longest tracks (0 = all) for the solver.
+    Two passes: the first on the points seen >= 3 times when every keyframe has at least
+    ``min_long_obs_per_view`` observations of them (else on all), the second on every observation
+    within the inlier gate of the first's poses (two-view points triangulated again under them).
     Returns None when there is too little to adjust (fewer than 3 keyframes or 50 tracks) or the
     adjustment does not lower the reprojection RMSE below the chained poses'."""
     from gasmap.geometry import colmap
@@ -434,19 +440,40 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     if (observed == 0).any():
         stats["views_without_points"] = int((observed == 0).sum())
     o = np.c_[view_k, track_k, xy_k].astype(np.float64)
-    res = colmap.bundle_adjust(K, cfw, o, X_k, loss=loss, loss_scale_px=loss_scale_px,
+    # A point seen twice fits any pose within its pair's epipolar gate, so a wrong two-view match cannot
+    # show itself; a longer track can.  The first pass adjusts only points seen >= 3 times (when every
+    # keyframe has enough of them); the two-view points are then triangulated again under those poses
+    # and pass the same inlier gate as the rest before the second pass adjusts everything.
+    n_obs_k = np.bincount(track_k, minlength=len(X_k))
+    long_obs = n_obs_k[track_k] >= 3
+    long_per_view = np.bincount(view_k[long_obs], minlength=N)
+    two_view_later = bool(not long_obs.all() and long_per_view.min() >= min_long_obs_per_view
+                          and len(np.unique(track_k[long_obs])) >= 50)
+    first = long_obs if two_view_later else np.ones(len(o), bool)
+    res = colmap.bundle_adjust(K, cfw, o[first], X_k, loss=loss, loss_scale_px=loss_scale_px,
                                max_iterations=max_iterations, num_threads=num_threads)
+    pts1, initial_rmse_px = res.points, res.stats["initial_rmse_px"]
+    if two_view_later:
+        two = n_obs_k == 2
+        m2 = two[track_k]
+        renum = np.full(len(X_k), -1, np.int64)
+        renum[two] = np.arange(int(two.sum()))
+        pts1 = pts1.copy()
+        pts1[two] = triangulate_tracks(K, res.cam_from_world, renum[track_k[m2]], view_k[m2], xy_k[m2],
+                                       int(two.sum()))
+        pts1[~np.all(np.isfinite(pts1), axis=1)] = 0.0     # fails the gate below (not in front)
     # second pass without the gross outliers the first one exposed
-    uv1, z1 = project_observations(K, res.cam_from_world, res.points, view_k, track_k)
+    uv1, z1 = project_observations(K, res.cam_from_world, pts1, view_k, track_k)
     e1 = np.linalg.norm(uv1 - xy_k, axis=1)
     inl = (e1 < max(2.0, 2.5 * loss_scale_px)) & (z1 > 0)
     cnt = np.bincount(track_k[inl], minlength=len(X_k))
     inl &= cnt[track_k] >= 2
-    if inl.sum() >= 100 and inl.mean() < 0.999:
-        res = colmap.bundle_adjust(K, res.cam_from_world, o[inl], res.points, loss=loss,
+    stats["first_pass_long_tracks_only"] = bool(two_view_later)
+    if inl.sum() >= 100 and (inl.mean() < 0.999 or two_view_later):
+        res = colmap.bundle_adjust(K, res.cam_from_world, o[inl], pts1, loss=loss,
                                    loss_scale_px=loss_scale_px, max_iterations=max_iterations,
                                    num_threads=num_threads)
-    stats.update({"initial_rmse_px": res.stats["initial_rmse_px"], "final_rmse_px": res.stats["final_rmse_px"],
+    stats.update({"initial_rmse_px": initial_rmse_px, "final_rmse_px": res.stats["final_rmse_px"],
                   "inlier_ratio": float(inl.mean()), "termination": res.stats["termination"]})
     if not (res.stats["usable"] and np.all(np.isfinite(res.cam_from_world))):
         log.warning("global BA not usable (%s): chained poses kept", res.stats["termination"])
