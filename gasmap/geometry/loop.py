@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from gasmap.core.camera import backproject, lift_keypoints
-from gasmap.core.transforms import invert, rotation_angle_deg
+from gasmap.core.transforms import invert, rotation_angle_deg, transform_points
 from gasmap.io import read_keyframe
 
 log = logging.getLogger(__name__)
@@ -389,7 +389,6 @@ class LoopSearch:
         self.conf = conf
         self.eager = bool(edge_information)
         self.paths: list = []
-        self._poses: list[np.ndarray] = []
         # per keyframe, in growing buffers (doubling: no O(n) copy per keyframe)
         self._n = 0
         self._centres = np.zeros((0, 3))
@@ -445,7 +444,7 @@ class LoopSearch:
             return None
         pts_cam, K, size = view
         self._K[k], self._size[k] = np.asarray(K, np.float64), np.asarray(size, np.float64)
-        pts = np.asarray(pts_cam, np.float64) @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+        pts = transform_points(world_from_cam, np.asarray(pts_cam, np.float64))
 
         def overlap(js: np.ndarray) -> np.ndarray:
             known = np.isfinite(self._K[js, 0, 0])      # older keyframes added without a view: no test
@@ -463,7 +462,6 @@ class LoopSearch:
         T = np.asarray(world_from_cam, dtype=np.float64)
         descriptor = np.asarray(descriptor, dtype=np.float32).ravel()
         self.paths.append(path)
-        self._poses.append(T)
         self._grow(len(descriptor))
         self._centres[k], self._desc[k], self._segarr[k] = T[:3, 3], descriptor, int(segment)
         self._cam_from_world[k] = invert(T)
@@ -485,7 +483,7 @@ class LoopSearch:
             if edge is not None and self._segarr[j] == self._segarr[k]:
                 # a loop corrects drift; one that turns the camera by more than drift can (symmetric rooms,
                 # repeated texture) is a false match, whatever its inliers
-                D = invert(invert(self._poses[k]) @ self._poses[j]) @ edge.target_from_source
+                D = invert(self._cam_from_world[k] @ invert(self._cam_from_world[j])) @ edge.target_from_source
                 turn = rotation_angle_deg(D[:3, :3])
                 if turn > self.conf.loop.max_correction_deg:
                     edge, reason = None, (f"disagrees with the trajectory by {turn:.0f} deg > "

@@ -245,6 +245,8 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
         sent = [0]
 
         def on_keyframe(fr, rec, depth, K_):
+            if not conf.loop_closure:   # descriptors and views serve the loop search only
+                return
             descriptors.append(global_descriptor(fr.color))
             views.append((view_points(depth, K_), np.asarray(K_, np.float64), depth.shape[::-1]))
             if worker is not None:
