@@ -13,7 +13,7 @@ The pyramid follows Open3D 0.19's ``RGBDOdometryMultiScaleHybrid`` step by step 
 gradients of the target's depth and intensity; vertex maps of the source) except the depth pyramid, whose
 ``PyrDownDepth`` has no Python binding: :func:`pyr_down_depth` is the same edge-preserving 5×5 Gaussian
 (weights 0.0625, 0.25, 0.375 per axis, neighbours further than ``depth_diff`` from the centre pixel left
-out) written with NumPy.  Results agree with Open3D's own call to float rounding (tested).
+out) written with NumPy in Open3D's summation order.  Results are identical to Open3D's own call (tested).
 """
 
 from __future__ import annotations
@@ -106,10 +106,9 @@ def hybrid_odometry(source: list[Level], target: list[Level], init: np.ndarray, 
                 t.intensity_dy, s.vertex_map, s.K, o3d.core.Tensor(T), float(rconf.depth_outlier_trunc_m),
                 float(rconf.depth_huber_delta_m), float(rconf.intensity_huber_delta))
             T = r.transformation.numpy().astype(np.float64) @ T
-            with np.errstate(divide="ignore", invalid="ignore"):
-                done = (abs(fitness - r.fitness) / fitness < 1e-6
-                        and abs(rmse - r.inlier_rmse) / rmse < 1e-6) if rmse > 0 and fitness > 0 else False
-            if done:
+            # Open3D starts from rmse 0 (its relative change is then infinite: no exit on the first step)
+            if (rmse > 0 and fitness > 0 and abs(fitness - r.fitness) / fitness < 1e-6
+                    and abs(rmse - r.inlier_rmse) / rmse < 1e-6):
                 break
             rmse, fitness = r.inlier_rmse, r.fitness
     return T, float(fitness)

@@ -471,11 +471,12 @@ class RGBDPredictor(Predictor):
         self.rconf = conf.rgbd
         self._pairs: OrderedDict[tuple[int, int], tuple[np.ndarray, float]] = OrderedDict()
         self._images: OrderedDict[int, object] = OrderedDict()
-        self._pyramids: OrderedDict[int, tuple] = OrderedDict()   # frame index: (its RGBDImage, K, pyramid)
-        # per frame index: (the frame's depth array, value): SIFT features, clean depth, confidence
+        # per frame index: (the frame's depth array, value): SIFT features, clean depth, confidence,
+        # odometry pyramid (with its intrinsics)
         self._feats: OrderedDict[int, tuple] = OrderedDict()
         self._depths: OrderedDict[int, tuple] = OrderedDict()
         self._confs: OrderedDict[int, tuple] = OrderedDict()
+        self._pyramids: OrderedDict[int, tuple] = OrderedDict()
         self._matches: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
         self.last_candidates: list = []
         # bounded caches keep memory flat in sequence length
@@ -541,17 +542,17 @@ class RGBDPredictor(Predictor):
 
     def _pyramid(self, frame: Frame, img, Ko: np.ndarray):
         """Odometry pyramid of a frame's RGBDImage (:func:`gasmap.geometry.odometry.build_pyramid`), built
-        once per frame (cached by index, bounded like the image cache) and shared by all its pairs."""
+        once per frame (:meth:`_cached`, also keyed by the intrinsics) and shared by all its pairs."""
         from gasmap.geometry.odometry import build_pyramid
-        hit = self._pyramids.get(frame.index)
-        if hit is not None and hit[0] is img and np.array_equal(hit[1], Ko):
-            self._pyramids.move_to_end(frame.index)
-            return hit[2]
-        pyr = build_pyramid(img, Ko, len(self.rconf.iterations), 2 * self.rconf.depth_outlier_trunc_m,
-                            self.conf.max_depth_m)
-        self._pyramids[frame.index] = (img, np.array(Ko, np.float64), pyr)
-        while len(self._pyramids) > self._max_images:
-            self._pyramids.popitem(last=False)
+        Ko = np.array(Ko, np.float64)
+
+        def make():
+            return Ko, build_pyramid(img, Ko, len(self.rconf.iterations), 2 * self.rconf.depth_outlier_trunc_m,
+                                     self.conf.max_depth_m)
+        K_, pyr = self._cached(self._pyramids, frame, make)
+        if not np.array_equal(K_, Ko):   # the same frame with other intrinsics: rebuild, keep the new one
+            self._pyramids.pop(frame.index)
+            K_, pyr = self._cached(self._pyramids, frame, make)
         return pyr
 
     def _gray_depth(self, img) -> tuple[np.ndarray, np.ndarray]:
