@@ -287,15 +287,6 @@ def track_arrays(matches: dict[tuple[int, int], np.ndarray], n_keypoints: Sequen
     return renumber[track[keep]], frame[keep], kp[keep]
 
 
-def feature_tracks(matches: dict[tuple[int, int], np.ndarray], n_keypoints: Sequence[int]
-                   ) -> list[list[tuple[int, int]]]:
-    """:func:`track_arrays` as lists: ``[[(frame, keypoint), ...] per track]``."""
-    track, frame, kp = track_arrays(matches, n_keypoints)
-    bounds = np.flatnonzero(np.diff(track)) + 1
-    return [list(zip(f.tolist(), k.tolist())) for f, k in zip(np.split(frame, bounds), np.split(kp, bounds))
-            if len(f)]
-
-
 def _skew(v: np.ndarray) -> np.ndarray:
     """Cross-product matrices of M×3 vectors: M×3×3."""
     S = np.zeros(v.shape[:-1] + (3, 3))
@@ -304,7 +295,8 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return S
 
 
-def window_bundle_adjust(tracks: list[list[tuple[int, int]]], uv: Sequence[np.ndarray], z: Sequence[np.ndarray],
+def window_bundle_adjust(tracks: tuple[np.ndarray, np.ndarray, np.ndarray], uv: Sequence[np.ndarray],
+                         z: Sequence[np.ndarray],
                          K: np.ndarray, cam_from_first: np.ndarray, sigma_px: float, sigma_z_rel2: float,
                          loss_scale: float = 2.0, iterations: int = 30, optimise_poses: bool = True,
                          ) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -319,7 +311,7 @@ def window_bundle_adjust(tracks: list[list[tuple[int, int]]], uv: Sequence[np.nd
     scipy's sparse trust-region solver converged too slowly along the rotation/translation valley.
 
     ``uv[f]`` keypoint pixels (N_f×2) and ``z[f]`` their depths (N_f, NaN = none) of frame ``f``; ``tracks``
-    as lists (:func:`feature_tracks`) or observation arrays (:func:`track_arrays`); only tracks with depth
+    the observation arrays ``(track, frame, keypoint)`` of :func:`track_arrays`; only tracks with depth
     somewhere are used (they are initialised from it).
     ``optimise_poses=False`` keeps the poses and refines the points only (the cost of given poses).
     Returns ``(refined cam_from_first n×4×4, points P×3 in the first camera's frame, info)``; info has the
@@ -329,12 +321,7 @@ def window_bundle_adjust(tracks: list[list[tuple[int, int]]], uv: Sequence[np.nd
     n = len(cam_from_first)
     C = np.asarray(cam_from_first, np.float64).copy()
     first_from = np.stack([invert(T) for T in C])
-    if isinstance(tracks, tuple):          # (track, frame, keypoint) arrays (:func:`track_arrays`)
-        t_id, o_f, o_k = (np.asarray(a, np.int64) for a in tracks)
-    else:                                   # [[(frame, keypoint), ...], ...]
-        t_id = np.repeat(np.arange(len(tracks)), [len(t) for t in tracks]).astype(np.int64)
-        fk = np.array([o for t in tracks for o in t], np.int64).reshape(-1, 2)
-        o_f, o_k = fk[:, 0], fk[:, 1]
+    t_id, o_f, o_k = (np.asarray(a, np.int64) for a in tracks)
     offset = np.concatenate([[0], np.cumsum([len(u) for u in uv])]).astype(np.int64)
     at = offset[o_f] + o_k
     o_uv = np.concatenate([np.asarray(u, np.float64).reshape(-1, 2) for u in uv])[at]

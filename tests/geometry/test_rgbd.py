@@ -169,17 +169,25 @@ def test_alignment_residual_hand_computed():
     assert alignment_residual(depth, gray, depth, gray, K, T, stride=1) == (float("inf"), float("inf"))
 
 
-def test_feature_tracks_join_pairs_and_drop_inconsistent():
-    from gasmap.geometry.rgbd import feature_tracks
+def _track_lists(tracks):
+    """``track_arrays`` output as ``[[(frame, keypoint), ...] per track]``."""
+    t, f, k = tracks
+    return [list(zip(f[t == i].tolist(), k[t == i].tolist())) for i in range(int(t.max(initial=-1)) + 1)]
+
+
+def test_track_arrays_join_pairs_and_drop_inconsistent():
+    from gasmap.geometry.rgbd import track_arrays
     matches = {(0, 1): np.array([[0, 5], [1, 6], [2, 7]]),
                (1, 2): np.array([[5, 3], [7, 4]]),
                (0, 2): np.array([[0, 3], [2, 8]])}   # (2, 8) joins keypoints 4 and 8 of frame 2 into one track
-    tracks = sorted(feature_tracks(matches, [3, 8, 9]))
+    tracks = sorted(_track_lists(track_arrays(matches, [3, 8, 9])))
     assert tracks == [[(0, 0), (1, 5), (2, 3)], [(0, 1), (1, 6)]]
 
 
-def test_track_arrays_match_the_list_form_and_give_the_same_adjustment():
-    from gasmap.geometry.rgbd import feature_tracks, track_arrays, window_bundle_adjust
+def test_track_arrays_on_permuted_keypoints_feed_the_adjustment():
+    """Keypoints in a different order per frame, one inconsistent match: every track is one true point seen
+    in distinct frames, sorted by track and frame, and the adjustment on them recovers the poses."""
+    from gasmap.geometry.rgbd import track_arrays, window_bundle_adjust
     rng = np.random.default_rng(3)
     K = np.array([[570.0, 0, 320], [0, 570.0, 240], [0, 0, 1]])
     C, uv, z = _synthetic_window(rng, K, n_pts=120)
@@ -194,17 +202,16 @@ def test_track_arrays_match_the_list_form_and_give_the_same_adjustment():
         pts = rng.choice(120, 90, replace=False)
         matches[(a, b)] = np.stack([inv[a][pts], inv[b][pts]], 1)
     matches[(1, 2)] = np.vstack([matches[(1, 2)], [[inv[1][0], inv[2][1]]]])   # an inconsistent match
-    lists = feature_tracks(matches, [120, 120, 120])
     t, f, k = track_arrays(matches, [120, 120, 120])
-    assert len(lists) == t.max() + 1 and np.all(np.diff(t) >= 0)
-    assert [(int(a), int(b)) for a, b in zip(f, k)] == [o for tr in lists for o in tr]
+    assert np.all(np.diff(t) >= 0) and np.all(np.diff(f)[np.diff(t) == 0] > 0)
+    lists = _track_lists((t, f, k))
     assert all(len({fr for fr, _ in tr}) == len(tr) >= 2 for tr in lists)
+    assert all(len({int(perm[fr][kp]) for fr, kp in tr}) == 1 for tr in lists)   # one true point each
     start = C.copy()
     start[2, 0, 3] += 0.05
-    out_l, X_l, info_l = window_bundle_adjust(lists, uv, z, K, start, 1.0, 0.003)
-    out_a, X_a, info_a = window_bundle_adjust((t, f, k), uv, z, K, start, 1.0, 0.003)
-    assert info_l["tracks"] == info_a["tracks"] and info_l["observations"] == info_a["observations"]
-    assert np.allclose(out_l, out_a, atol=1e-12) and np.allclose(X_l, X_a, atol=1e-9)
+    out, _, info = window_bundle_adjust((t, f, k), uv, z, K, start, 1.0, 0.003)
+    assert info["cost_after"] < info["cost_before"]
+    assert np.abs(out[2, :3, 3] - C[2, :3, 3]).max() < 1e-4
 
 
 def test_reprojection_shift_hand_computed():
@@ -244,7 +251,8 @@ def test_window_bundle_adjust_recovers_poses_from_a_wrong_start():
     rng = np.random.default_rng(0)
     K = np.array([[570.0, 0, 320], [0, 570.0, 240], [0, 0, 1]])
     C, uv, z = _synthetic_window(rng, K)
-    tracks = [[(f, i) for f in range(3)] for i in range(len(z[0]))]
+    n_pts = len(z[0])
+    tracks = (np.repeat(np.arange(n_pts), 3), np.tile(np.arange(3), n_pts), np.repeat(np.arange(n_pts), 3))
     off = make_T(Rotation.from_rotvec([0.0, 0.026, 0.0]).as_matrix(), [0.08, 0.0, 0.0])
     start = C.copy()
     start[1], start[2] = off @ C[1], off @ C[2]
