@@ -277,11 +277,6 @@ def candidates_of(k: int, centres: np.ndarray, descriptors: np.ndarray, segments
     return [(int(j[jj]), int(k), float(sim[jj])) for jj in order]
 
 
-def find_candidates(centres: np.ndarray, descriptors: np.ndarray, segments: np.ndarray, conf) -> list[tuple[int, int, float]]:
-    """Loop candidates ``(older, newer, similarity)`` of every keyframe, in verification order."""
-    return [c for k in range(len(centres)) for c in candidates_of(k, centres, descriptors, segments, conf)]
-
-
 def build_pose_graph(world_from_cam: np.ndarray, odometry_edges: list[dict], loop_edges: list[LoopEdge],
                      segments: np.ndarray | None = None):
     """Open3D PoseGraph from node poses, front-end edges and verified loop edges."""

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from gasmap.core.transforms import invert, make_T, rotation_angle_deg
 from gasmap.geometry.config import GeometryConfig
-from gasmap.geometry.loop import LoopEdge, build_pose_graph, candidates_of, find_candidates, optimise, verify_pair
+from gasmap.geometry.loop import LoopEdge, build_pose_graph, candidates_of, optimise, verify_pair
 from gasmap.io import Keyframe
 
 
@@ -64,7 +64,7 @@ def test_pose_graph_removes_injected_drift():
     assert np.abs(refined2[:, :3, 3] - gt[:, :3, 3]).max() < 1e-4
 
 
-def test_find_candidates_by_appearance_and_proximity():
+def test_candidates_by_appearance_and_proximity():
     conf = GeometryConfig(loop=dataclasses.replace(GeometryConfig().loop, min_gap=5, radius_m=0.5,
                                                    min_similarity=0.9, max_candidates=2))
     n = 12
@@ -76,7 +76,7 @@ def test_find_candidates_by_appearance_and_proximity():
     desc[9] = desc[2] + 0.01 * rng.normal(size=16)   # 9 looks like 2
     desc /= np.linalg.norm(desc, axis=1, keepdims=True)
     segs = np.zeros(n, int)
-    pairs = {(j, k) for j, k, _ in find_candidates(centres, desc, segs, conf)}
+    pairs = {(j, k_) for k in range(n) for j, k_, _ in candidates_of(k, centres, desc, segs, conf)}
     assert (2, 9) in pairs                        # appearance
     assert (0, 11) in pairs                       # proximity
     assert all(k - j >= 5 for j, k in pairs)
