@@ -59,7 +59,7 @@ import numpy as np
 
 from gasmap.core.camera import Intrinsics, backproject, lift_keypoints, project
 from gasmap.core.graph import components
-from gasmap.core.transforms import invert, is_rigid, rotation_angle_deg, transform_points
+from gasmap.core.transforms import invert, is_rigid, rotation_angle_deg, skew, transform_points
 from gasmap.datasets.base import Frame
 from gasmap.errors import PredictorFailure
 from gasmap.geometry.predictor import Predictor, WindowPrediction
@@ -287,14 +287,6 @@ def track_arrays(matches: dict[tuple[int, int], np.ndarray], n_keypoints: Sequen
     return renumber[track[keep]], frame[keep], kp[keep]
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    """Cross-product matrices of M×3 vectors: M×3×3."""
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    return S
-
-
 def window_bundle_adjust(tracks: tuple[np.ndarray, np.ndarray, np.ndarray], uv: Sequence[np.ndarray],
                          z: Sequence[np.ndarray],
                          K: np.ndarray, cam_from_first: np.ndarray, sigma_px: float, sigma_z_rel2: float,
@@ -373,7 +365,7 @@ def window_bundle_adjust(tracks: tuple[np.ndarray, np.ndarray, np.ndarray], uv: 
         JQ[:, 2, 2] = 1.0
         JQ /= sig[:, :, None]
         JX = JQ @ C[o_f, :3, :3]
-        Jxi = np.concatenate([-JQ @ _skew(Q), JQ], 2)                   # left perturbation exp(xi) C_f
+        Jxi = np.concatenate([-JQ @ skew(Q), JQ], 2)                    # left perturbation exp(xi) C_f
         WJxi, WJX = w[:, :, None] * Jxi, w[:, :, None] * JX
         JxiT, JXT = Jxi.transpose(0, 2, 1), JX.transpose(0, 2, 1)
         A_o, B_o, Hx_o = JxiT @ WJxi, JxiT @ WJX, JXT @ WJX

@@ -40,7 +40,8 @@ import numpy as np
 
 from gasmap.core.camera import project
 from gasmap.core.graph import components
-from gasmap.geometry.mono.relpose import triangulate_views
+from gasmap.core.transforms import rotation_angle_deg
+from gasmap.geometry.mono.relpose import fundamental_matrix, triangulate_views
 
 log = logging.getLogger(__name__)
 
@@ -135,14 +136,6 @@ def project_observations(K: np.ndarray, cam_from_world: np.ndarray, X: np.ndarra
     return project(pc, K)
 
 
-def _rotation_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
-
-
-def _skew(t: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-
-
 def covisibility(K: np.ndarray, cam_from_world: np.ndarray, X: np.ndarray, track: np.ndarray, view: np.ndarray,
                  image_size: tuple[int, int]) -> np.ndarray:
     """V×V matrix: the share of view a's triangulated points (``X[track]`` of its observations) that
@@ -228,9 +221,8 @@ def guided_match(xa: np.ndarray, desc_a: np.ndarray, xb: np.ndarray, desc_b: np.
     int64 index pairs."""
     if len(xa) < 2 or len(xb) < 2:
         return np.zeros((0, 2), np.int64)
-    Ki = np.linalg.inv(K)
     t = cam_b_from_a[:3, 3]
-    F = Ki.T @ _skew(t / (np.linalg.norm(t) + 1e-300)) @ cam_b_from_a[:3, :3] @ Ki
+    F = fundamental_matrix(cam_b_from_a[:3, :3], t / (np.linalg.norm(t) + 1e-300), K)
     lines = np.c_[xa, np.ones(len(xa))] @ F.T                                     # epipolar lines in b
     lines /= np.linalg.norm(lines[:, :2], axis=1, keepdims=True) + 1e-12
     # the band's candidates (~1 % of all pairs) and their descriptor distances
@@ -355,7 +347,7 @@ def _match_more_pairs(K, world_from_cam, frame_index, matches, *, max_gap, loop_
                 stats["rejected_few_inliers"] += 1
                 continue
             R1, R2, _ = cv2.decomposeEssentialMat(E[:3])      # several solutions come stacked: the first
-            if min(_rotation_deg(R.T @ chain_b_from_a[:3, :3]) for R in (R1, R2)) > max_rotation_diff_deg:
+            if min(rotation_angle_deg(R.T @ chain_b_from_a[:3, :3]) for R in (R1, R2)) > max_rotation_diff_deg:
                 stats["rejected_rotation"] += 1
                 continue
             inl = mask.ravel().astype(bool)

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from gasmap.core.camera import project
-from gasmap.core.transforms import make_T
+from gasmap.core.transforms import make_T, skew
 from gasmap.errors import PredictorFailure
 
 
@@ -113,13 +113,16 @@ def recover_pose(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, K: np.ndarray, m
     return R, tt, inl
 
 
+def fundamental_matrix(R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """``F = K⁻ᵀ [t]× R K⁻¹`` of ``cam_b_from_a = (R, t)`` (one camera ``K``): ``x_bᵀ F x_a = 0``."""
+    Ki = np.linalg.inv(K)
+    return Ki.T @ skew(np.asarray(t, np.float64).ravel()) @ R @ Ki
+
+
 def sampson_px(R: np.ndarray, t: np.ndarray, xa: np.ndarray, xb: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Sampson distance (px, first-order geometric error) of each match ``xa[i] <-> xb[i]`` (N×2 pixels)
     to the epipolar geometry of ``cam_b_from_a = (R, t)`` under intrinsics ``K``.  Returns N."""
-    Ki = np.linalg.inv(K)
-    t = np.asarray(t, np.float64).ravel()
-    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    F = Ki.T @ tx @ R @ Ki
+    F = fundamental_matrix(R, t, K)
     ha, hb = np.c_[xa, np.ones(len(xa))], np.c_[xb, np.ones(len(xb))]
     Fa, Fb = ha @ F.T, hb @ F
     den = Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Fb[:, 0] ** 2 + Fb[:, 1] ** 2
