@@ -625,10 +625,12 @@ class TripletEngine:
         """Global refinement of each segment by the predictor (mono: bundle adjustment on its tracks).
 
         Poses, odometry edges and the scratch keyframes (pose, depth times the keyframe's depth factor)
-        are updated in place; a segment the predictor does not refine keeps its chained poses."""
+        are updated in place; a segment the predictor does not refine, or whose refinement it rejected,
+        keeps its chained poses (a rejected one is still listed in ``refinement``)."""
         from gasmap.io import read_keyframe
 
         t0 = time.perf_counter()
+        applied = False
         for seg in sorted({k.segment for k in self.keyframes}):
             recs = [k for k in self.keyframes if k.segment == seg]
             if len(recs) < 3:
@@ -638,13 +640,16 @@ class TripletEngine:
             if ref is None:
                 continue
             self.refinement.append({"segment": seg, **ref.stats})
+            if ref.world_from_cam is None:      # rejected by the predictor: the chain stays
+                continue
+            applied = True
             for k, T, s in zip(recs, ref.world_from_cam, ref.depth_scale):
                 k.world_from_cam = np.asarray(T, dtype=np.float64)
                 kf = read_keyframe(k.path)
                 kf.depth_m = (kf.depth_m * np.float32(s)).astype(np.float32)
                 kf.cam_from_world = invert(k.world_from_cam)
                 write_scratch_keyframe(self.store, kf)
-        if self.refinement:
+        if applied:
             poses = {k.kf: k.world_from_cam for k in self.keyframes}
             for e in self.edges:
                 e["target_from_source"] = invert(poses[e["target"]]) @ poses[e["source"]]

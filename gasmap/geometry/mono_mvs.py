@@ -258,7 +258,8 @@ class MonoMVSPredictor(Predictor):
     # ------------------------------------------------------------------------------------------
     def refine_trajectory(self, frame_index, world_from_cam, K) -> TrajectoryRefinement | None:
         """Global bundle adjustment of a chained segment on every window's inlier matches
-        (:mod:`gasmap.geometry.mono.global_ba`); None when ``mono.global_ba`` is off or it cannot help."""
+        (:mod:`gasmap.geometry.mono.global_ba`); None when ``mono.global_ba`` is off or there is too little
+        to adjust; without poses (stats only) when the adjustment's result was rejected."""
         m = self.mono
         if not m.global_ba:
             return None

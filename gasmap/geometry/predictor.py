@@ -47,12 +47,13 @@ class WindowPrediction:
 class TrajectoryRefinement:
     """What :meth:`Predictor.refine_trajectory` returns for one segment of ``N`` keyframes.
 
-    ``world_from_cam``: N×4×4 refined poses in the engine's world frame and scale; ``depth_scale``: N
-    factors for each keyframe's stored depth (the local scale the refinement changed); ``stats``:
-    JSON-serialisable diagnostics."""
+    ``world_from_cam``: N×4×4 refined poses in the engine's world frame and scale, or None when the
+    refinement ran but its result was rejected (the chained poses are kept; ``stats`` still reports it);
+    ``depth_scale``: N factors for each keyframe's stored depth (the local scale the refinement changed);
+    ``stats``: JSON-serialisable diagnostics."""
 
-    world_from_cam: np.ndarray
-    depth_scale: np.ndarray
+    world_from_cam: np.ndarray | None
+    depth_scale: np.ndarray | None
     stats: dict[str, Any] = field(default_factory=dict)
 
 

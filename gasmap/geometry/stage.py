@@ -333,6 +333,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
             "icp_rejected": sum(1 for w in res.windows if w.icp_status == "rejected"),
             "segments": res.segments,
             **({"focal_check": focal_check} if focal_check else {}),
+            **({"global_refinement": res.refinement} if res.refinement else {}),
             "map_points": fused.map_points, "mesh_vertices": fused.mesh_vertices,
             "mesh_triangles": fused.mesh_triangles, "colmap_export": colmap_status,
             **{k: v for k, v in loop_info.items() if k != "loops"},

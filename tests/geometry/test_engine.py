@@ -302,6 +302,31 @@ def test_engine_applies_the_predictors_global_refinement(tmp_path):
     assert np.allclose(e["target_from_source"], invert(est[3]) @ est[2])
 
 
+class RejectingFake(FakeMonoPredictor):
+    """Fake whose global refinement ran but was rejected: statistics only, no poses."""
+
+    def refine_trajectory(self, frame_index, world_from_cam, K):
+        from gasmap.geometry.predictor import TrajectoryRefinement
+        return TrajectoryRefinement(None, None, {"accepted": False, "focal_estimate_px": 510.0,
+                                                 "focal_in_use_px": float(K[0, 0])})
+
+
+def test_engine_keeps_the_chain_but_reports_a_rejected_refinement(tmp_path):
+    frames, truth, K = _frames(6)
+    conf = GeometryConfig(conf_percentile=0.0, icp=False)
+    plain = TripletEngine(FakeMonoPredictor(truth, K), conf, tmp_path / "a", K).run(frames)
+    res = TripletEngine(RejectingFake(truth, K), conf, tmp_path / "b", K).run(frames)
+    assert plain.refinement == [] and plain.focal_check() == {}
+    assert np.allclose(np.stack([k.world_from_cam for k in res.keyframes]),
+                       np.stack([k.world_from_cam for k in plain.keyframes]))
+    assert res.refinement[0]["accepted"] is False and res.refinement[0]["segment"] == 0
+    # the focal estimate survives the rejection, so the stage can still refit K
+    assert res.focal_check()["focal_estimate_px"] == 510.0
+    assert res.refit_K(K, 0.015)[0, 0] == pytest.approx(510.0)
+    kf = read_keyframe(res.keyframes[3].path)
+    assert np.allclose(kf.cam_from_world, invert(res.keyframes[3].world_from_cam))
+
+
 class NoisyRelocFake(FakeMonoPredictor):
     """2-frame windows come with depth whose per-pixel ratios are spread wide (scale unobservable)."""
 

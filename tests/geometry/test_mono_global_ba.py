@@ -135,3 +135,33 @@ def test_global_ba_estimates_the_focal_length_from_a_wrong_one():
     res = global_bundle_adjust(K, wfc, ids, _store(wfc, X, noise_px=0.2), estimate_focal=True)
     assert res.stats["focal_estimate_px"] == pytest.approx(500.0, rel=0.003)
     assert "focal_estimate_px" not in global_bundle_adjust(K, wfc, ids, _store(wfc, X, noise_px=0.2)).stats
+
+
+def test_global_ba_rejected_result_keeps_its_stats_and_focal_estimate(monkeypatch):
+    """When the fixed-K adjustment does not lower the reprojection error (here the solver's poses are
+    turned 1 degree on the way out), the chain is kept (no poses) but the stats and the focal estimate
+    of the focal-free pass stay: a wrong focal is one reason a fixed-K adjustment can fail."""
+    from gasmap.geometry import colmap
+    real = colmap.bundle_adjust
+
+    def spoiled(K_, cfw, *a, refine_focal_length=False, **kw):
+        res = real(K_, cfw, *a, refine_focal_length=refine_focal_length, **kw)
+        if refine_focal_length:
+            return res
+        turn = make_T(Rotation.from_euler("x", 1.0, degrees=True).as_matrix(), [0, 0, 0])
+        return res._replace(cam_from_world=np.stack([turn @ T for T in res.cam_from_world]))
+
+    monkeypatch.setattr(colmap, "bundle_adjust", spoiled)
+    rng = np.random.default_rng(3)
+    wfc = np.stack([make_T(Rotation.from_euler("y", 4.0 * i, degrees=True).as_matrix(), [0.25 * i, 0.02 * i, 0.0])
+                    for i in range(11)])
+    X = np.c_[rng.uniform(-3, 8, 1500), rng.uniform(-2.5, 2.5, 1500), rng.uniform(2, 9, 1500)]
+    res = global_bundle_adjust(K, wfc, [10 * i for i in range(len(wfc))], _store(wfc, X, noise_px=0.2),
+                               estimate_focal=True)
+    assert res is not None and res.world_from_cam is None and res.depth_scale is None
+    assert res.stats["accepted"] is False and "reprojection" in res.stats["rejected"]
+    assert res.stats["final_inlier_rmse_px"] > res.stats["chain_inlier_rmse_px"]
+    assert res.stats["focal_estimate_px"] == pytest.approx(500.0, rel=0.003)
+    monkeypatch.setattr(colmap, "bundle_adjust", real)
+    ok = global_bundle_adjust(K, wfc, [10 * i for i in range(len(wfc))], _store(wfc, X, noise_px=0.2))
+    assert ok.stats["accepted"] is True and ok.world_from_cam is not None

@@ -368,9 +368,9 @@ def _match_more_pairs(K, world_from_cam, frame_index, matches, *, max_gap, loop_
 
 @dataclass
 class GlobalBAResult:
-    world_from_cam: np.ndarray      # N×4×4, refined
-    depth_scale: np.ndarray         # N, factor for each keyframe's stored depth (1 = unchanged)
-    stats: dict
+    world_from_cam: np.ndarray | None   # N×4×4, refined; None when rejected (the chain is kept)
+    depth_scale: np.ndarray | None      # N, factor for each keyframe's stored depth (1 = unchanged)
+    stats: dict                         # diagnostics; ``accepted``, and ``rejected`` (why) when not
 
 
 def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index: list[int], matches: MatchStore,
@@ -390,8 +390,10 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     ``estimate_focal``: one more pass on the first pass's observations with the focal length free (one
     shared fx, fy at K's aspect ratio, principal point fixed); its value goes to
     ``stats["focal_estimate_px"]`` and nothing else (the poses come from the passes with K fixed).
-    Returns None when there is too little to adjust (fewer than 3 keyframes or 50 tracks) or the
-    adjustment does not lower the reprojection RMSE below the chained poses'."""
+    Returns None when there is too little to adjust (fewer than 3 keyframes or 50 tracks).  When the
+    solver's result is unusable or does not lower the reprojection RMSE below the chained poses', the
+    result has no poses (``world_from_cam`` None: keep the chain) but keeps its ``stats``, the focal
+    estimate among them (a focal far off is one reason a fixed-K adjustment can fail)."""
     from gasmap.geometry import colmap
 
     N = len(frame_index)
@@ -493,7 +495,8 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
                   "inlier_ratio": float(inl.mean()), "termination": res.stats["termination"]})
     if not (res.stats["usable"] and np.all(np.isfinite(res.cam_from_world))):
         log.warning("global BA not usable (%s): chained poses kept", res.stats["termination"])
-        return None
+        return GlobalBAResult(None, None, {**stats, "accepted": False,
+                                           "rejected": f"solver result not usable ({res.stats['termination']})"})
     # keep the chain unless the adjustment explains the same observations better (no other yardstick
     # exists without ground truth): RMSE over the final inliers, chained poses with their DLT points
     uv0, _ = project_observations(K, cfw, X_k, view_k, track_k)
@@ -504,7 +507,9 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     if not final_px < chain_px:
         log.warning("global BA did not lower the reprojection error (%.3f -> %.3f px): chained poses kept",
                     chain_px, final_px)
-        return None
+        return GlobalBAResult(None, None, {**stats, "accepted": False,
+                                           "rejected": "did not lower the inlier reprojection RMSE"})
+    stats["accepted"] = True
     # per-keyframe depth factor: point depth after / before, median over the keyframe's inlier tracks
     _, z_before = project_observations(K, cfw, X_k, view_k, track_k)
     _, z_after = project_observations(K, res.cam_from_world, res.points, view_k, track_k)
