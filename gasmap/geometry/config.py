@@ -99,6 +99,11 @@ class MonoConfig:
         "help": "a window starts from the pair (0, j) with most E inliers x min(1, parallax / this px)"})
     min_parallax_px: float = field(
         default=3.0, metadata={"help": "median rotation-compensated flow below this (px) = pure rotation -> failure"})
+    max_cycle_deg: float = field(default=5.0, metadata={
+        "help": "a window's pairwise rotations must close around each 3-cycle within this (deg), else the pose of "
+                "the pair in most broken cycles (among equals a non-consecutive one) is dropped and its matches "
+                "re-checked under the window's poses: a wrong E was 13-83 deg off on synthetic scenes, correct "
+                "windows close within 1.7 deg on SUN3D (4.9 on fragment-2 at stride 5); 0 = off"})
     min_texture: float = field(
         default=4.0, metadata={"help": "grey std (0..255) of a frame's gradients below this = textureless -> failure"})
     bundle_adjust: bool = field(default=True, metadata={"help": "bundle-adjust poses and points over the window"})

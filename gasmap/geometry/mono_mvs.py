@@ -50,7 +50,7 @@ from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
 from gasmap.geometry.mono.global_ba import MatchStore, global_bundle_adjust, match_more_pairs, project_observations
 from gasmap.geometry.mono.features import Features, get_matcher
 from gasmap.geometry.mono.relpose import (TooFewMatches, initial_pair, pnp_pose, pose_from_pair, relative_pose,
-                                          triangulate)
+                                          rotation_cycle_outliers, sampson_px, triangulate)
 from gasmap.geometry.mono.stereo import consistency_count, plane_sweep
 from gasmap.geometry.predictor import Predictor, TrajectoryRefinement, WindowPrediction
 
@@ -318,17 +318,51 @@ class MonoMVSPredictor(Predictor):
             rel[(i, j)] = r
             stats[f"{i}-{j}"] = {"matches": r.n_matches, "inliers": int(r.inliers.sum()),
                                  "parallax_px": round(r.parallax_px, 2)}
+        cycle_deg = 0.0
+        if m.max_cycle_deg > 0:   # a wrong essential matrix (repetitive texture) breaks the rotation cycles
+            dropped, cycle_deg = rotation_cycle_outliers(rel, m.max_cycle_deg)
+            for i, j in dropped:
+                del rel[(i, j)], inlier_pairs[(i, j)]
+                stats[f"{i}-{j}"]["dropped"] = f"rotation cycle {cycle_deg:.1f} deg"
+                log.info("mono_mvs: frames %s->%s dropped: the window's rotations close only within %.1f deg "
+                         "with it (> geometry.mono.max_cycle_deg)", frames[i].frame_id, frames[j].frame_id,
+                         cycle_deg)
         if too_few and not _joined_to_first(len(frames), list(rel)):
             raise too_few[0]
-        return inlier_pairs, rel, stats
+        return inlier_pairs, rel, stats, cycle_deg
 
     def _poses(self, frames, feats, pairs, K, refine_focal: bool):
         """Initial poses (E for view 0 and its best-conditioned partner, :func:`initial_pair`; PnP for
         the rest, or the scaled E pose of a registered neighbour where too few tracks reach a view),
-        tracks, BA.  Returns poses n×4×4, points P×3 (first camera frame), observations and info."""
+        tracks, BA.  Returns poses n×4×4, points P×3 (first camera frame), observations and info.
+
+        A pair dropped for breaking a rotation cycle (its essential matrix was wrong, not necessarily its
+        matches) gets its matches back where they fit the epipolar geometry of the window's solved poses
+        (Sampson distance under ``ransac_px``); with at least ``min_inliers`` of them the tracks are built
+        again and the window adjusted once more from those poses.  Synthetic seed 1, window 120-130-140:
+        the long pair's E was 17.8 deg off with 196 of 200 matches inliers."""
+        m = self.mono
+        inlier_pairs, rel, stats, cycle_deg = self._pair_geometry(frames, feats, pairs, K)
+        poses, X, obs, info = self._solve(frames, feats, inlier_pairs, rel, K, refine_focal)
+        again = False
+        for name in [k for k, v in stats.items() if "dropped" in v]:
+            i, j = (int(v) for v in name.split("-"))
+            idx = pairs[(i, j)]
+            T = poses[j] @ np.linalg.inv(poses[i])
+            ok = sampson_px(T[:3, :3], T[:3, 3], feats[i].xy[idx[:, 0]], feats[j].xy[idx[:, 1]], K) < m.ransac_px
+            stats[name]["reverified"] = int(ok.sum())
+            if ok.sum() >= m.min_inliers:
+                inlier_pairs[(i, j)] = idx[ok]
+                again = True
+        if again:
+            poses, X, obs, info = self._solve(frames, feats, inlier_pairs, rel, K, refine_focal, init=poses)
+        info.update({"pairs": stats, "rotation_cycle_deg": round(cycle_deg, 3)})
+        return poses, X, obs, info
+
+    def _solve(self, frames, feats, inlier_pairs, rel, K, refine_focal: bool, init=None):
+        """Tracks, poses (``init``, n×4×4, or registered from ``rel`` and PnP), points and the window BA."""
         m = self.mono
         n = len(frames)
-        inlier_pairs, rel, stats = self._pair_geometry(frames, feats, pairs, K)
         tracks = build_tracks(n, [len(f.xy) for f in feats], inlier_pairs)
         if tracks.n_tracks < m.min_inliers:
             raise TooFewMatches(f"window at {frames[0].frame_id}: only {tracks.n_tracks} feature tracks")
@@ -337,11 +371,16 @@ class MonoMVSPredictor(Predictor):
         P = tracks.n_tracks
         X = np.zeros((P, 3))
         have = np.zeros(P, bool)
-        poses = np.tile(np.eye(4), (n, 1, 1))
-        j0 = initial_pair(rel, m.init_parallax_px)
-        poses[j0] = rel[(0, j0)].cam_b_from_a
-        registered = [0, j0]
-        info_pose: list[str] = [] if j0 == 1 else [f"initial pair 0-{j0}"]
+        if init is not None:
+            poses = np.array(init, dtype=np.float64)
+            registered = list(range(n))
+            info_pose: list[str] = []
+        else:
+            poses = np.tile(np.eye(4), (n, 1, 1))
+            j0 = initial_pair(rel, m.init_parallax_px)
+            poses[j0] = rel[(0, j0)].cam_b_from_a
+            registered = [0, j0]
+            info_pose = [] if j0 == 1 else [f"initial pair 0-{j0}"]
 
         def pixel(track_ids, v):
             lut = np.full(P, -1, np.int64)
@@ -383,7 +422,7 @@ class MonoMVSPredictor(Predictor):
         remap[used] = np.arange(len(used))
         o_pt = remap[o_pt]
         X = X[used]
-        info = {"pairs": stats, "tracks": int(len(used)), "inlier_pairs": inlier_pairs}
+        info = {"tracks": int(len(used)), "inlier_pairs": inlier_pairs}
         if info_pose:
             info["pose_init"] = info_pose
         if len(X) > m.ba_max_points:

@@ -332,3 +332,74 @@ def test_joined_to_first():
     assert not _joined_to_first(3, [(1, 2)])          # view 0 in no pair
     assert not _joined_to_first(4, [(0, 1), (2, 3)])  # 2 and 3 not reached
     assert _joined_to_first(2, [(0, 1)])
+
+
+def _two_view(R, inliers=90, matches=100):
+    from gasmap.geometry.mono.relpose import TwoViewResult
+    return TwoViewResult(make_T(R, [1.0, 0.0, 0.0]), np.arange(matches) < inliers, 30.0, matches)
+
+
+def test_rotation_cycle_outliers_drops_the_pair_that_breaks_the_cycles():
+    from gasmap.geometry.mono.relpose import rotation_cycle_outliers
+    from scipy.spatial.transform import Rotation
+    wfc = [Rotation.from_euler("yx", [12.0 * v, 3.0 * v], degrees=True).as_matrix() for v in range(4)]
+
+    def rel(n, bad=None, turn=20.0, ratios=None):
+        out = {}
+        for i in range(n):
+            for j in range(i + 1, n):
+                R = wfc[j].T @ wfc[i]                      # cam j from cam i
+                if (i, j) == bad:
+                    R = Rotation.from_euler("z", turn, degrees=True).as_matrix() @ R
+                out[(i, j)] = _two_view(R, *(ratios or {}).get((i, j), (90, 100)))
+        return out
+
+    dropped, worst = rotation_cycle_outliers(rel(3), 2.0)
+    assert dropped == [] and worst < 1e-4
+    dropped, worst = rotation_cycle_outliers(rel(3, bad=(0, 2)), 2.0)
+    assert dropped == [(0, 2)] and worst == pytest.approx(20.0, abs=0.01)
+    # one cycle cannot tell which pair is wrong: the non-consecutive one goes, whatever the inlier ratios
+    assert rotation_cycle_outliers(rel(3, bad=(0, 1), ratios={(0, 1): (40, 100)}), 2.0)[0] == [(0, 2)]
+    assert rotation_cycle_outliers(rel(3, bad=(0, 2), turn=1.5), 2.0)[0] == []      # within the bound
+    # four views: the wrong consecutive pair is in two broken cycles, every other pair in at most one
+    dropped, _ = rotation_cycle_outliers(rel(4, bad=(1, 2)), 2.0)
+    assert dropped == [(1, 2)]
+    assert rotation_cycle_outliers({(0, 1): _two_view(np.eye(3))}, 2.0) == ([], 0.0)
+
+
+def test_window_drops_a_wrong_essential_matrix_and_reverifies_its_matches(shared_data, monkeypatch):
+    """SUN3D fragment-2 frames 3160/3170/3180 with the long pair's relative pose turned 20 degrees (as a
+    wrong essential matrix would be): the rotation cycle check drops that pose, its matches come back
+    under the window's poses, and the window stays close to the ground truth (measured 0.22 / 0.67 deg)."""
+    import gasmap.geometry.mono_mvs as mm
+    from gasmap.geometry.mono.relpose import TwoViewResult
+    fragment = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-2-rgbd-frames"
+    if not fragment.is_dir():
+        pytest.skip(f"{fragment} not found")
+    from scipy.spatial.transform import Rotation
+    frames, poses, _, K = _sun3d(fragment, [3160, 3170, 3180], size=(640, 480))
+    real = mm.relative_pose
+    turn = make_T(Rotation.from_euler("y", 20.0, degrees=True).as_matrix(), [0, 0, 0])
+
+    def spoiled(xa, xb, K_, *a, what="", **kw):
+        r = real(xa, xb, K_, *a, what=what, **kw)
+        if what == f"frames {frames[0].frame_id}->{frames[2].frame_id}":
+            r = TwoViewResult(turn @ r.cam_b_from_a, r.inliers, r.parallax_px, r.n_matches)
+        return r
+
+    monkeypatch.setattr(mm, "relative_pose", spoiled)
+    # init_parallax_px 200: the long pair (59 px of parallax, the others 26 and 31) starts the window
+    conf = dict(retry_features="none", init_parallax_px=200.0)
+    try:     # without the check the wrong pose starts the reconstruction
+        bad = _predictor(max_cycle_deg=0.0, **conf).predict(frames, K)
+        gt = invert(poses[2]) @ poses[0]
+        assert rotation_angle_deg(gt[:3, :3].T @ bad.cam_from_first[2][:3, :3]) > 5.0
+    except PredictorFailure:
+        pass     # measured: "views overlap only pairwise" (its tracks do not fit the third view)
+    out = _predictor(**conf).predict(frames, K)
+    long_pair = out.info["pairs"]["0-2"]
+    assert "rotation cycle" in long_pair["dropped"] and out.info["rotation_cycle_deg"] > 15
+    assert long_pair["reverified"] >= 0.8 * long_pair["inliers"]
+    for j in (1, 2):
+        gt = invert(poses[j]) @ poses[0]
+        assert rotation_angle_deg(gt[:3, :3].T @ out.cam_from_first[j][:3, :3]) < 1.5

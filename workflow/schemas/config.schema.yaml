@@ -272,6 +272,14 @@ properties:
             type: number
             description: median rotation-compensated flow below this (px) = pure rotation
               -> failure
+          max_cycle_deg:
+            type: number
+            description: 'a window''s pairwise rotations must close around each 3-cycle
+              within this (deg), else the pose of the pair in most broken cycles (among
+              equals a non-consecutive one) is dropped and its matches re-checked
+              under the window''s poses: a wrong E was 13-83 deg off on synthetic
+              scenes, correct windows close within 1.7 deg on SUN3D (4.9 on fragment-2
+              at stride 5); 0 = off'
           min_texture:
             type: number
             description: grey std (0..255) of a frame's gradients below this = textureless

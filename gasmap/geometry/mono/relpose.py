@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from gasmap.core.camera import project
-from gasmap.core.transforms import make_T, skew
+from gasmap.core.transforms import make_T, rotation_angle_deg, skew
 from gasmap.errors import PredictorFailure
 
 
@@ -322,6 +322,45 @@ def pose_from_pair(cam_a_from_first: np.ndarray, cam_b_from_a: np.ndarray, X: np
         raise TooFewMatches(f"{what}: scaled pair pose has {int(inl.sum())} of {len(X)} points within "
                             f"{ransac_px} px (< {min_inliers})")
     return make_T(R, s * t) @ cam_a_from_first, inl
+
+
+def rotation_cycle_outliers(rel: dict, max_deg: float) -> tuple[list[tuple[int, int]], float]:
+    """Pairs to drop so that every 3-cycle of the window's relative rotations closes within ``max_deg``.
+
+    ``rel``: ``{(i, j): TwoViewResult}`` (``cam_b_from_a``: view j from view i).  Around a triangle
+    i < j < k the rotations compose to ``R_ik⁻¹ R_jk R_ij = I`` when all three are right; one wrong
+    essential matrix breaks every cycle it is in.  While a cycle is broken one pair is dropped: the
+    one in the most broken cycles; among equals a non-consecutive one (the pairs (i, i+1) carry the
+    chain, a longer one only adds tracks; in a window of 3, whose one cycle cannot tell, it was the
+    wrong one in each of the 5 broken windows measured on synthetic seeds 1 and 2: a rotation 13-83 deg
+    off that absorbed the translation, 13-16 px of parallax where its two halves had 31-99 px, and its
+    inlier ratio the lowest in only 2 of the 5); then the lowest inlier ratio.  Returns ``(dropped pairs, largest cycle error in degrees
+    before any drop)`` (0.0 without a triangle)."""
+    rel = dict(rel)
+    dropped: list[tuple[int, int]] = []
+    worst = 0.0
+    while True:
+        views = sorted({v for p in rel for v in p})
+        broken: dict[tuple[int, int], int] = {}
+        for a, i in enumerate(views):
+            for b, j in enumerate(views[a + 1:], a + 1):
+                for k in views[b + 1:]:
+                    if (i, j) not in rel or (j, k) not in rel or (i, k) not in rel:
+                        continue
+                    R = (rel[(i, k)].cam_b_from_a[:3, :3].T @ rel[(j, k)].cam_b_from_a[:3, :3]
+                         @ rel[(i, j)].cam_b_from_a[:3, :3])
+                    err = rotation_angle_deg(R)
+                    if not dropped:
+                        worst = max(worst, err)
+                    if err > max_deg:
+                        for p in ((i, j), (j, k), (i, k)):
+                            broken[p] = broken.get(p, 0) + 1
+        if not broken:
+            return dropped, float(worst)
+        ratio = {p: float(rel[p].inliers.sum()) / max(rel[p].n_matches, 1) for p in broken}
+        p = max(broken, key=lambda q: (broken[q], q[1] - q[0] > 1, -ratio[q]))
+        dropped.append(p)
+        del rel[p]
 
 
 def initial_pair(rel: dict, init_parallax_px: float) -> int:
