@@ -319,7 +319,7 @@ class MonoMVSPredictor(Predictor):
             stats[f"{i}-{j}"] = {"matches": r.n_matches, "inliers": int(r.inliers.sum()),
                                  "parallax_px": round(r.parallax_px, 2)}
         cycle_deg = 0.0
-        if m.max_cycle_deg > 0:   # a wrong essential matrix (repetitive texture) breaks the rotation cycles
+        if m.max_cycle_deg > 0:   # a wrong essential matrix breaks the window's rotation cycles
             dropped, cycle_deg = rotation_cycle_outliers(rel, m.max_cycle_deg)
             for i, j in dropped:
                 del rel[(i, j)], inlier_pairs[(i, j)]
@@ -355,7 +355,16 @@ class MonoMVSPredictor(Predictor):
                 inlier_pairs[(i, j)] = idx[ok]
                 again = True
         if again:
-            poses, X, obs, info = self._solve(frames, feats, inlier_pairs, rel, K, refine_focal, init=poses)
+            try:
+                redo = self._solve(frames, feats, inlier_pairs, rel, K, refine_focal, init=poses)
+            except PredictorFailure as exc:     # the window as solved without them stands
+                log.info("mono_mvs: window at %s adjusted again with the re-checked matches failed (%s)",
+                         frames[0].frame_id, exc)
+            else:
+                pose_init = info.get("pose_init")
+                poses, X, obs, info = redo
+                if pose_init:
+                    info["pose_init"] = pose_init
         info.update({"pairs": stats, "rotation_cycle_deg": round(cycle_deg, 3)})
         return poses, X, obs, info
 
