@@ -46,3 +46,8 @@ class PredictorFailure(GasmapError):
 
     The engine catches this, records it in the metrics and re-localises or starts a new segment.
     """
+
+
+class TooLittleMotion(PredictorFailure):
+    """A window failed because its frames are too close (pure rotation, too small a baseline): frames
+    between them (the engine's bridge keyframes) cannot help."""

@@ -18,7 +18,7 @@ import numpy as np
 
 from gasmap.core.camera import project
 from gasmap.core.transforms import make_T, rotation_angle_deg, skew
-from gasmap.errors import PredictorFailure
+from gasmap.errors import PredictorFailure, TooLittleMotion
 
 
 class TooFewMatches(PredictorFailure):
@@ -64,7 +64,7 @@ def _check_rotation_only(xa, xb, K, ransac_px: float, min_parallax_px: float, wh
         return
     par = float(np.median(rotation_compensated_flow(xa, xb, K, K, R)))
     if par < min_parallax_px:
-        raise PredictorFailure(f"{what}: pure rotation or too small baseline (median parallax {par:.2f} px "
+        raise TooLittleMotion(f"{what}: pure rotation or too small baseline (median parallax {par:.2f} px "
                                f"< {min_parallax_px} px after removing the best rotation)")
 
 
@@ -230,14 +230,14 @@ def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: f
         raise TooFewMatches(f"{what}: too few matches ({n} < {min_matches}; textureless or no overlap)")
     flow = np.linalg.norm(xb - xa, axis=1)
     if np.median(flow) < 0.25 * min_parallax_px:
-        raise PredictorFailure(f"{what}: zero baseline (median flow {np.median(flow):.2f} px; identical frames?)")
+        raise TooLittleMotion(f"{what}: zero baseline (median flow {np.median(flow):.2f} px; identical frames?)")
     _check_rotation_only(xa, xb, K, ransac_px, min_parallax_px, what)
     R, t, inl = _essential_pose(xa, xb, K, ransac_px, what)
     if int(inl.sum()) < min_inliers:
         raise TooFewMatches(f"{what}: too few essential-matrix inliers ({int(inl.sum())} of {n} < {min_inliers})")
     par = float(np.median(rotation_compensated_flow(xa[inl], xb[inl], K, K, R)))
     if par < min_parallax_px:
-        raise PredictorFailure(f"{what}: pure rotation or too small baseline (median parallax {par:.2f} px "
+        raise TooLittleMotion(f"{what}: pure rotation or too small baseline (median parallax {par:.2f} px "
                                f"< {min_parallax_px} px)")
     return TwoViewResult(make_T(R, t.ravel()), inl, par, n)
 
