@@ -287,7 +287,8 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
             if len(win) == n:
                 windows.append({"first": win[0].index, "frames": [f.index for f in win], "failure": str(exc)})
             raise
-        if len(win) == n:     # the engine's 2-frame re-localisation windows are not scored
+        # the engine's 2-frame re-localisation windows and windows with bridge keyframes are not scored
+        if len(win) == n and all(f.index in pos for f in win):
             evaluate(win, out, time.perf_counter() - t0, {k: pred.seconds[k] - before[k] for k in pred.seconds})
         return out
 
@@ -317,10 +318,14 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
 
         chained: dict = {}
 
+        def fetch(i):       # bridge keyframes (geometry.bridge_depth): colour only, as the keyframes
+            return dataclasses.replace(seq[i], depth_m=None) if 0 <= i < len(seq) else None
+
         with tempfile.TemporaryDirectory(prefix="bench_mono_") as tmp:
             t0 = time.perf_counter()
             try:
-                res = TripletEngine(Scored(), conf, Path(tmp), K_color).run(iter(frames), total=len(frames))
+                res = TripletEngine(Scored(), conf, Path(tmp), K_color, fetch=fetch).run(iter(frames),
+                                                                         total=len(frames))
                 focal_check = res.focal_check()
                 K_refit = res.refit_K(K_color, conf.mono.refit_focal_rel) if not res.metric else None
                 if K_refit is not None:     # as the geometry stage does: the sequence again with that focal
@@ -330,14 +335,16 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
                     windows.clear()
                     chained.clear()
                     focal_check["refit_focal_px"] = float(K_refit[0, 0])
-                    res = TripletEngine(Scored(), conf, Path(tmp) / "refit", K_refit).run(iter(frames),
-                                                                                          total=len(frames))
+                    res = TripletEngine(Scored(), conf, Path(tmp) / "refit", K_refit,
+                                        fetch=fetch).run(iter(frames), total=len(frames))
                 placed = {k.frame_index: k.world_from_cam for k in res.keyframes}
                 engine_poses.update(placed)
                 keep = [i for i, f in enumerate(frames) if f.index in placed]
                 est = np.stack([placed[frames[i].index] for i in keep])
                 engine = {**sim3_ate(est, gt_T[keep]), "placed": len(keep), "segments": res.segments,
                           "failures": res.failures, "seconds": time.perf_counter() - t0,
+                          # scored on the listed keyframes only (pycolmap's), not on these
+                          "bridge_keyframes": [w.new_frame for w in res.windows if w.status == "bridge"],
                           "window_failures": [w.failure for w in res.windows if w.failure][:5],
                           "refinement": res.refinement, "focal_check": focal_check}
                 if res.refinement:

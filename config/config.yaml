@@ -155,6 +155,7 @@ geometry:
   icp_max_correction_m: 0.1  # ICP refinement moving the predicted pose further than this is rejected (divergence)
   icp_max_correction_deg: 5.0  # ICP refinement rotating the predicted pose more than this is rejected (divergence)
   icp_min_improvement: 0.1  # ICP refinement is accepted only when it lowers the truncated squared residual (inliers: their distance, outliers: the correspondence radius) by at least this fraction of its value at the predicted pose
+  bridge_depth: 2  # after a failed window, first place frames of the video between the last keyframe and the new one (their middle, bisected up to this many times: at most 2^d - 1 extra keyframes) when the stage can load them; they join the outputs as keyframes (status bridge in windows.csv). Three keyframes that overlap only pairwise leave the window scale unobservable (synthetic seed 0, 130-140-150: the motion prior's scale was 3.4 % off); 0 = off
   relocalise_keyframes: 4  # after a failed window, try to re-localise the new keyframe against this many recent keyframes before starting a new segment
   scale_min_pixels: 500  # non-metric predictors: shared-frame pixels with valid depth needed to estimate a window's scale
   scale_source: auto  # non-metric predictors: per-window scale from the shared frames' depth ratio (confident pixels valid in both), from the ratio of the shared relative translation, or auto (translation ratio when the shared baseline is long enough and agrees with the depth ratio, else the depth ratio)

@@ -787,7 +787,12 @@ def run(spec, frames_csv: str | Path, geometry_dir: str | Path, out: str | Path,
             write_json(tmp_out / "metrics.json", {"colmap_skipped": True})
         return out
     rows = read_frames_csv(frames_csv)
-    frame_ids = {r["index"]: r["frame_id"] for r in rows}
+    listed = {r["index"] for r in rows}
+    # bridge keyframes: frames the geometry stage placed between listed ones (windows.csv says which)
+    wcsv = geometry_dir / "windows.csv"
+    if wcsv.is_file():
+        from gasmap.geometry.engine import read_windows_csv
+        listed |= {int(w["new_frame"]) for w in read_windows_csv(wcsv) if w["status"] == "bridge"}
     kf_paths = list_keyframes(geometry_dir / "keyframes")
     if not kf_paths:
         raise InputError("no keyframes (kf_*.npz)", geometry_dir / "keyframes", fix="re-run the geometry stage")
@@ -797,12 +802,13 @@ def run(spec, frames_csv: str | Path, geometry_dir: str | Path, out: str | Path,
     with staged_dir(out) as tmp_out, tempfile.TemporaryDirectory(prefix="gasmap_colmap_") as work:
         work = Path(work)
         picked = _pick_images(len(kf_paths), cconf.max_images)
-        image_paths, frame_index, ours, Ks, sizes = [], [], [], [], set()
+        image_paths, frame_index, frame_ids, ours, Ks, sizes = [], [], [], [], [], set()
         for j in picked:
             kf = read_keyframe(kf_paths[j])
-            if kf.frame_index not in frame_ids:
+            if kf.frame_index not in listed:
                 raise InputError(f"keyframe {kf_paths[j].name} is frame {kf.frame_index}, which {Path(frames_csv).name} "
-                                 "does not list", frames_csv, fix="re-run the geometry stage after subsample")
+                                 "does not list (nor windows.csv as a bridge keyframe)", frames_csv,
+                                 fix="re-run the geometry stage after subsample")
             if kf.frame_index not in traj_by_index:
                 raise InputError(f"keyframe {kf_paths[j].name} (frame {kf.frame_index}) has no pose in "
                                  "cam_from_world.npz", geometry_dir, fix="re-run the geometry stage")
@@ -812,6 +818,7 @@ def run(spec, frames_csv: str | Path, geometry_dir: str | Path, out: str | Path,
                 raise InputError("cannot write the keyframe image for pycolmap", path)
             image_paths.append(path)
             frame_index.append(kf.frame_index)
+            frame_ids.append(kf.frame_id)
             ours.append(traj_by_index[kf.frame_index])
             Ks.append(np.asarray(kf.K, dtype=np.float64))
             sizes.add(kf.color.shape[:2])
@@ -888,8 +895,8 @@ def run(spec, frames_csv: str | Path, geometry_dir: str | Path, out: str | Path,
                 shutil.copyfile(f, sfm_dir / f.name)
             (sfm_dir / "image_names.csv").write_text(
                 "sfm_name,frame_index,frame_id,registered\n" + "".join(
-                    f"{name},{fi},{frame_ids[int(fi)]},{int(r)}\n"
-                    for name, fi, r in zip(stats["image_names"], frame_index, reg)))
+                    f"{name},{fi},{fid},{int(r)}\n"
+                    for name, fi, fid, r in zip(stats["image_names"], frame_index, frame_ids, reg)))
         write_json(tmp_out / "metrics.json", metrics)
         write_json(tmp_out / "config.json", {"geometry": {"colmap": to_dict(cconf)}})
         log.info("colmap check: %d/%d keyframes registered, agreement ATE %.4f, pycolmap ATE vs GT %.4f",

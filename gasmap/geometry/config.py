@@ -309,6 +309,12 @@ class GeometryConfig:
         "help": "ICP refinement is accepted only when it lowers the truncated squared residual (inliers: their "
                 "distance, outliers: the correspondence radius) by at least this fraction of its value at the "
                 "predicted pose"})
+    bridge_depth: int = field(default=2, metadata={
+        "help": "after a failed window, first place frames of the video between the last keyframe and the new "
+                "one (their middle, bisected up to this many times: at most 2^d - 1 extra keyframes) when the "
+                "stage can load them; they join the outputs as keyframes (status bridge in windows.csv). "
+                "Three keyframes that overlap only pairwise leave the window scale unobservable (synthetic "
+                "seed 0, 130-140-150: the motion prior's scale was 3.4 % off); 0 = off"})
     relocalise_keyframes: int = field(default=4, metadata={
         "help": "after a failed window, try to re-localise the new keyframe against this many recent keyframes "
                 "before starting a new segment"})

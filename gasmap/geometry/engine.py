@@ -62,8 +62,15 @@ What we do (and where we differ)
   (:mod:`gasmap.geometry.fusion`), instead of stacking every window's point cloud.
 - **Loop closure** (:mod:`gasmap.geometry.loop`) is our own: appearance + proximity candidates, feature
   RANSAC + ICP verification, Open3D pose-graph optimisation.
-- **Failures.**  A window that fails (``PredictorFailure``, no depth, no scale, ICP divergence) is recorded
-  and the new keyframe is **re-localised** against each of the last ``geometry.relocalise_keyframes``
+- **Failures.**  A window that fails (``PredictorFailure``, no depth, no scale, ICP divergence) is recorded.
+  When the stage can load frames of the video (``fetch``) and the failure is not one of too little motion
+  (``TooLittleMotion``), **bridge keyframes** come first: the frame midway between the last keyframe and
+  the new one is placed in a window of its own, then the new keyframe in a window with it, bisecting
+  again where either still fails (``geometry.bridge_depth`` levels; status ``bridge`` / ``bridged`` in
+  ``windows.csv``).  Three keyframes whose views overlap only pairwise (a close occluder sweeping past)
+  leave the window's scale unobservable from keyframes alone; a frame between them restores the
+  3-view tracks (synthetic seed 0, 130-140-150: Sim(3) ATE 1.16 -> 0.29 cm, no more 3.4 % scale jump).
+  Otherwise the new keyframe is **re-localised** against each of the last ``geometry.relocalise_keyframes``
   keyframes (a 2-frame window).  A keyframe that cannot be placed at all is **dropped** (never given a
   guessed pose).  After ``relocalise_keyframes`` consecutive drops tracking is lost and a **new segment**
   starts at the next keyframe; its pose continues from the last pose of the previous segment and is marked
@@ -90,7 +97,7 @@ from scipy.spatial.transform import Rotation
 from gasmap.core.camera import backproject
 from gasmap.core.transforms import invert, make_T, rotation_angle_deg
 from gasmap.datasets.base import Frame
-from gasmap.errors import InputError, PredictorFailure
+from gasmap.errors import InputError, PredictorFailure, TooLittleMotion
 from gasmap.geometry.predictor import Predictor, WindowPrediction
 from gasmap.io import Keyframe, atomic_path, write_keyframe
 
@@ -317,7 +324,7 @@ class WindowRecord:
     frames: str                     # sequence indices of the window, '-'-joined
     new_frame: int
     kf: int                         # keyframe id given to the new frame (-1 = dropped)
-    status: str                     # ok | relocalised | dropped | segment_start | init
+    status: str                     # ok | bridge | bridged | relocalised | dropped | segment_start | init
     segment: int
     scale: float = 1.0
     scale_method: str = ""
@@ -409,10 +416,13 @@ class TripletEngine:
 
     ``predictor``: any :class:`Predictor`; ``conf``: GeometryConfig; ``K``: known 3×3 intrinsics or None;
     ``store``: the keyframe folder (``keyframes/``); ``on_keyframe(frame, rec, depth_world, K)``: called for
-    each placed keyframe (loop-closure descriptors).
+    each placed keyframe (loop-closure descriptors); ``fetch(index)``: the sequence's frame ``index`` (or
+    None), for bridge keyframes (``geometry.bridge_depth``); without it a failed window goes straight to
+    re-localisation.
     """
 
-    def __init__(self, predictor: Predictor, conf, store: Path, K: np.ndarray | None = None, on_keyframe=None):
+    def __init__(self, predictor: Predictor, conf, store: Path, K: np.ndarray | None = None, on_keyframe=None,
+                 fetch=None):
         if conf.window < 2:
             raise InputError(f"geometry.window must be >= 2, got {conf.window}")
         self.predictor = predictor
@@ -420,6 +430,7 @@ class TripletEngine:
         self.store = Path(store)
         self.K = None if K is None else np.asarray(K, dtype=np.float64)
         self.on_keyframe = on_keyframe
+        self.fetch = fetch
         self.live: deque[_Live] = deque(maxlen=max(conf.window - 1, conf.relocalise_keyframes, 1))
         self.keyframes: list[KeyframeRecord] = []
         self.windows: list[WindowRecord] = []
@@ -683,15 +694,70 @@ class TripletEngine:
         self.windows.append(rec)
         self.dropped_in_a_row = 0
 
-    def _step(self, frame: Frame, n_win: int) -> None:
+    def _window(self, frame: Frame, n_win: int, status: str):
+        """``frame`` in a full window after the live keyframes: ``(record, placed, None)``, or
+        ``(record, None, the PredictorFailure)``."""
         known = list(self.live)[-(self.conf.window - 1):]
         frames = [lv.frame for lv in known] + [frame]
-        ids = "-".join(str(f.index) for f in frames)
-        rec = WindowRecord(n_win, ids, frame.index, -1, "ok", self.segment)
+        rec = WindowRecord(n_win, "-".join(str(f.index) for f in frames), frame.index, -1, status, self.segment)
         try:
-            placed = self._place(frames, known, rec)
+            return rec, self._place(frames, known, rec), None
         except PredictorFailure as exc:
             rec.failure = str(exc)
+            return rec, None, exc
+
+    def _keep(self, rec: WindowRecord, placed: list, known: list[_Live]) -> None:
+        (frame_, T, depth, conf, K), = placed
+        self._store(frame_, T, depth, conf, K, known)
+        rec.kf = self.keyframes[-1].kf
+        self.windows.append(rec)
+        self.dropped_in_a_row = 0
+
+    def _place_new(self, frame: Frame, n_win: int, status: str) -> PredictorFailure | None:
+        """``frame`` in a full window after the live keyframes, stored when it succeeds (returns None);
+        else returns the failure."""
+        known = list(self.live)[-(self.conf.window - 1):]
+        rec, placed, exc = self._window(frame, n_win, status)
+        if placed is not None:
+            self._keep(rec, placed, known)
+        return exc
+
+    def _bridge(self, frame: Frame, n_win: int, depth: int, bridges: list[int], status: str = "bridged") -> bool:
+        """Place ``frame`` through frames of the video between it and the last keyframe: their middle
+        first (itself through its own middles when it fails too, ``depth`` levels in all), then ``frame``
+        in a window with it.  Bridge keyframes that were placed stay, even when ``frame`` still fails.
+        Returns whether ``frame`` was placed; ``bridges`` collects the frames inserted."""
+        if depth <= 0 or self.fetch is None or not self.live:
+            return False
+        a = self.live[-1].frame.index
+        if frame.index - a < 2:
+            return False
+        mid = self.fetch((a + frame.index) // 2)
+        if mid is None:
+            return False
+        exc = self._place_new(mid, n_win, "bridge")
+        if exc is not None and (isinstance(exc, TooLittleMotion)
+                                or not self._bridge(mid, n_win, depth - 1, bridges, "bridge")):
+            return False
+        bridges.append(mid.index)
+        exc = self._place_new(frame, n_win, status)
+        return exc is None or (not isinstance(exc, TooLittleMotion)
+                               and self._bridge(frame, n_win, depth - 1, bridges, status))
+
+    def _step(self, frame: Frame, n_win: int) -> None:
+        known = list(self.live)[-(self.conf.window - 1):]
+        rec, placed, exc = self._window(frame, n_win, "ok")
+        if placed is None:
+            bridges: list[int] = []
+            # frames in between cannot help frames that are too close already
+            if not isinstance(exc, TooLittleMotion) and self._bridge(frame, n_win, self.conf.bridge_depth, bridges):
+                # the frame's own record (the last one): its first failure, and what placed it
+                self.windows[-1].failure = f"{rec.failure}; placed after bridge keyframe(s) {sorted(bridges)}"
+                log.info("window %d: frame %s placed after bridge keyframe(s) %s", n_win, frame.frame_id,
+                         sorted(bridges))
+                return
+            if bridges:      # bridges were placed, the frame still is not
+                rec.failure += f"; bridge keyframe(s) {sorted(bridges)} placed, the frame still fails"
             placed = self._relocalise(frame, rec)
             if placed is None:
                 rec.status = "dropped"
@@ -707,11 +773,7 @@ class TripletEngine:
                 return
             rec.status = "relocalised"
             known = [placed.pop(0)]
-        (frame_, T, depth, conf, K), = placed
-        self._store(frame_, T, depth, conf, K, known)
-        rec.kf = self.keyframes[-1].kf
-        self.windows.append(rec)
-        self.dropped_in_a_row = 0
+        self._keep(rec, placed, known)
 
     def _relocalise(self, frame: Frame, rec: WindowRecord):
         """Try 2-frame windows ``[recent keyframe, frame]``, most recent first."""

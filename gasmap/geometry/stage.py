@@ -255,7 +255,10 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
                            engine.edges[sent[0]:], views[-1])
                 sent[0] = len(engine.edges)
 
-        engine = TripletEngine(predictor, conf, work / "keyframes", K, on_keyframe=on_keyframe)
+        def fetch(i):     # frames between keyframes, for bridge keyframes (geometry.bridge_depth)
+            return seq[i] if 0 <= i < len(seq) else None
+
+        engine = TripletEngine(predictor, conf, work / "keyframes", K, on_keyframe=on_keyframe, fetch=fetch)
         with timed("frontend", seconds, cpu):
             res = engine.run((seq.load(i) for i in infos), total=len(infos))
         # up-to-scale predictors estimate the focal length in their global refinement (mono_mvs on long
@@ -270,7 +273,8 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
             views.clear()
             shutil.rmtree(work / "keyframes", ignore_errors=True)
             predictor = get_predictor(name, conf)
-            engine = TripletEngine(predictor, conf, work / "keyframes", K_refit, on_keyframe=on_keyframe)
+            engine = TripletEngine(predictor, conf, work / "keyframes", K_refit, on_keyframe=on_keyframe,
+                                   fetch=fetch)
             with timed("frontend_refit", seconds, cpu):
                 res = engine.run((seq.load(i) for i in infos), total=len(infos))
             K = K_refit
@@ -330,6 +334,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
             "failures": res.failures,
             "dropped": sum(1 for w in res.windows if w.status == "dropped"),
             "relocalised": sum(1 for w in res.windows if w.status == "relocalised"),
+            "bridge_keyframes": sum(1 for w in res.windows if w.status == "bridge"),
             "icp_rejected": sum(1 for w in res.windows if w.icp_status == "rejected"),
             "segments": res.segments,
             **({"focal_check": focal_check} if focal_check else {}),

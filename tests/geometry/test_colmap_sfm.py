@@ -227,3 +227,31 @@ def test_colmap_stage_missing_inputs_and_disabled(tmp_path):
     assert not (tmp_path / "out").exists()
     colmap.run(spec, frames, tmp_path / "geometry", tmp_path / "out", GeometryConfig(colmap_check=False))
     assert json.loads((tmp_path / "out" / "metrics.json").read_text()) == {"colmap_skipped": True}
+
+
+def test_colmap_stage_accepts_bridge_keyframes_that_windows_csv_lists(sun3d_fragment, sun3d_every5, tmp_path,
+                                                                      monkeypatch):
+    """A keyframe that frames.csv does not list is refused (stale geometry), unless the geometry stage's
+    windows.csv records it as a bridge keyframe (a frame it placed between listed ones)."""
+    from gasmap.geometry.engine import WindowRecord, write_windows_csv
+    from gasmap.scenes import SceneSpec
+    from gasmap.subsample import write_frames_csv
+
+    seq, infos = sun3d_every5
+    geo, _ = _geometry_dir(tmp_path, seq, infos[:4], np.eye(4))
+    frames = write_frames_csv(tmp_path / "listed.csv", [infos[0], infos[1], infos[3]])
+    spec = SceneSpec("sun3d_f2", str(sun3d_fragment), "sun3d")
+
+    class Reached(Exception):
+        pass
+
+    def stop(*a, **k):
+        raise Reached
+
+    monkeypatch.setattr(colmap, "run_sfm", stop)
+    with pytest.raises(InputError, match=f"frame {infos[2].index}, which listed.csv does not list"):
+        colmap.run(spec, frames, geo, tmp_path / "out", GeometryConfig())
+    write_windows_csv(geo / "windows.csv", [WindowRecord(2, f"{infos[0].index}-{infos[1].index}-{infos[2].index}",
+                                                         infos[2].index, 2, "bridge", 0)])
+    with pytest.raises(Reached):      # past the check, into pycolmap
+        colmap.run(spec, frames, geo, tmp_path / "out", GeometryConfig())

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from gasmap.core.camera import Intrinsics
 from gasmap.core.transforms import invert, make_T
 from gasmap.datasets.base import Frame, FrameInfo
-from gasmap.errors import InputError, PredictorFailure
+from gasmap.errors import InputError, PredictorFailure, TooLittleMotion
 from gasmap.geometry.config import GeometryConfig
 from gasmap.geometry.engine import (TripletEngine, chain, confidence_filter, estimate_scale, frame_cloud,
                                     mean_pose, read_windows_csv, refine_icp, truncated_cost, write_windows_csv)
@@ -325,6 +325,79 @@ def test_engine_keeps_the_chain_but_reports_a_rejected_refinement(tmp_path):
     assert res.refit_K(K, 0.015)[0, 0] == pytest.approx(510.0)
     kf = read_keyframe(res.keyframes[3].path)
     assert np.allclose(kf.cam_from_world, invert(res.keyframes[3].world_from_cam))
+
+
+class PairwiseOnlyFake(FakeMonoPredictor):
+    """Full windows holding both frames of a pair in ``apart`` fail (their views overlap only pairwise);
+    everything else is exact."""
+
+    def __init__(self, truth, K, apart):
+        super().__init__(truth, K)
+        self.apart = [set(p) for p in apart]
+
+    def predict(self, frames, K):
+        idx = {f.index for f in frames}
+        if len(frames) == 3 and any(p <= idx for p in self.apart):
+            raise PredictorFailure(f"views overlap only pairwise in {sorted(idx)}")
+        return super().predict(frames, K)
+
+
+def _exact_up_to_scale(res, truth):
+    est = {k.frame_index: k.world_from_cam for k in res.keyframes}
+    first = min(est)
+    s0 = None
+    for i, T in sorted(est.items()):
+        g = invert(truth[first]) @ truth[i]
+        if i != first:
+            s0 = s0 or np.linalg.norm(T[:3, 3]) / np.linalg.norm(g[:3, 3])
+            assert np.allclose(T[:3, :3], g[:3, :3], atol=1e-5) and np.allclose(T[:3, 3], s0 * g[:3, 3], atol=1e-4)
+
+
+def test_engine_bridges_a_failed_window_with_frames_between_keyframes(tmp_path):
+    """Keyframes every 4th frame of a 17-frame video; windows holding frames 4 and 12, or 8 and 12, fail.
+    With the video at hand the engine places frame 10 (the middle of 8 and 12), then 11 (the middle of
+    10 and 12, as [8, 10, 12] still fails), then 12 in the window [10, 11, 12]; without it, frame 12 is
+    re-localised by a 2-frame window."""
+    video, truth, K = _frames(17)
+    keys = video[::4]
+    conf = GeometryConfig(conf_percentile=0.0, icp=False)
+    pred = PairwiseOnlyFake(truth, K, apart=[(4, 12), (8, 12)])
+    res = TripletEngine(pred, conf, tmp_path / "a", K, fetch=lambda i: video[i]).run(keys)
+    assert [k.frame_index for k in res.keyframes] == [0, 4, 8, 10, 11, 12, 16]
+    status = {w.new_frame: w.status for w in res.windows}
+    assert status[10] == status[11] == "bridge" and status[12] == "bridged" and status[16] == "ok"
+    w12 = next(w for w in res.windows if w.new_frame == 12)
+    assert w12.frames == "10-11-12" and "overlap only pairwise" in w12.failure and "[10, 11]" in w12.failure
+    assert res.failures == 1 and res.segments == 1
+    _exact_up_to_scale(res, truth)
+    # one level of bisection is not enough here: 10 is placed, 12 is re-localised against the keyframes
+    res1 = TripletEngine(PairwiseOnlyFake(truth, K, apart=[(4, 12), (8, 12)]),
+                         GeometryConfig(conf_percentile=0.0, icp=False, bridge_depth=1), tmp_path / "b", K,
+                         fetch=lambda i: video[i]).run(keys)
+    assert [k.frame_index for k in res1.keyframes] == [0, 4, 8, 10, 12, 16]
+    w12 = next(w for w in res1.windows if w.new_frame == 12)
+    assert w12.status == "relocalised" and "bridge keyframe(s) [10] placed, the frame still fails" in w12.failure
+    _exact_up_to_scale(res1, truth)
+    # without the video (or with bridge_depth 0) the keyframes are all there is
+    for fetch, depth in ((None, 2), (lambda i: video[i], 0), (lambda i: None, 2)):
+        res0 = TripletEngine(PairwiseOnlyFake(truth, K, apart=[(4, 12), (8, 12)]),
+                             GeometryConfig(conf_percentile=0.0, icp=False, bridge_depth=depth), tmp_path / "c", K,
+                             fetch=fetch).run(keys)
+        assert [k.frame_index for k in res0.keyframes] == [0, 4, 8, 12, 16]
+        assert {w.new_frame: w.status for w in res0.windows}[12] == "relocalised"
+    # frames that are too close already are not bridged: frames between them cannot help
+
+    class TooClose(PairwiseOnlyFake):
+        def predict(self, frames, K):
+            try:
+                return super().predict(frames, K)
+            except PredictorFailure as exc:
+                raise TooLittleMotion(str(exc)) from None
+
+    fetched = []
+    res2 = TripletEngine(TooClose(truth, K, apart=[(4, 12), (8, 12)]), conf, tmp_path / "d", K,
+                         fetch=lambda i: fetched.append(i) or video[i]).run(keys)
+    assert fetched == [] and {w.new_frame: w.status for w in res2.windows}[12] == "relocalised"
 
 
 class NoisyRelocFake(FakeMonoPredictor):
