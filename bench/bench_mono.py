@@ -278,11 +278,11 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
         log.info("window %s: %.2f s, rot %s deg, tdir %s deg", rec["frames"], seconds,
                  np.round(rot, 2).tolist(), np.round(tdir, 1).tolist())
 
-    def timed_predict(win, K_):
+    def timed_predict(win, K_, **kw):
         before = dict(pred.seconds)
         t0 = time.perf_counter()
         try:
-            out = pred.predict(win, K_)
+            out = pred.predict(win, K_, **kw)
         except PredictorFailure as exc:
             if len(win) == n:
                 windows.append({"first": win[0].index, "frames": [f.index for f in win], "failure": str(exc)})
@@ -309,8 +309,8 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
             def __init__(self):  # noqa: D401 - a thin proxy, shares the predictor's state
                 self.__dict__ = pred.__dict__
 
-            def predict(self, win, K_):
-                return timed_predict(list(win), K_)
+            def predict(self, win, K_, **kw):
+                return timed_predict(list(win), K_, **kw)
 
             def refine_trajectory(self, frame_index, world_from_cam, K_):   # the chain before refinement
                 chained.update(zip(frame_index, np.array(world_from_cam)))

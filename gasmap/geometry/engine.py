@@ -442,10 +442,15 @@ class TripletEngine:
         self.metric = bool(getattr(predictor, "metric", True))
 
     # --- placement ------------------------------------------------------------------------------
-    def _predict(self, frames: list[Frame]) -> tuple[WindowPrediction, float]:
+    def _predict(self, frames: list[Frame], known: list[_Live]) -> tuple[WindowPrediction, float]:
         t0 = time.perf_counter()
         try:
-            pred = self.predictor.predict(frames, self.K)
+            if getattr(self.predictor, "uses_known_poses", False) and len(known) >= 2:
+                first = known[0].rec.world_from_cam
+                pred = self.predictor.predict(frames, self.K,
+                                              known=np.stack([invert(lv.rec.world_from_cam) @ first for lv in known]))
+            else:
+                pred = self.predictor.predict(frames, self.K)
         finally:
             dt = time.perf_counter() - t0
             self.seconds["predict"] += dt
@@ -467,7 +472,7 @@ class TripletEngine:
 
         Returns ``[(frame, world_from_cam, depth_world, conf, K)]`` for the new frames.  Raises
         PredictorFailure on any failure (the caller re-localises)."""
-        pred, dt = self._predict(frames)
+        pred, dt = self._predict(frames, known)
         rec.predict_s += dt
         m = len(known)
         if m == 0:

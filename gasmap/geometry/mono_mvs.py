@@ -44,6 +44,7 @@ import cv2
 import numpy as np
 
 from gasmap.core.camera import Intrinsics
+from gasmap.core.transforms import rotation_angle_deg
 from gasmap.datasets.base import Frame
 from gasmap.errors import ConfigError, PredictorFailure
 from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
@@ -92,6 +93,7 @@ class MonoMVSPredictor(Predictor):
     name = "mono_mvs"
     metric = False
     needs_depth = False
+    uses_known_poses = True
 
     def __init__(self, conf):
         self.conf = conf
@@ -173,7 +175,12 @@ class MonoMVSPredictor(Predictor):
         return self._matches[key]
 
     # ------------------------------------------------------------------------------------------
-    def predict(self, frames: Sequence[Frame], K: np.ndarray | None) -> WindowPrediction:
+    def predict(self, frames: Sequence[Frame], K: np.ndarray | None, known: np.ndarray | None = None
+                ) -> WindowPrediction:
+        """The window's poses, depth and confidence.  ``known``: the engine's cam_from_first of the
+        window's first ``len(known)`` (already placed) frames, any scale.  A solution that turns them
+        more than ``geometry.shared_max_rotation_deg`` away (the engine would refuse it) is redone with
+        the next matcher (``mono.retry_features``); when that one does no better the first is returned."""
         m = self.mono
         n = len(frames)
         if n < 2:
@@ -195,6 +202,7 @@ class MonoMVSPredictor(Predictor):
             K, K_source = self._K_est, self._K_est_source
         t_feat = t_pose_total = 0.0
         retried = []
+        first_result = None     # a solution the known poses disagree with, if no other matcher does better
         for matcher in self.matchers():
             ta = time.perf_counter()
             feats = [self._feat(f, matcher) for f in frames]
@@ -218,9 +226,20 @@ class MonoMVSPredictor(Predictor):
             finally:
                 t_pose_total += time.perf_counter() - tb
                 self.seconds["pose"] += time.perf_counter() - tb
+            off = self._known_disagreement(poses, known)
+            if off > self.conf.shared_max_rotation_deg:
+                # matches on a repeated texture can make a coherent wrong cluster that wins RANSAC (synthetic
+                # seed 7, 128->140: 87 of 165 SIFT matches, against 68 right ones); another matcher may not
+                retried.append(f"{matcher.name}: the window turns its already placed frames {off:.2f} deg off "
+                               "the engine's poses")
+                log.info("mono_mvs: %s; trying the next matcher", retried[-1])
+                first_result = first_result or (matcher, feats, poses, points, obs, info)
+                continue
             break
         else:
-            raise PredictorFailure("; ".join(retried))
+            if first_result is None:
+                raise PredictorFailure("; ".join(retried))
+            matcher, feats, poses, points, obs, info = first_result     # the engine's own check decides
         info["features"] = matcher.name
         if m.global_ba:   # the window's inlier matches, for the global adjustment after chaining
             for (i, j), idx in info["inlier_pairs"].items():
@@ -330,6 +349,14 @@ class MonoMVSPredictor(Predictor):
         if too_few and not _joined_to_first(len(frames), list(rel)):
             raise too_few[0]
         return inlier_pairs, rel, stats, cycle_deg
+
+    @staticmethod
+    def _known_disagreement(poses: np.ndarray, known: np.ndarray | None) -> float:
+        """Largest rotation (deg) between the window's and the engine's (``known``) cam_from_first of the
+        already placed frames; 0 without two of them."""
+        if known is None or len(known) < 2:
+            return 0.0
+        return max(rotation_angle_deg(known[k][:3, :3].T @ poses[k][:3, :3]) for k in range(1, len(known)))
 
     def _poses(self, frames, feats, pairs, K, refine_focal: bool):
         """Initial poses (E for view 0 and its best-conditioned partner, :func:`initial_pair`; PnP for

@@ -67,6 +67,9 @@ class Predictor(abc.ABC):
     metric: bool = False
     #: True when the predictor needs sensor depth in the frames
     needs_depth: bool = False
+    #: True when ``predict`` takes ``known=``: the engine's stored poses of the window's already placed
+    #: frames (cam_from_first, world scale)
+    uses_known_poses: bool = False
 
     @abc.abstractmethod
     def predict(self, frames: Sequence[Frame], K: np.ndarray | None) -> WindowPrediction:

@@ -400,6 +400,29 @@ def test_engine_bridges_a_failed_window_with_frames_between_keyframes(tmp_path):
     assert fetched == [] and {w.new_frame: w.status for w in res2.windows}[12] == "relocalised"
 
 
+class KnownPosesFake(FakeMonoPredictor):
+    """Records the engine's poses of the already placed frames that it is given."""
+
+    uses_known_poses = True
+
+    def predict(self, frames, K, known=None):
+        self.known = getattr(self, "known", []) + [([f.index for f in frames], known)]
+        return super().predict(frames, K)
+
+
+def test_engine_gives_the_predictor_its_poses_of_the_shared_frames(tmp_path):
+    frames, truth, K = _frames(6)
+    pred = KnownPosesFake(truth, K)
+    TripletEngine(pred, GeometryConfig(conf_percentile=0.0, icp=False), tmp_path / "kf", K).run(frames)
+    assert pred.known[0] == ([0, 1, 2], None)           # the first window has nothing placed yet
+    idx, known = pred.known[2]
+    assert idx == [2, 3, 4] and known.shape == (2, 4, 4) and np.allclose(known[0], np.eye(4))
+    gt = invert(truth[3]) @ truth[2]                      # cam 3 from cam 2, up to the chain's scale
+    assert np.allclose(known[1][:3, :3], gt[:3, :3], atol=1e-6)
+    t = known[1][:3, 3]
+    assert np.allclose(t / np.linalg.norm(t), gt[:3, 3] / np.linalg.norm(gt[:3, 3]), atol=1e-6)
+
+
 class NoisyRelocFake(FakeMonoPredictor):
     """2-frame windows come with depth whose per-pixel ratios are spread wide (scale unobservable)."""
 
