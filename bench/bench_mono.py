@@ -271,8 +271,8 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
             rec["depth_median_scaled"] = [depth_metrics(out.depth_m[j], gd[j], None) for j in range(len(win))]
             rec["depth_window_scaled"] = [depth_metrics(out.depth_m[j], gd[j], s_win) for j in range(len(win))]
             rec["window_scale"] = s_win
-        rec["info"] = {k: out.info[k] for k in ("pairs", "rotation_cycle_deg", "ba_rms_px", "points", "features", "K_source")
-                       if k in out.info}
+        rec["info"] = {k: out.info[k] for k in ("pairs", "rotation_cycle_deg", "ba_rms_px", "points", "features",
+                                                "K_source") if k in out.info}
         rec["cam_from_first"] = out.cam_from_first.tolist()
         windows.append(rec)
         log.info("window %s: %.2f s, rot %s deg, tdir %s deg", rec["frames"], seconds,

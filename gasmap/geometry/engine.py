@@ -98,7 +98,7 @@ from gasmap.core.camera import backproject
 from gasmap.core.transforms import invert, make_T, rotation_angle_deg
 from gasmap.datasets.base import Frame
 from gasmap.errors import InputError, PredictorFailure, TooLittleMotion
-from gasmap.geometry.predictor import Predictor, WindowPrediction
+from gasmap.geometry.predictor import Predictor, WindowPrediction, known_rotation_error_deg
 from gasmap.io import Keyframe, atomic_path, write_keyframe
 
 log = logging.getLogger(__name__)
@@ -442,13 +442,17 @@ class TripletEngine:
         self.metric = bool(getattr(predictor, "metric", True))
 
     # --- placement ------------------------------------------------------------------------------
+    @staticmethod
+    def _known_poses(known: list[_Live]) -> np.ndarray:
+        """cam_from_first of the window's already placed frames, from their stored poses."""
+        first = known[0].rec.world_from_cam
+        return np.stack([invert(lv.rec.world_from_cam) @ first for lv in known])
+
     def _predict(self, frames: list[Frame], known: list[_Live]) -> tuple[WindowPrediction, float]:
         t0 = time.perf_counter()
         try:
             if getattr(self.predictor, "uses_known_poses", False) and len(known) >= 2:
-                first = known[0].rec.world_from_cam
-                pred = self.predictor.predict(frames, self.K,
-                                              known=np.stack([invert(lv.rec.world_from_cam) @ first for lv in known]))
+                pred = self.predictor.predict(frames, self.K, known=self._known_poses(known))
             else:
                 pred = self.predictor.predict(frames, self.K)
         finally:
@@ -504,11 +508,7 @@ class TripletEngine:
                 rec.scale_depth, rec.scale_translation = sinfo["scale_depth"], sinfo["scale_translation"]
                 rec.scale_rel_mad = sinfo["scale_rel_mad"]
                 if m >= 2:   # the window must reproduce the stored relative rotation of the shared frames
-                    worst = 0.0
-                    for k in range(1, m):
-                        stored = invert(known[k].rec.world_from_cam) @ known[0].rec.world_from_cam
-                        pr = pred.cam_from_first[k] @ invert(pred.cam_from_first[0])
-                        worst = max(worst, rotation_angle_deg(stored[:3, :3].T @ pr[:3, :3]))
+                    worst = known_rotation_error_deg(self._known_poses(known), pred.cam_from_first)
                     rec.shared_rot_err_deg = worst
                     if worst > self.conf.shared_max_rotation_deg:
                         raise PredictorFailure(f"window's relative rotation of the shared frames differs from the "

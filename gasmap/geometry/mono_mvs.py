@@ -44,7 +44,6 @@ import cv2
 import numpy as np
 
 from gasmap.core.camera import Intrinsics
-from gasmap.core.transforms import rotation_angle_deg
 from gasmap.datasets.base import Frame
 from gasmap.errors import ConfigError, PredictorFailure
 from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
@@ -53,7 +52,8 @@ from gasmap.geometry.mono.features import Features, get_matcher
 from gasmap.geometry.mono.relpose import (TooFewMatches, initial_pair, pnp_pose, pose_from_pair, relative_pose,
                                           rotation_cycle_outliers, sampson_px, triangulate)
 from gasmap.geometry.mono.stereo import consistency_count, plane_sweep
-from gasmap.geometry.predictor import Predictor, TrajectoryRefinement, WindowPrediction
+from gasmap.geometry.predictor import (Predictor, TrajectoryRefinement, WindowPrediction,
+                                      known_rotation_error_deg)
 
 log = logging.getLogger(__name__)
 
@@ -226,7 +226,7 @@ class MonoMVSPredictor(Predictor):
             finally:
                 t_pose_total += time.perf_counter() - tb
                 self.seconds["pose"] += time.perf_counter() - tb
-            off = self._known_disagreement(poses, known)
+            off = known_rotation_error_deg(known, poses) if known is not None else 0.0
             if off > self.conf.shared_max_rotation_deg:
                 # matches on a repeated texture can make a coherent wrong cluster that wins RANSAC (synthetic
                 # seed 7, 128->140: 87 of 165 SIFT matches, against 68 right ones); another matcher may not
@@ -349,14 +349,6 @@ class MonoMVSPredictor(Predictor):
         if too_few and not _joined_to_first(len(frames), list(rel)):
             raise too_few[0]
         return inlier_pairs, rel, stats, cycle_deg
-
-    @staticmethod
-    def _known_disagreement(poses: np.ndarray, known: np.ndarray | None) -> float:
-        """Largest rotation (deg) between the window's and the engine's (``known``) cam_from_first of the
-        already placed frames; 0 without two of them."""
-        if known is None or len(known) < 2:
-            return 0.0
-        return max(rotation_angle_deg(known[k][:3, :3].T @ poses[k][:3, :3]) for k in range(1, len(known)))
 
     def _poses(self, frames, feats, pairs, K, refine_focal: bool):
         """Initial poses (E for view 0 and its best-conditioned partner, :func:`initial_pair`; PnP for

@@ -17,6 +17,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from gasmap.core.transforms import invert, rotation_angle_deg
 from gasmap.datasets.base import Frame
 from gasmap.errors import ConfigError
 
@@ -80,6 +81,17 @@ class Predictor(abc.ABC):
         """Optional global refinement of one chained segment (keyframes ``frame_index``, poses
         ``world_from_cam`` N×4×4) from what the predictor saw in its windows; None = keep the chain."""
         return None
+
+
+def known_rotation_error_deg(known: np.ndarray, cam_from_first: np.ndarray) -> float:
+    """Largest rotation (deg) between ``known`` (m×4×4: the engine's stored cam_from_first of a window's
+    first m frames) and a prediction's ``cam_from_first`` of the same frames, taken relative to its first
+    one; 0 with fewer than two.  The engine refuses a window above ``geometry.shared_max_rotation_deg``."""
+    worst = 0.0
+    for k in range(1, len(known)):
+        pr = cam_from_first[k] @ invert(cam_from_first[0])
+        worst = max(worst, rotation_angle_deg(known[k][:3, :3].T @ pr[:3, :3]))
+    return worst
 
 
 #: predictor name -> "module:class"; the class is built as ``cls(conf: GeometryConfig)``.

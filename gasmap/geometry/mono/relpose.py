@@ -334,8 +334,8 @@ def rotation_cycle_outliers(rel: dict, max_deg: float) -> tuple[list[tuple[int, 
     chain, a longer one only adds tracks; in a window of 3, whose one cycle cannot tell, it was the
     wrong one in each of the 5 broken windows measured on synthetic seeds 1 and 2: a rotation 13-83 deg
     off that absorbed the translation, 13-16 px of parallax where its two halves had 31-99 px, and its
-    inlier ratio the lowest in only 2 of the 5); then the lowest inlier ratio.  Returns ``(dropped pairs, largest cycle error in degrees
-    before any drop)`` (0.0 without a triangle)."""
+    inlier ratio the lowest in only 2 of the 5); then the lowest inlier ratio.  Returns ``(dropped
+    pairs, largest cycle error in degrees before any drop)`` (0.0 without a triangle)."""
     rel = dict(rel)
     dropped: list[tuple[int, int]] = []
     worst = 0.0
