@@ -128,6 +128,23 @@ class MonoConfig:
     global_ba: bool = field(default=True, metadata={
         "help": "after chaining, bundle-adjust all keyframes of a segment on the windows' feature tracks "
                 "(pycolmap BA) and rescale each keyframe's depth to match"})
+    global_ba_keypoints: int = field(default=4096, metadata={
+        "help": "the global BA's own SIFT keypoints per keyframe (at most this many, of contrast >= "
+                "global_ba_min_contrast), extracted beside the windows' features; every keyframe pair within 4 "
+                "of each other and the covisible loop candidates are matched on them by epipolar-guided "
+                "matching under the chained poses, and they replace the windows' SIFT matches in the BA "
+                "(taken at contrast 0.01 for low-texture windows, whose weak keypoints are localised worse); "
+                "the retry matcher's matches stay. Synthetic (exact GT) Sim(3) ATE, seeds 0/1/2: "
+                "0.29/0.54/0.40 cm with the windows' matches -> 0.27/0.19/0.27 cm, 1000 frames 0.13 -> 0.08 cm; "
+                "SUN3D's GT-free depth-consistency score better on all 4 fragment/stride configurations. "
+                "0 = adjust the windows' matches"})
+    global_ba_min_contrast: float = field(default=0.03, metadata={
+        "help": "contrast threshold of the global BA's SIFT keypoints (OpenCV's contrastThreshold); 640x480 "
+                "SUN3D frames have about 470-1100 keypoints at 0.02-0.04, the synthetic ones 3400-5100 at 0.03"})
+    global_ba_points_per_view: int = field(default=400, metadata={
+        "help": "each keyframe keeps its this many longest tracks for the global BA, the union is adjusted "
+                "(0 = all). Bounds the BA's cost on well-textured scenes: synthetic 100 keyframes, 0.58 s per "
+                "keyframe in all at 400, 0.96 at 800 (with 8192 keypoints)"})
     global_ba_iterations: int = field(default=50, metadata={"help": "Ceres iterations of the global BA"})
     global_ba_max_reproj_px: float = field(default=4.0, metadata={
         "help": "tracks whose chained-pose triangulation reprojects worse than this (px) are left out of the global BA"})

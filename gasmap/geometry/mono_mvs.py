@@ -23,6 +23,11 @@ speed instead).
 Every window's essential-matrix inlier matches are kept (keypoint pixels per frame, index pairs per
 pair: a few kB per keyframe) so that :meth:`MonoMVSPredictor.refine_trajectory` can bundle-adjust the whole
 chained segment on tracks that span many windows (``mono.global_ba``; :mod:`gasmap.geometry.mono.global_ba`).
+Each keyframe also gets the global BA's own SIFT keypoints at a higher contrast threshold
+(``mono.global_ba_keypoints``, ``global_ba_min_contrast``; ~0.5 MB per keyframe with descriptors): the
+segment's near pairs and loop candidates are matched on those under the chained poses, and they take
+the place of the windows' SIFT matches (not kept then), whose low-contrast keypoints (taken for
+low-texture windows) are localised worse.
 
 Degenerate windows (too few matches, textureless frames, pure rotation / zero baseline, failed PnP,
 diverged bundle adjustment) raise :class:`~gasmap.errors.PredictorFailure` with the reason.
@@ -48,7 +53,7 @@ from gasmap.datasets.base import Frame
 from gasmap.errors import ConfigError, PredictorFailure
 from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
 from gasmap.geometry.mono.global_ba import MatchStore, global_bundle_adjust, match_more_pairs, project_observations
-from gasmap.geometry.mono.features import Features, get_matcher
+from gasmap.geometry.mono.features import Features, OpenCVMatcher, get_matcher
 from gasmap.geometry.mono.relpose import (TooFewMatches, initial_pair, pnp_pose, pose_from_pair, relative_pose,
                                           rotation_cycle_outliers, sampson_px, triangulate)
 from gasmap.geometry.mono.stereo import consistency_count, plane_sweep
@@ -57,6 +62,7 @@ from gasmap.geometry.predictor import (Predictor, TrajectoryRefinement, WindowPr
 
 log = logging.getLogger(__name__)
 
+BA_FEATURES = "sift_ba"   # MatchStore key of the global BA's own SIFT keypoints (mono.global_ba_keypoints)
 _CACHE = 8  # features/matches kept (a sliding window of 3 needs the last 3 frames / 3 pairs)
 
 
@@ -105,6 +111,7 @@ class MonoMVSPredictor(Predictor):
             raise ConfigError("geometry.mono: stereo_width >= 32 and num_planes >= 8 required")
         self._matcher = None
         self._retry_matcher = None      # False once it failed to load
+        self._ba_matcher = None         # the global BA's own SIFT detector
         self._features: OrderedDict = OrderedDict()
         self._matches: OrderedDict = OrderedDict()
         self._pair_cache: OrderedDict = OrderedDict()   # relative_pose result (or failure) per pair
@@ -126,6 +133,16 @@ class MonoMVSPredictor(Predictor):
             self._matcher = get_matcher(m.features, m.max_keypoints, m.feature_long_side, m.match_threshold,
                                         m.fallback, **self._opencv_options())
         return self._matcher
+
+    @property
+    def ba_matcher(self) -> OpenCVMatcher:
+        """The global BA's SIFT detector (``mono.global_ba_keypoints``, ``global_ba_min_contrast``)."""
+        if self._ba_matcher is None:
+            m = self.mono
+            self._ba_matcher = OpenCVMatcher("sift", m.global_ba_keypoints, m.feature_long_side,
+                                             ratio=m.match_ratio, contrast_threshold=m.global_ba_min_contrast,
+                                             root_sift=m.root_sift)
+        return self._ba_matcher
 
     def _opencv_options(self) -> dict:
         m = self.mono
@@ -242,11 +259,18 @@ class MonoMVSPredictor(Predictor):
             matcher, feats, poses, points, obs, info = first_result     # the engine's own check decides
         info["features"] = matcher.name
         if m.global_ba:   # the window's inlier matches, for the global adjustment after chaining
-            for (i, j), idx in info["inlier_pairs"].items():
+            # (SIFT's not, where the global BA has its own SIFT keypoints: see refine_trajectory)
+            keep = not (m.global_ba_keypoints > 0 and matcher.name == "sift")
+            for (i, j), idx in info["inlier_pairs"].items() if keep else ():
                 self.match_store.add((matcher.name, frames[i].index), feats[i].xy,
                                      (matcher.name, frames[j].index), feats[j].xy, idx)
             for f, ft in zip(frames, feats):     # for the pairs that never share a window
-                self.match_store.keep_features((matcher.name, f.index), ft)
+                if keep:
+                    self.match_store.keep_features((matcher.name, f.index), ft)
+                if m.global_ba_keypoints > 0 and (BA_FEATURES, f.index) not in self.match_store.features:
+                    t = time.perf_counter()
+                    self.match_store.keep_features((BA_FEATURES, f.index), self.ba_matcher.extract(f.color))
+                    self.seconds["features"] += time.perf_counter() - t
         del info["inlier_pairs"]
         if retried:
             info["retried"] = retried
@@ -287,13 +311,23 @@ class MonoMVSPredictor(Predictor):
             return None
         t0 = time.perf_counter()
         K = np.asarray(K, np.float64)
-        more = match_more_pairs(K, np.asarray(world_from_cam), list(frame_index), self.match_store,
+        store, near = self.match_store, None
+        if m.global_ba_keypoints > 0:
+            # the global BA's own strong SIFT keypoints, which the windows' SIFT matches were not kept
+            # beside: all near pairs first (no tracks exist yet to find loop candidates by), then the
+            # loop candidates on them
+            near = match_more_pairs(K, np.asarray(world_from_cam), list(frame_index), store, loop_pairs=0,
+                                    ransac_px=m.ransac_px, min_inliers=m.min_inliers)
+        more = match_more_pairs(K, np.asarray(world_from_cam), list(frame_index), store,
                                 ransac_px=m.ransac_px, min_inliers=m.min_inliers)
+        if near is not None:
+            more = {k: v + near[k] for k, v in more.items()}
         # Cauchy scale 1.5x the RANSAC threshold: a track joins several pairs' inliers (each within
         # ransac_px of its own pair's epipolar geometry), so its residuals about one shared point run
         # larger (window BA RMSE 0.6-0.9 px on SUN3D); at 1x many of them were down-weighted
         res = global_bundle_adjust(K, np.asarray(world_from_cam), list(frame_index),
-                                   self.match_store, max_reproj_px=m.global_ba_max_reproj_px,
+                                   store, max_reproj_px=m.global_ba_max_reproj_px,
+                                   max_points_per_view=m.global_ba_points_per_view,
                                    loss_scale_px=1.5 * m.ransac_px, max_iterations=m.global_ba_iterations,
                                    num_threads=self.conf.colmap.num_threads,
                                    estimate_focal=0 < m.focal_check_keyframes <= len(frame_index))

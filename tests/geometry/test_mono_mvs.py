@@ -436,3 +436,51 @@ def test_window_disagreeing_with_the_known_poses_is_redone_with_the_next_matcher
     assert tried[0] == "sift" and len(tried) == 2
     assert all("deg off the engine's poses" in r for r in again.info["retried"])
     assert again.info["features"] == "sift" and np.allclose(again.cam_from_first, out.cam_from_first)
+
+
+def test_global_ba_matches_its_own_keypoints_instead_of_the_windows_sift(shared_data, monkeypatch):
+    """SUN3D fragment-2 frames 3160..3200 (5 keyframes, 3 windows): each keyframe also gets the global BA's
+    own SIFT keypoints (mono.global_ba_keypoints, contrast >= global_ba_min_contrast), and the global BA
+    adjusts tracks of those alone: the windows' SIFT matches (taken at contrast 0.01 for low-texture
+    windows) are left out, every keyframe pair within 4 of each other is matched on the new keypoints.
+    With global_ba_keypoints = 0 nothing is extracted and the windows' matches are adjusted."""
+    fragment = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-2-rgbd-frames"
+    if not fragment.is_dir():
+        pytest.skip(f"{fragment} not found")
+    import gasmap.geometry.mono_mvs as mono_mvs
+    frames, poses, _, K = _sun3d(fragment, [3160, 3170, 3180, 3190, 3200], size=(640, 480))
+    world_from_cam = np.stack([invert(poses[0]) @ p for p in poses])
+    seen = {}
+    real = mono_mvs.global_bundle_adjust
+
+    def spy(K, wfc, frame_index, store, **kw):
+        seen["store"] = store
+        return real(K, wfc, frame_index, store, **kw)
+
+    monkeypatch.setattr(mono_mvs, "global_bundle_adjust", spy)
+    results = {}
+    for n in (4096, 0):
+        pred = _predictor(global_ba_keypoints=n, stereo_width=160)
+        for k in range(3):
+            pred.predict(frames[k:k + 3], K)
+        ref = pred.refine_trajectory(list(range(5)), world_from_cam, K)
+        assert ref is not None and ref.world_from_cam is not None
+        matchers = {key[0] for key in seen["store"].features}
+        pair_matchers = {a[0] for a, b in seen["store"].pairs}
+        results[n] = (matchers, pair_matchers, ref, seen["store"])
+    matchers, pair_matchers, ref, store = results[4096]
+    assert matchers == {"sift_ba"} and pair_matchers == {"sift_ba"}
+    # every pair within 4 keyframes (all 10 of 5 keyframes) is matched on the new keypoints
+    assert {(a[1], b[1]) for a, b in store.pairs} == {(i, j) for i in range(5) for j in range(i + 1, 5)}
+    n_ba = [len(store.features[("sift_ba", i)].xy) for i in range(5)]
+    assert all(200 < n <= 4096 for n in n_ba)
+    matchers0, pair_matchers0, ref0, _ = results[0]
+    assert matchers0 == {"sift"} and pair_matchers0 == {"sift"}
+    # started from the dataset's poses, both stay close to them up to a similarity (the BA's scale is
+    # free; the dataset's poses are ~1 cm off themselves: PROVENANCE.md)
+    from gasmap.core.transforms import umeyama
+    for r in (ref, ref0):
+        a, b = r.world_from_cam[:, :3, 3], world_from_cam[:, :3, 3]
+        s, R, t = umeyama(a, b)
+        err = np.linalg.norm(s * a @ R.T + t - b, axis=1)
+        assert err.max() < 0.025     # measured 1.2 cm (own keypoints), 1.4 cm (the windows' matches)
