@@ -699,10 +699,13 @@ class TripletEngine:
         self.windows.append(rec)
         self.dropped_in_a_row = 0
 
-    def _window(self, frame: Frame, n_win: int, status: str):
-        """``frame`` in a full window after the live keyframes: ``(record, placed, None)``, or
-        ``(record, None, the PredictorFailure)``."""
-        known = list(self.live)[-(self.conf.window - 1):]
+    def _known(self) -> list[_Live]:
+        """The live keyframes that a full window with a new frame starts with."""
+        return list(self.live)[-(self.conf.window - 1):]
+
+    def _window(self, frame: Frame, known: list[_Live], n_win: int, status: str):
+        """``frame`` in a full window after the live keyframes ``known`` (:meth:`_known`):
+        ``(record, placed, None)``, or ``(record, None, the PredictorFailure)``."""
         frames = [lv.frame for lv in known] + [frame]
         rec = WindowRecord(n_win, "-".join(str(f.index) for f in frames), frame.index, -1, status, self.segment)
         try:
@@ -721,8 +724,8 @@ class TripletEngine:
     def _place_new(self, frame: Frame, n_win: int, status: str) -> PredictorFailure | None:
         """``frame`` in a full window after the live keyframes, stored when it succeeds (returns None);
         else returns the failure."""
-        known = list(self.live)[-(self.conf.window - 1):]
-        rec, placed, exc = self._window(frame, n_win, status)
+        known = self._known()
+        rec, placed, exc = self._window(frame, known, n_win, status)
         if placed is not None:
             self._keep(rec, placed, known)
         return exc
@@ -750,8 +753,8 @@ class TripletEngine:
                                and self._bridge(frame, n_win, depth - 1, bridges, status))
 
     def _step(self, frame: Frame, n_win: int) -> None:
-        known = list(self.live)[-(self.conf.window - 1):]
-        rec, placed, exc = self._window(frame, n_win, "ok")
+        known = self._known()
+        rec, placed, exc = self._window(frame, known, n_win, "ok")
         if placed is None:
             bridges: list[int] = []
             # frames in between cannot help frames that are too close already

@@ -21,13 +21,14 @@ conditioned), or so that the first pair's baseline is 1 (``"first_baseline"``, w
 speed instead).
 
 Every window's essential-matrix inlier matches are kept (keypoint pixels per frame, index pairs per
-pair: a few kB per keyframe) so that :meth:`MonoMVSPredictor.refine_trajectory` can bundle-adjust the whole
-chained segment on tracks that span many windows (``mono.global_ba``; :mod:`gasmap.geometry.mono.global_ba`).
-Each keyframe also gets the global BA's own SIFT keypoints at a higher contrast threshold
-(``mono.global_ba_keypoints``, ``global_ba_min_contrast``; ~0.5 MB per keyframe with descriptors): the
-segment's near pairs and loop candidates are matched on those under the chained poses, and they take
-the place of the windows' SIFT matches (not kept then), whose low-contrast keypoints (taken for
-low-texture windows) are localised worse.
+pair), with each keyframe's features for the pairs that never share a window, so that
+:meth:`MonoMVSPredictor.refine_trajectory` can bundle-adjust the whole chained segment on tracks that
+span many windows (``mono.global_ba``; :mod:`gasmap.geometry.mono.global_ba`).  Each keyframe also gets
+the global BA's own SIFT keypoints at a higher contrast threshold (``mono.global_ba_keypoints``,
+``global_ba_min_contrast``; with descriptors 0.5 MB per SUN3D keyframe, 2 MB per textured synthetic
+one): the segment's near pairs and loop candidates are matched on those under the chained poses, and
+they take the place of the windows' SIFT matches (not kept then), whose low-contrast keypoints (taken
+for low-texture windows) are localised worse.
 
 Degenerate windows (too few matches, textureless frames, pure rotation / zero baseline, failed PnP,
 diverged bundle adjustment) raise :class:`~gasmap.errors.PredictorFailure` with the reason.
@@ -53,7 +54,7 @@ from gasmap.datasets.base import Frame
 from gasmap.errors import ConfigError, PredictorFailure
 from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
 from gasmap.geometry.mono.global_ba import MatchStore, global_bundle_adjust, match_more_pairs, project_observations
-from gasmap.geometry.mono.features import Features, OpenCVMatcher, get_matcher
+from gasmap.geometry.mono.features import Features, get_matcher
 from gasmap.geometry.mono.relpose import (TooFewMatches, initial_pair, pnp_pose, pose_from_pair, relative_pose,
                                           rotation_cycle_outliers, sampson_px, triangulate)
 from gasmap.geometry.mono.stereo import consistency_count, plane_sweep
@@ -135,13 +136,12 @@ class MonoMVSPredictor(Predictor):
         return self._matcher
 
     @property
-    def ba_matcher(self) -> OpenCVMatcher:
+    def ba_matcher(self):
         """The global BA's SIFT detector (``mono.global_ba_keypoints``, ``global_ba_min_contrast``)."""
         if self._ba_matcher is None:
             m = self.mono
-            self._ba_matcher = OpenCVMatcher("sift", m.global_ba_keypoints, m.feature_long_side,
-                                             ratio=m.match_ratio, contrast_threshold=m.global_ba_min_contrast,
-                                             root_sift=m.root_sift)
+            self._ba_matcher = get_matcher("sift", m.global_ba_keypoints, m.feature_long_side, **{
+                **self._opencv_options(), "sift_contrast_threshold": m.global_ba_min_contrast})
         return self._ba_matcher
 
     def _opencv_options(self) -> dict:
@@ -258,16 +258,18 @@ class MonoMVSPredictor(Predictor):
                 raise PredictorFailure("; ".join(retried))
             matcher, feats, poses, points, obs, info = first_result     # the engine's own check decides
         info["features"] = matcher.name
-        if m.global_ba:   # the window's inlier matches, for the global adjustment after chaining
-            # (SIFT's not, where the global BA has its own SIFT keypoints: see refine_trajectory)
-            keep = not (m.global_ba_keypoints > 0 and matcher.name == "sift")
-            for (i, j), idx in info["inlier_pairs"].items() if keep else ():
+        own_sift = m.global_ba_keypoints > 0
+        # the window's inlier matches, for the global adjustment after chaining; SIFT's not where the
+        # global BA has SIFT keypoints of its own (see refine_trajectory)
+        if m.global_ba and not (own_sift and matcher.name == "sift"):
+            for (i, j), idx in info["inlier_pairs"].items():
                 self.match_store.add((matcher.name, frames[i].index), feats[i].xy,
                                      (matcher.name, frames[j].index), feats[j].xy, idx)
             for f, ft in zip(frames, feats):     # for the pairs that never share a window
-                if keep:
-                    self.match_store.keep_features((matcher.name, f.index), ft)
-                if m.global_ba_keypoints > 0 and (BA_FEATURES, f.index) not in self.match_store.features:
+                self.match_store.keep_features((matcher.name, f.index), ft)
+        if m.global_ba and own_sift:
+            for f in frames:
+                if (BA_FEATURES, f.index) not in self.match_store.features:
                     t = time.perf_counter()
                     self.match_store.keep_features((BA_FEATURES, f.index), self.ba_matcher.extract(f.color))
                     self.seconds["features"] += time.perf_counter() - t
@@ -311,22 +313,23 @@ class MonoMVSPredictor(Predictor):
             return None
         t0 = time.perf_counter()
         K = np.asarray(K, np.float64)
-        store, near = self.match_store, None
+        world_from_cam, frame_index = np.asarray(world_from_cam), list(frame_index)
+        near = None
         if m.global_ba_keypoints > 0:
             # the global BA's own strong SIFT keypoints, which the windows' SIFT matches were not kept
             # beside: all near pairs first (no tracks exist yet to find loop candidates by), then the
             # loop candidates on them
-            near = match_more_pairs(K, np.asarray(world_from_cam), list(frame_index), store, loop_pairs=0,
+            near = match_more_pairs(K, world_from_cam, frame_index, self.match_store, loop_pairs=0,
                                     ransac_px=m.ransac_px, min_inliers=m.min_inliers)
-        more = match_more_pairs(K, np.asarray(world_from_cam), list(frame_index), store,
+        more = match_more_pairs(K, world_from_cam, frame_index, self.match_store,
                                 ransac_px=m.ransac_px, min_inliers=m.min_inliers)
         if near is not None:
             more = {k: v + near[k] for k, v in more.items()}
         # Cauchy scale 1.5x the RANSAC threshold: a track joins several pairs' inliers (each within
         # ransac_px of its own pair's epipolar geometry), so its residuals about one shared point run
         # larger (window BA RMSE 0.6-0.9 px on SUN3D); at 1x many of them were down-weighted
-        res = global_bundle_adjust(K, np.asarray(world_from_cam), list(frame_index),
-                                   store, max_reproj_px=m.global_ba_max_reproj_px,
+        res = global_bundle_adjust(K, world_from_cam, frame_index, self.match_store,
+                                   max_reproj_px=m.global_ba_max_reproj_px,
                                    max_points_per_view=m.global_ba_points_per_view,
                                    loss_scale_px=1.5 * m.ransac_px, max_iterations=m.global_ba_iterations,
                                    num_threads=self.conf.colmap.num_threads,
@@ -371,7 +374,7 @@ class MonoMVSPredictor(Predictor):
             rel[(i, j)] = r
             stats[f"{i}-{j}"] = {"matches": r.n_matches, "inliers": int(r.inliers.sum()),
                                  "parallax_px": round(r.parallax_px, 2)}
-        cycle_deg = 0.0
+        dropped, cycle_deg = [], 0.0
         if m.max_cycle_deg > 0:   # a wrong essential matrix breaks the window's rotation cycles
             dropped, cycle_deg = rotation_cycle_outliers(rel, m.max_cycle_deg)
             for i, j in dropped:
@@ -382,7 +385,7 @@ class MonoMVSPredictor(Predictor):
                          cycle_deg)
         if too_few and not _joined_to_first(len(frames), list(rel)):
             raise too_few[0]
-        return inlier_pairs, rel, stats, cycle_deg
+        return inlier_pairs, rel, stats, dropped, cycle_deg
 
     def _poses(self, frames, feats, pairs, K, refine_focal: bool):
         """Initial poses (E for view 0 and its best-conditioned partner, :func:`initial_pair`; PnP for
@@ -395,15 +398,14 @@ class MonoMVSPredictor(Predictor):
         again and the window adjusted once more from those poses.  Synthetic seed 1, window 120-130-140:
         the long pair's E was 17.8 deg off with 196 of 200 matches inliers."""
         m = self.mono
-        inlier_pairs, rel, stats, cycle_deg = self._pair_geometry(frames, feats, pairs, K)
+        inlier_pairs, rel, stats, dropped, cycle_deg = self._pair_geometry(frames, feats, pairs, K)
         poses, X, obs, info = self._solve(frames, feats, inlier_pairs, rel, K, refine_focal)
         again = False
-        for name in [k for k, v in stats.items() if "dropped" in v]:
-            i, j = (int(v) for v in name.split("-"))
+        for i, j in sorted(dropped):
             idx = pairs[(i, j)]
             T = poses[j] @ np.linalg.inv(poses[i])
             ok = sampson_px(T[:3, :3], T[:3, 3], feats[i].xy[idx[:, 0]], feats[j].xy[idx[:, 1]], K) < m.ransac_px
-            stats[name]["reverified"] = int(ok.sum())
+            stats[f"{i}-{j}"]["reverified"] = int(ok.sum())
             if ok.sum() >= m.min_inliers:
                 inlier_pairs[(i, j)] = idx[ok]
                 again = True
