@@ -314,17 +314,8 @@ class MonoMVSPredictor(Predictor):
         t0 = time.perf_counter()
         K = np.asarray(K, np.float64)
         world_from_cam, frame_index = np.asarray(world_from_cam), list(frame_index)
-        near = None
-        if m.global_ba_keypoints > 0:
-            # the global BA's own strong SIFT keypoints, which the windows' SIFT matches were not kept
-            # beside: all near pairs first (no tracks exist yet to find loop candidates by), then the
-            # loop candidates on them
-            near = match_more_pairs(K, world_from_cam, frame_index, self.match_store, loop_pairs=0,
-                                    ransac_px=m.ransac_px, min_inliers=m.min_inliers)
         more = match_more_pairs(K, world_from_cam, frame_index, self.match_store,
                                 ransac_px=m.ransac_px, min_inliers=m.min_inliers)
-        if near is not None:
-            more = {k: v + near[k] for k, v in more.items()}
         # Cauchy scale 1.5x the RANSAC threshold: a track joins several pairs' inliers (each within
         # ransac_px of its own pair's epipolar geometry), so its residuals about one shared point run
         # larger (window BA RMSE 0.6-0.9 px on SUN3D); at 1x many of them were down-weighted

@@ -190,6 +190,25 @@ def test_match_more_pairs_lengthens_tracks_and_ignores_a_bad_loop():
     assert len(far) == s2["pairs_added"] and all((a >= 50) == (b >= 50) for a, b in far)
 
 
+def test_match_more_pairs_finds_loops_on_features_no_window_matched():
+    """A feature set with no pairs yet (the global BA's own keypoints): the near pairs are matched
+    first, and the loop candidates come from the tracks they make."""
+    wfc, X = _views(n_views=8, n_points=500)
+    feats, ids = _features(wfc, X, np.random.default_rng(7).normal(size=(len(X), 32)))
+    store = MatchStore()
+    frame_index = [10 * v for v in range(len(wfc))]
+    for v, f in enumerate(feats):
+        store.keep_features(("s", frame_index[v]), f)
+    stats = match_more_pairs(K, wfc, frame_index, store, max_gap=2, loop_pairs=2, min_covisible=0.3, min_inliers=20)
+    near = {(v, w) for v in range(8) for w in range(v + 1, min(8, v + 3))}
+    pairs = {(a[1] // 10, b[1] // 10) for a, b in store.pairs}
+    assert near <= pairs and stats["loop_candidates"] > 0
+    assert len(pairs - near) == stats["pairs_added"] - len(near) > 0
+    assert stats["pairs_tried"] == len(near) + stats["loop_candidates"]
+    for (a, b), idx in store.pairs.items():     # loops included, every match is one 3D point
+        assert np.all(ids[a[1] // 10][idx[:, 0]] == ids[b[1] // 10][idx[:, 1]])
+
+
 def test_global_ba_keeps_each_views_longest_tracks():
     pytest.importorskip("pycolmap")
     from gasmap.geometry.mono.global_ba import global_bundle_adjust

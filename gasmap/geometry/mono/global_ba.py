@@ -5,7 +5,8 @@ scale taken from the shared frames) accumulate along the sequence.  After chaini
 
 1. more pairs (:func:`match_more_pairs`): the windows only matched keyframes at most two apart; every
    keyframe is now also matched against the keyframes up to ``max_gap`` (4) back and against its best
-   covisible farther keyframes (loop candidates), on the features the windows kept
+   covisible farther keyframes (loop candidates, found from the tracks once the near pairs are
+   matched), on the features the windows kept
    (:attr:`MatchStore.features`), by epipolar-guided matching under the chained poses
    (:func:`guided_match`), each pair verified by an essential matrix (OpenCV's USAC: the best model
    locally optimised before its inliers are taken) whose rotation must agree with the chain;
@@ -271,9 +272,10 @@ def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: lis
                      min_inliers: int = 40) -> dict:
     """Match keyframes of a segment that never shared a window, so the global adjustment sees longer tracks.
 
-    Pairs: every two keyframes at most ``max_gap`` apart in the segment's order, plus, for each keyframe,
-    up to ``loop_pairs`` farther ones whose view overlaps it (:func:`covisibility` of the tracks already
-    found, under the chained poses, at least ``min_covisible``).  Each pair not matched yet is matched
+    Pairs: every two keyframes at most ``max_gap`` apart in the segment's order, matched first; then, for
+    each keyframe, up to ``loop_pairs`` farther ones whose view overlaps it (:func:`covisibility`, under
+    the chained poses, of the tracks of all near pairs, those just matched included: a feature set the
+    windows never matched has no tracks before).  Each pair not matched yet is matched
     for every feature set both frames have (a window's matcher, its retry matcher) by
     :func:`guided_match` within ``epipolar_gate_px`` of the chained epipolar geometry (four times wider
     for a loop candidate, whose chain may have drifted); the matches are kept when an essential matrix
@@ -305,8 +307,6 @@ def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: lis
 
 def _match_more_pairs(K, world_from_cam, frame_index, matches, *, max_gap, loop_pairs, min_covisible, ransac_px,
                       epipolar_gate_px, ratio, max_rotation_diff_deg, min_inliers) -> dict:
-    import cv2
-
     N = len(frame_index)
     pos = {int(f): i for i, f in enumerate(frame_index)}
     by_frame: dict[int, dict] = {}
@@ -314,56 +314,70 @@ def _match_more_pairs(K, world_from_cam, frame_index, matches, *, max_gap, loop_
         if key[1] in pos:
             by_frame.setdefault(pos[key[1]], {})[key[0]] = key
     cfw = np.stack([np.linalg.inv(T) for T in world_from_cam])
-    cand = {(p, q) for p in range(N) for q in range(p + 1, min(N, p + max_gap + 1))}
     stats = {"pairs_tried": 0, "pairs_added": 0, "loop_candidates": 0, "rejected_few_matches": 0,
              "rejected_rotation": 0, "rejected_few_inliers": 0}
-    if loop_pairs > 0 and N > max_gap + 1:
-        obs, xy = matches.tracks(pos)
-        if len(obs):
-            X = triangulate_tracks(K, cfw, obs[:, 0], obs[:, 1], xy, int(obs[:, 0].max()) + 1)
-            size = next(iter(matches.features.values())).image_size
-            cov = covisibility(K, cfw, X, obs[:, 0], obs[:, 1], size)
-            cov = np.minimum(cov, cov.T)
-            for p in range(N):
-                far = [q for q in range(N) if abs(q - p) > max_gap and cov[p, q] >= min_covisible]
-                for q in sorted(far, key=lambda q: -cov[p, q])[:loop_pairs]:
-                    if (min(p, q), max(p, q)) not in cand:
-                        stats["loop_candidates"] += 1
-                        cand.add((min(p, q), max(p, q)))
-    for p, q in sorted(cand):
-        for name in sorted(set(by_frame.get(p, {})) & set(by_frame.get(q, {}))):
-            ka, kb = by_frame[p][name], by_frame[q][name]
-            if (ka, kb) in matches.pairs or (kb, ka) in matches.pairs:
-                continue
-            stats["pairs_tried"] += 1
-            fa, fb = matches.features[ka], matches.features[kb]
-            chain_b_from_a = cfw[q] @ world_from_cam[p]
-            loop = q - p > max_gap
-            idx = guided_match(fa.xy, fa.desc, fb.xy, fb.desc, K, chain_b_from_a,
-                               gate_px=epipolar_gate_px * (4.0 if loop else 1.0), ratio=ratio)
-            if len(idx) < min_inliers:
-                stats["rejected_few_matches"] += 1
-                continue
-            xa, xb = fa.xy[idx[:, 0]].astype(np.float64), fb.xy[idx[:, 1]].astype(np.float64)
-            # USAC rather than plain RANSAC: these inliers go straight into the global BA, and USAC locally
-            # optimises the winning sample's E before taking them, so they depend less on which minimal
-            # sample won (measured in bench_mono, see the commit that made it the default)
-            E, mask = cv2.findEssentialMat(xa, xb, K, method=cv2.USAC_DEFAULT, prob=0.999, threshold=ransac_px,
-                                           maxIters=1000)
-            if E is None or E.shape[0] < 3 or E.shape[1] != 3 or mask is None:
-                stats["rejected_few_inliers"] += 1
-                continue
-            R1, R2, _ = cv2.decomposeEssentialMat(E[:3])      # several solutions come stacked: the first
-            if min(rotation_angle_deg(R.T @ chain_b_from_a[:3, :3]) for R in (R1, R2)) > max_rotation_diff_deg:
-                stats["rejected_rotation"] += 1
-                continue
-            inl = mask.ravel().astype(bool)
-            if int(inl.sum()) < min_inliers:
-                stats["rejected_few_inliers"] += 1
-                continue
-            matches.add(ka, fa.xy, kb, fb.xy, idx[inl])
-            stats["pairs_added"] += 1
+    near = [(p, q) for p in range(N) for q in range(p + 1, min(N, p + max_gap + 1))]
+    for p, q in near:
+        _match_pair(p, q, K, cfw, world_from_cam, by_frame, matches, stats, gate_px=epipolar_gate_px, ratio=ratio,
+                    ransac_px=ransac_px, max_rotation_diff_deg=max_rotation_diff_deg, min_inliers=min_inliers)
+    if loop_pairs <= 0 or N <= max_gap + 1:
+        return stats
+    # loop candidates from the tracks of every near pair, those just matched included
+    obs, xy = matches.tracks(pos)
+    if not len(obs):
+        return stats
+    X = triangulate_tracks(K, cfw, obs[:, 0], obs[:, 1], xy, int(obs[:, 0].max()) + 1)
+    size = next(iter(matches.features.values())).image_size
+    cov = covisibility(K, cfw, X, obs[:, 0], obs[:, 1], size)
+    cov = np.minimum(cov, cov.T)
+    loops: set = set()
+    for p in range(N):
+        far = [q for q in range(N) if abs(q - p) > max_gap and cov[p, q] >= min_covisible]
+        loops.update((min(p, q), max(p, q)) for q in sorted(far, key=lambda q: -cov[p, q])[:loop_pairs])
+    stats["loop_candidates"] = len(loops)
+    # four times the epipolar gate: the chain between the two frames of a loop may have drifted
+    for p, q in sorted(loops):
+        _match_pair(p, q, K, cfw, world_from_cam, by_frame, matches, stats, gate_px=4.0 * epipolar_gate_px,
+                    ratio=ratio, ransac_px=ransac_px, max_rotation_diff_deg=max_rotation_diff_deg,
+                    min_inliers=min_inliers)
     return stats
+
+
+def _match_pair(p, q, K, cfw, world_from_cam, by_frame, matches, stats, *, gate_px, ratio, ransac_px,
+                max_rotation_diff_deg, min_inliers) -> None:
+    """Keyframes p and q (positions in the segment) on every feature set both have, unless matched."""
+    import cv2
+
+    for name in sorted(set(by_frame.get(p, {})) & set(by_frame.get(q, {}))):
+        ka, kb = by_frame[p][name], by_frame[q][name]
+        if (ka, kb) in matches.pairs or (kb, ka) in matches.pairs:
+            continue
+        stats["pairs_tried"] += 1
+        fa, fb = matches.features[ka], matches.features[kb]
+        chain_b_from_a = cfw[q] @ world_from_cam[p]
+        idx = guided_match(fa.xy, fa.desc, fb.xy, fb.desc, K, chain_b_from_a, gate_px=gate_px, ratio=ratio)
+        if len(idx) < min_inliers:
+            stats["rejected_few_matches"] += 1
+            continue
+        xa, xb = fa.xy[idx[:, 0]].astype(np.float64), fb.xy[idx[:, 1]].astype(np.float64)
+        # USAC rather than plain RANSAC: these inliers go straight into the global BA, and USAC locally
+        # optimises the winning sample's E before taking them, so they depend less on which minimal
+        # sample won (measured in bench_mono, see the commit that made it the default)
+        E, mask = cv2.findEssentialMat(xa, xb, K, method=cv2.USAC_DEFAULT, prob=0.999, threshold=ransac_px,
+                                       maxIters=1000)
+        if E is None or E.shape[0] < 3 or E.shape[1] != 3 or mask is None:
+            stats["rejected_few_inliers"] += 1
+            continue
+        R1, R2, _ = cv2.decomposeEssentialMat(E[:3])      # several solutions come stacked: the first
+        if min(rotation_angle_deg(R.T @ chain_b_from_a[:3, :3]) for R in (R1, R2)) > max_rotation_diff_deg:
+            stats["rejected_rotation"] += 1
+            continue
+        inl = mask.ravel().astype(bool)
+        if int(inl.sum()) < min_inliers:
+            stats["rejected_few_inliers"] += 1
+            continue
+        matches.add(ka, fa.xy, kb, fb.xy, idx[inl])
+        stats["pairs_added"] += 1
 
 
 @dataclass
