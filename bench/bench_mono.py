@@ -371,6 +371,8 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
         # CPU seconds (all threads): less sensitive than wall time to other jobs on a shared machine
         "cpu_seconds_per_keyframe": cpu_total / max(1, len(frames)),
         "seconds_split_per_keyframe": {k: v / max(1, len(frames)) for k, v in pred.seconds.items()},
+        # what the predictor holds for the global BA until the sequence ends (features, matches)
+        "match_store_mb_per_keyframe": pred.match_store.nbytes() / 2**20 / max(1, len(frames)),
         "seconds_per_window": float(np.mean([w["seconds"] for w in ok])) if ok else None,
         "rot_err_deg_mean": float(np.mean([r for w in ok for r in w["rot_err_deg"]])) if ok else None,
         "tdir_err_deg_mean": float(np.mean([r for w in ok for r in w["tdir_err_deg"]])) if ok else None,

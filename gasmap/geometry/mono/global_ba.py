@@ -63,6 +63,11 @@ class MatchStore:
     def keep_features(self, key, feats) -> None:
         self.features.setdefault(key, feats)
 
+    def nbytes(self) -> int:
+        """Bytes of the arrays held (keypoints, pair indices, the kept features)."""
+        feats = sum(f.xy.nbytes + f.desc.nbytes + f.scores.nbytes for f in self.features.values())
+        return feats + sum(a.nbytes for a in self.keypoints.values()) + sum(a.nbytes for a in self.pairs.values())
+
     def add(self, key_a, xy_a: np.ndarray, key_b, xy_b: np.ndarray, idx: np.ndarray) -> None:
         self.keypoints.setdefault(key_a, np.asarray(xy_a, np.float32))
         self.keypoints.setdefault(key_b, np.asarray(xy_b, np.float32))
