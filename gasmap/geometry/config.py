@@ -145,6 +145,12 @@ class MonoConfig:
         "help": "each keyframe keeps its this many longest tracks for the global BA, the union is adjusted "
                 "(0 = all). Bounds the BA's cost on well-textured scenes: synthetic 100 keyframes, 0.58 s per "
                 "keyframe in all at 400, 0.96 at 800 (with 8192 keypoints)"})
+    global_ba_rounds: int = field(default=4, metadata={
+        "help": "at most this many rounds of matching + global BA: when an accepted adjustment moved some near "
+                "pair's epipolar lines by more than the guided-matching gate (3 px), its poses match the pairs "
+                "that failed under the poses before (and the loop candidates they reveal) and the segment is "
+                "adjusted again, until a round adds no pair. SUN3D fragment-2 at stride 3 (chain 4.1 cm off): "
+                "Sim(3) ATE 2.17 -> 1.10 cm in 3 rounds; 1 = match and adjust once"})
     global_ba_iterations: int = field(default=50, metadata={"help": "Ceres iterations of the global BA"})
     global_ba_max_reproj_px: float = field(default=4.0, metadata={
         "help": "tracks whose chained-pose triangulation reprojects worse than this (px) are left out of the global BA"})

@@ -53,7 +53,8 @@ from gasmap.core.camera import Intrinsics
 from gasmap.datasets.base import Frame
 from gasmap.errors import ConfigError, PredictorFailure
 from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
-from gasmap.geometry.mono.global_ba import MatchStore, global_bundle_adjust, match_more_pairs, project_observations
+from gasmap.geometry.mono.global_ba import (EPIPOLAR_GATE_PX, MatchStore, epipolar_shift_px, global_bundle_adjust,
+                                            match_more_pairs, project_observations)
 from gasmap.geometry.mono.features import Features, get_matcher
 from gasmap.geometry.mono.relpose import (TooFewMatches, initial_pair, pnp_pose, pose_from_pair, relative_pose,
                                           rotation_cycle_outliers, sampson_px, triangulate)
@@ -108,6 +109,8 @@ class MonoMVSPredictor(Predictor):
         m = self.mono
         if m.zncc_window % 2 == 0 or m.aggregation_window % 2 == 0:
             raise ConfigError("geometry.mono.zncc_window and aggregation_window must be odd")
+        if m.global_ba_rounds < 1:
+            raise ConfigError(f"geometry.mono.global_ba_rounds must be >= 1, got {m.global_ba_rounds}")
         if m.stereo_width < 32 or m.num_planes < 8:
             raise ConfigError("geometry.mono: stereo_width >= 32 and num_planes >= 8 required")
         self._matcher = None
@@ -314,21 +317,48 @@ class MonoMVSPredictor(Predictor):
         t0 = time.perf_counter()
         K = np.asarray(K, np.float64)
         world_from_cam, frame_index = np.asarray(world_from_cam), list(frame_index)
-        more = match_more_pairs(K, world_from_cam, frame_index, self.match_store,
-                                ransac_px=m.ransac_px, min_inliers=m.min_inliers)
-        # Cauchy scale 1.5x the RANSAC threshold: a track joins several pairs' inliers (each within
-        # ransac_px of its own pair's epipolar geometry), so its residuals about one shared point run
-        # larger (window BA RMSE 0.6-0.9 px on SUN3D); at 1x many of them were down-weighted
-        res = global_bundle_adjust(K, world_from_cam, frame_index, self.match_store,
-                                   max_reproj_px=m.global_ba_max_reproj_px,
-                                   max_points_per_view=m.global_ba_points_per_view,
-                                   loss_scale_px=1.5 * m.ransac_px, max_iterations=m.global_ba_iterations,
-                                   num_threads=self.conf.colmap.num_threads,
-                                   estimate_focal=0 < m.focal_check_keyframes <= len(frame_index))
+        # Rounds: the pairs are matched under the poses at hand (guided matching within a few pixels of
+        # their epipolar lines, the E matrix's rotation checked against them), so a chain that is off
+        # loses exactly the pairs that would correct it.  When an accepted adjustment has moved the
+        # epipolar lines by more than that gate, its poses match the pairs that failed and the loop
+        # candidates they reveal, and the segment is adjusted again, until a round adds no pair (SUN3D
+        # fragment-2 at stride 3, a chain 4.1 cm off: 13 pairs refused by the rotation check in the
+        # first round, none in the third; Sim(3) ATE 2.17 -> 1.10 cm).
+        poses, scale, rounds = world_from_cam, np.ones(len(frame_index)), []
+        for _ in range(m.global_ba_rounds):
+            if rounds and epipolar_shift_px(K, world_before, poses) <= EPIPOLAR_GATE_PX:
+                break
+            more = match_more_pairs(K, poses, frame_index, self.match_store,
+                                    ransac_px=m.ransac_px, min_inliers=m.min_inliers)
+            if rounds and more["pairs_added"] == 0:
+                break
+            # Cauchy scale 1.5x the RANSAC threshold: a track joins several pairs' inliers (each within
+            # ransac_px of its own pair's epipolar geometry), so its residuals about one shared point run
+            # larger (window BA RMSE 0.6-0.9 px on SUN3D); at 1x many of them were down-weighted
+            res = global_bundle_adjust(K, poses, frame_index, self.match_store,
+                                       max_reproj_px=m.global_ba_max_reproj_px,
+                                       max_points_per_view=m.global_ba_points_per_view,
+                                       loss_scale_px=1.5 * m.ransac_px, max_iterations=m.global_ba_iterations,
+                                       num_threads=self.conf.colmap.num_threads,
+                                       estimate_focal=0 < m.focal_check_keyframes <= len(frame_index))
+            if res is None:
+                break
+            rounds.append({**res.stats, "more_pairs": more})
+            if res.world_from_cam is None:      # rejected: the poses of the round before stand
+                break
+            world_before, poses, scale = poses, res.world_from_cam, scale * res.depth_scale
         self.seconds["global_ba"] += time.perf_counter() - t0
-        if res is None:
+        if not rounds:
             return None
-        return TrajectoryRefinement(res.world_from_cam, res.depth_scale, {**res.stats, "more_pairs": more})
+        # the last accepted round's diagnostics (focal estimate included), and a line per round
+        last = max((i for i, r in enumerate(rounds) if r.get("accepted")), default=0)
+        stats = {**rounds[last], "rounds": [
+            {"pairs_added": r["more_pairs"]["pairs_added"], "pairs_tried": r["more_pairs"]["pairs_tried"],
+             "accepted": bool(r.get("accepted")), "final_inlier_rmse_px": r.get("final_inlier_rmse_px")}
+            for r in rounds]}
+        if poses is world_from_cam:             # the first round was rejected: keep the chain
+            return TrajectoryRefinement(None, None, stats)
+        return TrajectoryRefinement(poses, scale, stats)
 
     def _pair_geometry(self, frames, feats, pairs, K):
         """Essential-matrix inlier matches of every pair; consecutive pairs must pass the checks, except

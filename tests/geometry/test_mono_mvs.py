@@ -484,3 +484,59 @@ def test_global_ba_matches_its_own_keypoints_instead_of_the_windows_sift(shared_
         s, R, t = umeyama(a, b)
         err = np.linalg.norm(s * a @ R.T + t - b, axis=1)
         assert err.max() < 0.025     # measured 1.2 cm (own keypoints), 1.4 cm (the windows' matches)
+
+
+def test_refine_trajectory_matches_again_under_each_rounds_poses(monkeypatch):
+    """mono.global_ba_rounds: an accepted adjustment that moved the epipolar lines by more than the
+    guided-matching gate gives the next round's matching poses; the depth factors multiply; a round that
+    adds no pair, or an adjustment that moved them less, ends it; a rejected round keeps the poses and
+    the diagnostics of the last accepted one."""
+    import gasmap.geometry.mono_mvs as mono_mvs
+    from gasmap.geometry.mono.global_ba import EPIPOLAR_GATE_PX, GlobalBAResult, epipolar_shift_px
+    from scipy.spatial.transform import Rotation
+
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    chain = np.stack([make_T(np.eye(3), [0.1 * i, 0, 0]) for i in range(5)])
+    run = {"added": [7, 3, 0, 0], "seen": [], "reject": set(), "turn_deg": [1.0, 1.0, 1.0, 1.0]}
+
+    def turned(poses, deg):     # keyframe i turned by i * deg: the pair (0, 4) by 4 * deg
+        return np.stack([T @ make_T(Rotation.from_euler("y", i * deg, degrees=True).as_matrix(), [0, 0, 0])
+                         for i, T in enumerate(poses)])
+
+    def more(K_, poses, frame_index, store, **kw):
+        run["seen"].append(np.array(poses))
+        return {"pairs_added": run["added"][len(run["seen"]) - 1], "pairs_tried": 9}
+
+    def adjust(K_, poses, frame_index, store, **kw):
+        r = len(run["seen"])
+        ok = r not in run["reject"]
+        return GlobalBAResult(turned(poses, run["turn_deg"][r - 1]) if ok else None,
+                              np.full(len(poses), 2.0) if ok else None,
+                              {"accepted": ok, "final_inlier_rmse_px": 1.0 / r, "round": r})
+
+    monkeypatch.setattr(mono_mvs, "match_more_pairs", more)
+    monkeypatch.setattr(mono_mvs, "global_bundle_adjust", adjust)
+    assert epipolar_shift_px(K, chain, turned(chain, 1.0)) == pytest.approx(np.radians(4.0) * 500)
+    ref = _predictor(global_ba_rounds=4).refine_trajectory(range(5), chain, K)
+    # three matchings (the third adds nothing: no third adjustment), two adjustments
+    assert len(run["seen"]) == 3 and np.allclose(run["seen"][0], chain)
+    assert np.allclose(run["seen"][1], turned(chain, 1.0)) and np.allclose(ref.world_from_cam, turned(chain, 2.0))
+    assert np.allclose(ref.depth_scale, 4.0)
+    assert ref.stats["round"] == 2 and [r["pairs_added"] for r in ref.stats["rounds"]] == [7, 3]
+    # the first adjustment moves the lines by less than the gate: no second round
+    run.update(seen=[], turn_deg=[0.2 * EPIPOLAR_GATE_PX / 500 * 180 / np.pi] * 4)
+    _predictor(global_ba_rounds=4).refine_trajectory(range(5), chain, K)
+    assert len(run["seen"]) == 1
+    # the second round's adjustment rejected: the first's poses, factors and diagnostics stand
+    run.update(seen=[], reject={2}, turn_deg=[1.0] * 4)
+    ref = _predictor(global_ba_rounds=4).refine_trajectory(range(5), chain, K)
+    assert np.allclose(ref.world_from_cam, turned(chain, 1.0)) and np.allclose(ref.depth_scale, 2.0)
+    assert ref.stats["round"] == 1 and [r["accepted"] for r in ref.stats["rounds"]] == [True, False]
+    # the first rejected: the chain stays; one round only: no second matching
+    run.update(seen=[], reject={1})
+    assert _predictor(global_ba_rounds=4).refine_trajectory(range(5), chain, K).world_from_cam is None
+    run.update(seen=[], reject=set())
+    _predictor(global_ba_rounds=1).refine_trajectory(range(5), chain, K)
+    assert len(run["seen"]) == 1
+    with pytest.raises(ConfigError, match="global_ba_rounds"):
+        _predictor(global_ba_rounds=0)

@@ -361,6 +361,15 @@ properties:
               global BA, the union is adjusted (0 = all). Bounds the BA''s cost on
               well-textured scenes: synthetic 100 keyframes, 0.58 s per keyframe in
               all at 400, 0.96 at 800 (with 8192 keypoints)'
+          global_ba_rounds:
+            type: integer
+            description: 'at most this many rounds of matching + global BA: when an
+              accepted adjustment moved some near pair''s epipolar lines by more than
+              the guided-matching gate (3 px), its poses match the pairs that failed
+              under the poses before (and the loop candidates they reveal) and the
+              segment is adjusted again, until a round adds no pair. SUN3D fragment-2
+              at stride 3 (chain 4.1 cm off): Sim(3) ATE 2.17 -> 1.10 cm in 3 rounds;
+              1 = match and adjust once'
           global_ba_iterations:
             type: integer
             description: Ceres iterations of the global BA

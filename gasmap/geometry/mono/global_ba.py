@@ -271,9 +271,26 @@ def guided_match(xa: np.ndarray, desc_a: np.ndarray, xb: np.ndarray, desc_b: np.
     return np.c_[rows[ok], cols[ok]].astype(np.int64)
 
 
+#: how far (px) from the chained epipolar line :func:`match_more_pairs` looks for a near pair's match
+EPIPOLAR_GATE_PX = 3.0
+
+
+def epipolar_shift_px(K: np.ndarray, before: np.ndarray, after: np.ndarray, max_gap: int = 4) -> float:
+    """How far the epipolar lines that guided matching used can have moved between two sets of
+    ``world_from_cam`` poses: the largest change of the relative rotation of two keyframes at most
+    ``max_gap`` apart, as the focal length (px) times its angle."""
+    n, worst = len(before), 0.0
+    for p in range(n):
+        for q in range(p + 1, min(n, p + max_gap + 1)):
+            r0 = before[q][:3, :3].T @ before[p][:3, :3]
+            r1 = after[q][:3, :3].T @ after[p][:3, :3]
+            worst = max(worst, rotation_angle_deg(r0.T @ r1))
+    return float(np.radians(worst) * max(K[0, 0], K[1, 1]))
+
+
 def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: list[int], matches: MatchStore, *,
                      max_gap: int = 4, loop_pairs: int = 2, min_covisible: float = 0.5, ransac_px: float = 1.0,
-                     epipolar_gate_px: float = 3.0, ratio: float = 0.8, max_rotation_diff_deg: float = 3.0,
+                     epipolar_gate_px: float = EPIPOLAR_GATE_PX, ratio: float = 0.8, max_rotation_diff_deg: float = 3.0,
                      min_inliers: int = 40) -> dict:
     """Match keyframes of a segment that never shared a window, so the global adjustment sees longer tracks.
 
