@@ -13,7 +13,9 @@ mono scene (every ``--stride``-th frame, moved to a sharper neighbour where it i
   GT/predicted depth ratio over the window's three frames), rotation error and translation direction
   error of every frame relative to the window's first frame, and the window's scale consistency
   (|t_02| / |t_01| predicted over GT, 1 = consistent);
-* the whole sequence through the triplet engine: Sim(3) ATE RMSE of the keyframe trajectory;
+* the whole sequence through the triplet engine: Sim(3) ATE RMSE of the keyframe trajectory, and
+  ``match_store_mb_per_keyframe``: what the predictor keeps for the global BA until the sequence ends
+  (features and matches; the part of its memory that grows with the sequence);
 * pycolmap SfM (``colmap.run_sfm``) on the same keyframes with the same K (a fixed PINHOLE camera, no
   distortion refined: the same model as ours): Sim(3) ATE RMSE; both on only the keyframes both placed
   (``engine_on_sfm_keyframes``, ``sfm_on_common_keyframes``); the distance between the two trajectories

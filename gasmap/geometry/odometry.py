@@ -13,7 +13,9 @@ The pyramid follows Open3D 0.19's ``RGBDOdometryMultiScaleHybrid`` step by step 
 gradients of the target's depth and intensity; vertex maps of the source) except the depth pyramid, whose
 ``PyrDownDepth`` has no Python binding: :func:`pyr_down_depth` is the same edge-preserving 5×5 Gaussian
 (weights 0.0625, 0.25, 0.375 per axis, neighbours further than ``depth_diff`` from the centre pixel left
-out) written with NumPy in Open3D's summation order.  Results are identical to Open3D's own call (tested).
+out) written with NumPy in Open3D's summation order.  Results agree with Open3D's own call to within what
+its multi-threaded reductions vary by from run to run (tested: the pose within 1e-4, at most a few pixels'
+inlier status).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ def pyr_down_depth(depth: np.ndarray, depth_diff: float) -> np.ndarray:
     pad = np.pad(d, 2, constant_values=np.nan)
     v_sum = np.zeros((h, w), np.float32)
     w_sum = np.zeros((h, w), np.float32)
-    for dy in range(-2, 3):            # Open3D's summation order (row by row), so results match it exactly
+    for dy in range(-2, 3):            # Open3D's summation order (row by row)
         for dx in range(-2, 3):
             v = pad[2 + dy:2 + dy + 2 * h:2, 2 + dx:2 + dx + 2 * w:2]
             with np.errstate(invalid="ignore"):

@@ -1,4 +1,4 @@
-"""Odometry on cached per-frame pyramids: the same result as Open3D's own multi-scale call."""
+"""Odometry on cached per-frame pyramids: the result of Open3D's own multi-scale call."""
 
 import numpy as np
 import pytest
@@ -57,4 +57,8 @@ def test_hybrid_odometry_on_pyramids_equals_open3d():
     T, fitness = hybrid_odometry(ps, pd, np.eye(4), rc.iterations, rc)
     T_ref = ref.transformation.numpy()
     assert abs(T_ref[0, 3]) > 0.005                                        # it moved
-    assert np.allclose(T, T_ref, atol=1e-9) and fitness == pytest.approx(ref.fitness, abs=1e-9)
+    # not bit for bit: Open3D's kernels reduce over threads, and the result moves with the threads' share
+    # of the image (this 2-core host: pose 1.2e-7 to 2.5e-5 apart, fitness 0 or one pixel of the finest
+    # level's 76800, with OMP_NUM_THREADS unset or 1, alone or after the other test), so the bound is a
+    # few pixels' worth
+    assert np.allclose(T, T_ref, rtol=0, atol=1e-4) and fitness == pytest.approx(ref.fitness, abs=5e-5)
