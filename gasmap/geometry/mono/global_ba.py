@@ -252,7 +252,9 @@ def guided_match(xa: np.ndarray, desc_a: np.ndarray, xb: np.ndarray, desc_b: np.
     by_a = np.argsort(i[first_min], kind="stable")       # the matches in a's keypoint order
     best, n_cand, second = first_min[by_a], n_cand[by_a], second[by_a]
     # mutual: the best keypoint of a for each keypoint of b among its band candidates (ties: lowest index)
-    d_of_b = np.full(len(xb), np.inf)
+    # in d's own dtype: ufunc.at has no fast path for a cast (float32 into float64: 40x slower, ~40 % of a
+    # 3500-keypoint pair's matching)
+    d_of_b = np.full(len(xb), np.inf, d.dtype)
     np.minimum.at(d_of_b, j, d)
     tie = d == d_of_b[j]
     best_a_of_b = np.full(len(xb), np.iinfo(np.int64).max, np.int64)
