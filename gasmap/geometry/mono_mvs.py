@@ -326,8 +326,6 @@ class MonoMVSPredictor(Predictor):
         # first round, none in the third; Sim(3) ATE 2.17 -> 1.10 cm).
         poses, scale, rounds = world_from_cam, np.ones(len(frame_index)), []
         for _ in range(m.global_ba_rounds):
-            if rounds and epipolar_shift_px(K, world_before, poses) <= EPIPOLAR_GATE_PX:
-                break
             more = match_more_pairs(K, poses, frame_index, self.match_store,
                                     ransac_px=m.ransac_px, min_inliers=m.min_inliers)
             if rounds and more["pairs_added"] == 0:
@@ -346,17 +344,20 @@ class MonoMVSPredictor(Predictor):
             rounds.append({**res.stats, "more_pairs": more})
             if res.world_from_cam is None:      # rejected: the poses of the round before stand
                 break
-            world_before, poses, scale = poses, res.world_from_cam, scale * res.depth_scale
+            moved_px = epipolar_shift_px(K, poses, res.world_from_cam)
+            poses, scale = res.world_from_cam, scale * res.depth_scale
+            if moved_px <= EPIPOLAR_GATE_PX:    # matching again under these poses would find the same
+                break
         self.seconds["global_ba"] += time.perf_counter() - t0
         if not rounds:
             return None
         # the last accepted round's diagnostics (focal estimate included), and a line per round
-        last = max((i for i, r in enumerate(rounds) if r.get("accepted")), default=0)
-        stats = {**rounds[last], "rounds": [
+        accepted = [r for r in rounds if r.get("accepted")]
+        stats = {**(accepted or rounds)[-1], "rounds": [
             {"pairs_added": r["more_pairs"]["pairs_added"], "pairs_tried": r["more_pairs"]["pairs_tried"],
              "accepted": bool(r.get("accepted")), "final_inlier_rmse_px": r.get("final_inlier_rmse_px")}
             for r in rounds]}
-        if poses is world_from_cam:             # the first round was rejected: keep the chain
+        if not accepted:                        # the first round was rejected: keep the chain
             return TrajectoryRefinement(None, None, stats)
         return TrajectoryRefinement(poses, scale, stats)
 

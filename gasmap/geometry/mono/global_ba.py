@@ -275,9 +275,11 @@ def guided_match(xa: np.ndarray, desc_a: np.ndarray, xb: np.ndarray, desc_b: np.
 
 #: how far (px) from the chained epipolar line :func:`match_more_pairs` looks for a near pair's match
 EPIPOLAR_GATE_PX = 3.0
+#: :func:`match_more_pairs` matches every two keyframes at most this far apart in the segment (near pairs)
+NEAR_GAP = 4
 
 
-def epipolar_shift_px(K: np.ndarray, before: np.ndarray, after: np.ndarray, max_gap: int = 4) -> float:
+def epipolar_shift_px(K: np.ndarray, before: np.ndarray, after: np.ndarray, max_gap: int = NEAR_GAP) -> float:
     """How far the epipolar lines that guided matching used can have moved between two sets of
     ``world_from_cam`` poses: the largest change of the relative rotation of two keyframes at most
     ``max_gap`` apart, as the focal length (px) times its angle."""
@@ -291,7 +293,7 @@ def epipolar_shift_px(K: np.ndarray, before: np.ndarray, after: np.ndarray, max_
 
 
 def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: list[int], matches: MatchStore, *,
-                     max_gap: int = 4, loop_pairs: int = 2, min_covisible: float = 0.5, ransac_px: float = 1.0,
+                     max_gap: int = NEAR_GAP, loop_pairs: int = 2, min_covisible: float = 0.5, ransac_px: float = 1.0,
                      epipolar_gate_px: float = EPIPOLAR_GATE_PX, ratio: float = 0.8, max_rotation_diff_deg: float = 3.0,
                      min_inliers: int = 40) -> dict:
     """Match keyframes of a segment that never shared a window, so the global adjustment sees longer tracks.
