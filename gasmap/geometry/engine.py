@@ -75,6 +75,10 @@ What we do (and where we differ)
   guessed pose).  After ``relocalise_keyframes`` consecutive drops tracking is lost and a **new segment**
   starts at the next keyframe; its pose continues from the last pose of the previous segment and is marked
   as such (``segment`` in ``windows.csv``), so evaluation and loop closure know the two are unrelated.
+  A keyframe dropped because it is too close to the live keyframes (``TooLittleMotion``: a camera that
+  stops, or turns on the spot) does not count towards that: it is redundant, and the segment goes on
+  when the camera moves again.  At a segment start such a failure drops the frame after the anchor, not
+  the anchor, so a slow start still begins at the first frame.
 - **Flat memory.**  Keyframes are streamed to a working keyframe store (uncompressed, same format as
   :func:`gasmap.io.write_keyframe`) as soon as they are placed, and rewritten compressed with the refined
   poses after loop closure; the engine keeps only the frames of the current window plus the re-localisation
@@ -674,7 +678,10 @@ class TripletEngine:
     def _start_segment(self, n_win: int) -> None:
         """First window of a segment (``self.pending``): all frames are new, the first is the anchor.
 
-        On failure the oldest pending frame is dropped and the rest wait for the next frame."""
+        On failure the oldest pending frame is dropped and the rest wait for the next frame; when the
+        frames are too close (``TooLittleMotion``), the anchor stays and the frame after it is dropped
+        instead (it adds nothing the anchor does not have): a slow start then begins the segment at the
+        first frame, not at the first that moved (SUN3D fragment-1 at stride 3: 935 stays, 938 goes)."""
         frames = self.pending
         ids = "-".join(str(f.index) for f in frames)
         rec = WindowRecord(n_win, ids, frames[-1].index, -1, "init" if not self.keyframes else "segment_start",
@@ -682,13 +689,14 @@ class TripletEngine:
         try:
             placed = self._place(frames, [], rec)
         except PredictorFailure as exc:
+            drop = 1 if isinstance(exc, TooLittleMotion) and len(frames) > 2 else 0
             rec.failure = str(exc)
             rec.status = "dropped"
-            rec.new_frame = frames[0].index
+            rec.new_frame = frames[drop].index
             log.warning("window %d (%s) failed at the start of a segment: %s; dropping frame %s",
-                        n_win, ids, exc, frames[0].frame_id)
+                        n_win, ids, exc, frames[drop].frame_id)
             self.windows.append(rec)
-            self.pending = frames[1:]
+            self.pending = frames[:drop] + frames[drop + 1:]
             return
         self.pending = []
         prev: list[_Live] = []
@@ -770,7 +778,10 @@ class TripletEngine:
             if placed is None:
                 rec.status = "dropped"
                 self.windows.append(rec)
-                self.dropped_in_a_row += 1
+                # a frame too close to the live keyframes is redundant, not lost: a camera that stops for
+                # a while continues its segment when it moves again
+                if not isinstance(exc, TooLittleMotion):
+                    self.dropped_in_a_row += 1
                 log.warning("window %d: frame %s dropped (%s)", n_win, frame.frame_id, rec.failure)
                 if self.dropped_in_a_row >= max(self.conf.relocalise_keyframes, 1):
                     log.warning("tracking lost after %d dropped keyframes: starting segment %d",

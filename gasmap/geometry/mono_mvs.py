@@ -51,7 +51,7 @@ import numpy as np
 
 from gasmap.core.camera import Intrinsics
 from gasmap.datasets.base import Frame
-from gasmap.errors import ConfigError, PredictorFailure
+from gasmap.errors import ConfigError, PredictorFailure, TooLittleMotion
 from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
 from gasmap.geometry.mono.global_ba import (EPIPOLAR_GATE_PX, MatchStore, epipolar_shift_px, global_bundle_adjust,
                                             match_more_pairs, project_observations)
@@ -363,13 +363,17 @@ class MonoMVSPredictor(Predictor):
 
     def _pair_geometry(self, frames, feats, pairs, K):
         """Essential-matrix inlier matches of every pair; consecutive pairs must pass the checks, except
-        that a consecutive pair with too few inliers is skipped when the window's other pairs still join
-        every view to the first (a short baseline: SUN3D fragment-1 at stride 5, frames 935->940, 1.3 cm
-        at ~2 m, where E-RANSAC's pose put 17 of 341 epipolar inliers in front; the pairs 0-2 and 1-2
-        place the view by PnP instead of a retry with the learned matcher, ~70x the CPU)."""
+        that a consecutive pair with too few inliers or too little parallax is skipped when the window's
+        other pairs still join every view to the first.  Too few inliers: a short baseline, SUN3D
+        fragment-1 at stride 5, frames 935->940, 1.3 cm at ~2 m, where E-RANSAC's pose put 17 of 341
+        epipolar inliers in front; the pairs 0-2 and 1-2 place the view by PnP instead of a retry with the
+        learned matcher, ~70x the CPU.  Too little parallax: a slow start, fragment-1 at stride 3, frames
+        938->941 (2.9 px), where the window 938-941-944 failed and the segment began two keyframes late.
+        The skipped pairs are listed in the window's ``skipped_pairs``."""
         m = self.mono
         inlier_pairs, rel, stats = {}, {}, {}
-        too_few: list[TooFewMatches] = []
+        skipped: list[PredictorFailure] = []
+        skipped_pairs: dict[str, str] = {}
         for (i, j), idx in pairs.items():
             what = f"frames {frames[i].frame_id}->{frames[j].frame_id}"
             # a pair recurs in the next windows (a window of 3 slides by one): its RANSAC result is cached
@@ -387,8 +391,9 @@ class MonoMVSPredictor(Predictor):
                     self._pair_cache.popitem(last=False)
             r = self._pair_cache[key]
             if isinstance(r, PredictorFailure):
-                if j == i + 1 and isinstance(r, TooFewMatches):
-                    too_few.append(r)
+                if j == i + 1 and isinstance(r, (TooFewMatches, TooLittleMotion)):
+                    skipped.append(r)
+                    skipped_pairs[f"{i}-{j}"] = str(r)
                 elif j == i + 1:
                     raise r
                 continue   # a non-consecutive pair only adds tracks; skip it when it fails
@@ -405,9 +410,10 @@ class MonoMVSPredictor(Predictor):
                 log.info("mono_mvs: frames %s->%s dropped: the window's rotations close only within %.1f deg "
                          "with it (> geometry.mono.max_cycle_deg)", frames[i].frame_id, frames[j].frame_id,
                          cycle_deg)
-        if too_few and not _joined_to_first(len(frames), list(rel)):
-            raise too_few[0]
-        return inlier_pairs, rel, stats, dropped, cycle_deg
+        if skipped and not _joined_to_first(len(frames), list(rel)):
+            # too few matches first: the next matcher may find them (nothing finds parallax)
+            raise next((r for r in skipped if isinstance(r, TooFewMatches)), skipped[0])
+        return inlier_pairs, rel, stats, dropped, cycle_deg, skipped_pairs
 
     def _poses(self, frames, feats, pairs, K, refine_focal: bool):
         """Initial poses (E for view 0 and its best-conditioned partner, :func:`initial_pair`; PnP for
@@ -420,7 +426,7 @@ class MonoMVSPredictor(Predictor):
         again and the window adjusted once more from those poses.  Synthetic seed 1, window 120-130-140:
         the long pair's E was 17.8 deg off with 196 of 200 matches inliers."""
         m = self.mono
-        inlier_pairs, rel, stats, dropped, cycle_deg = self._pair_geometry(frames, feats, pairs, K)
+        inlier_pairs, rel, stats, dropped, cycle_deg, skipped_pairs = self._pair_geometry(frames, feats, pairs, K)
         poses, X, obs, info = self._solve(frames, feats, inlier_pairs, rel, K, refine_focal)
         again = False
         for i, j in sorted(dropped):
@@ -443,6 +449,8 @@ class MonoMVSPredictor(Predictor):
                 if pose_init:
                     info["pose_init"] = pose_init
         info.update({"pairs": stats, "rotation_cycle_deg": round(cycle_deg, 3)})
+        if skipped_pairs:
+            info["skipped_pairs"] = skipped_pairs
         return poses, X, obs, info
 
     def _solve(self, frames, feats, inlier_pairs, rel, K, refine_focal: bool, init=None):

@@ -400,6 +400,65 @@ def test_engine_bridges_a_failed_window_with_frames_between_keyframes(tmp_path):
     assert fetched == [] and {w.new_frame: w.status for w in res2.windows}[12] == "relocalised"
 
 
+class SlowStartFake(FakeMonoPredictor):
+    """Windows holding a pair in ``close`` fail with TooLittleMotion (too little parallax); the rest are
+    exact."""
+
+    def __init__(self, truth, K, close):
+        super().__init__(truth, K)
+        self.close = [set(p) for p in close]
+
+    def predict(self, frames, K):
+        idx = {f.index for f in frames}
+        if any(p <= idx for p in self.close):
+            raise TooLittleMotion(f"too small baseline in {sorted(idx)}")
+        return super().predict(frames, K)
+
+
+def test_a_slow_start_keeps_the_first_frame_and_drops_the_frames_too_close_to_it(tmp_path):
+    """The camera hardly moves over frames 0-2: every window holding 0 and 1, or 0 and 2, has too little
+    parallax.  The segment still starts at frame 0 (its anchor): 1 and 2 are dropped, not 0; a window that
+    fails otherwise drops its oldest frame as before."""
+    frames, truth, K = _frames(7)
+    conf = GeometryConfig(conf_percentile=0.0, icp=False)
+    res = TripletEngine(SlowStartFake(truth, K, close=[(0, 1), (0, 2)]), conf, tmp_path / "a", K).run(frames)
+    assert [k.frame_index for k in res.keyframes] == [0, 3, 4, 5, 6]
+    start = [w for w in res.windows if w.status == "dropped"]
+    assert [(w.frames, w.new_frame) for w in start] == [("0-1-2", 1), ("0-2-3", 2)]
+    assert all("too small baseline" in w.failure for w in start)
+    _exact_up_to_scale(res, truth)
+    # any other failure still drops the anchor
+    res = TripletEngine(FakeMonoPredictor(truth, K, fail_frames=[0], reloc_ok=False), conf, tmp_path / "b",
+                        K).run(frames)
+    assert [k.frame_index for k in res.keyframes][0] == 1
+
+
+class StillCameraFake(FakeMonoPredictor):
+    """A window whose newest frame was taken where another of its frames was fails with TooLittleMotion."""
+
+    def predict(self, frames, K):
+        c = [self.truth[f.index][:3, 3] for f in frames]
+        if any(np.linalg.norm(c[-1] - ci) < 1e-9 for ci in c[:-1]):
+            raise TooLittleMotion(f"too small baseline in {[f.index for f in frames]}")
+        return super().predict(frames, K)
+
+
+def test_a_camera_that_stops_for_a_while_stays_in_its_segment(tmp_path):
+    """Frames 3-10 are taken where frame 2 was.  Those too close to every keyframe they could be placed
+    against are dropped as redundant and do not count as lost tracking, so when the camera moves again
+    frame 11 continues the same segment (it used to start a new one after relocalise_keyframes drops)."""
+    frames, truth, K = _frames(14)
+    for i in range(3, 11):
+        truth[i] = truth[2].copy()
+    conf = GeometryConfig(conf_percentile=0.0, icp=False)
+    res = TripletEngine(StillCameraFake(truth, K), conf, tmp_path / "a", K).run(frames)
+    placed = [k.frame_index for k in res.keyframes]
+    assert {0, 1, 2, 11, 12, 13} <= set(placed) and len({k.segment for k in res.keyframes}) == 1
+    dropped = [w for w in res.windows if w.status == "dropped"]
+    assert dropped and all("too small baseline" in w.failure for w in dropped)
+    _exact_up_to_scale(res, truth)
+
+
 class KnownPosesFake(FakeMonoPredictor):
     """Records the engine's poses of the already placed frames that it is given."""
 

@@ -14,7 +14,7 @@ cv2 = pytest.importorskip("cv2")
 from gasmap.config import from_dict
 from gasmap.core.transforms import invert, make_T, rotation_angle_deg
 from gasmap.datasets.base import Frame, FrameInfo
-from gasmap.errors import ConfigError, DependencyError, PredictorFailure
+from gasmap.errors import ConfigError, DependencyError, PredictorFailure, TooLittleMotion
 from gasmap.geometry.config import GeometryConfig
 from gasmap.geometry.mono.bundle import build_tracks, bundle_adjust
 from gasmap.geometry.mono.relpose import relative_pose, triangulate
@@ -324,6 +324,27 @@ def test_consecutive_pair_with_too_few_inliers_is_bridged_by_the_window(shared_d
         assert rotation_angle_deg(gt[:3, :3].T @ out.cam_from_first[j][:3, :3]) < 1.5   # measured 1.0, 1.2 deg
     with pytest.raises(PredictorFailure, match="too few essential-matrix inliers"):
         pred.predict(frames[:2], K)     # the pair alone cannot be bridged
+
+
+def test_consecutive_pair_with_too_little_parallax_is_bridged_by_the_window(shared_data):
+    """SUN3D fragment-1 starts slowly: 938->941 has 2.9 px of parallax (under min_parallax_px 3), but
+    938->944 and 941->944 are well conditioned, so the window 938-941-944 places all three views and lists
+    the skipped pair.  935-938-941 cannot: both its consecutive pairs are too short (941 would join 935 only
+    through 938), and it still fails as too little motion."""
+    fragment = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-1-rgbd-frames"
+    if not fragment.is_dir():
+        pytest.skip(f"{fragment} not found")
+    frames, poses, _, K = _sun3d(fragment, [938, 941, 944], size=(640, 480))
+    pred = _predictor(retry_features="none", stereo_width=160)
+    out = pred.predict(frames, K)
+    assert "0-1" not in out.info["pairs"] and {"0-2", "1-2"} <= set(out.info["pairs"])
+    assert "too small baseline" in out.info["skipped_pairs"]["0-1"]
+    for j in (1, 2):
+        gt = invert(poses[j]) @ poses[0]
+        assert rotation_angle_deg(gt[:3, :3].T @ out.cam_from_first[j][:3, :3]) < 1.0
+    frames, _, _, K = _sun3d(fragment, [935, 938, 941], size=(640, 480))
+    with pytest.raises(TooLittleMotion, match="too small baseline"):     # a new predictor: new frames
+        _predictor(retry_features="none", stereo_width=160).predict(frames, K)
 
 
 def test_joined_to_first():
