@@ -15,6 +15,10 @@ synth:
   fov_deg: 70.0  # horizontal field of view
   texture_size: 1024  # texels per side of each material texture (power of two, 2.5 mm per texel; smaller is faster to build but repeats sooner)
   jpeg_quality: 95  # JPEG quality of the colour frames (95-100)
+  exposure: 0.0  # motion blur: the fraction of the frame interval the shutter is open, centred on the frame's pose (0 = a still render; 0.5 = 1/60 s at 30 fps, a handheld Kinect-style camera)
+  blur_samples: 5  # renders averaged over the exposure (poses interpolated between frames: translation linear, rotation slerp); with exposure 0 one render
+  noise_std: 0.0  # sensor noise: std of Gaussian noise in 8-bit levels, per pixel and channel (0 = none)
+  gain_jitter: 0.0  # auto exposure: each frame's brightness times a gain whose log follows a smooth random walk (AR(1), 0.98 per frame) with this std (0.1 = about +-10 %; 0 = none)
 
 # --- subsample: Frame subsampling: every Nth frame and/or motion-based keyframes.
 subsample:

@@ -15,6 +15,11 @@ Layout (Replica as NICE-SLAM ships it, plus ``gt/``; see docs/DEVELOPING.md)::
     OUT/gt/scene.json             generator config, path length, per-frame motion, object visibility
 
 Everything is a function of the config (seed included): the same config writes the same bytes.
+
+Camera effects (``exposure``, ``noise_std``, ``gain_jitter``; off by default) make the colour frames
+look like a handheld camera's: motion blur averaged over the poses the camera passes through while
+the shutter is open, a smooth auto-exposure gain and sensor noise.  Depth, masks and ``traj.txt``
+stay those of the frame's own (mid-exposure) pose.
 """
 
 from __future__ import annotations
@@ -65,6 +70,14 @@ def check_config(conf: SynthConfig) -> None:
         raise ConfigError(f"synth.texture_size: {conf.texture_size} (use a power of two, 128..2048)")
     if not 95 <= conf.jpeg_quality <= 100:
         raise ConfigError(f"synth.jpeg_quality: {conf.jpeg_quality} is outside 95..100")
+    if not 0.0 <= conf.exposure <= 1.0:
+        raise ConfigError(f"synth.exposure: {conf.exposure} is outside 0..1 (a fraction of the frame interval)")
+    if not 1 <= conf.blur_samples <= 32:
+        raise ConfigError(f"synth.blur_samples: {conf.blur_samples} is outside 1..32")
+    if not 0.0 <= conf.noise_std <= 50.0:
+        raise ConfigError(f"synth.noise_std: {conf.noise_std} is outside 0..50 (8-bit levels)")
+    if not 0.0 <= conf.gain_jitter <= 0.5:
+        raise ConfigError(f"synth.gain_jitter: {conf.gain_jitter} is outside 0..0.5")
 
 
 def intrinsics_for(conf: SynthConfig) -> Intrinsics:
@@ -83,6 +96,64 @@ class SynthWorld:
     path: CameraPath
     intrinsics: Intrinsics
     renderer: Renderer
+
+
+def exposure_poses(world_from_cam: np.ndarray, i: int, exposure: float, samples: int) -> np.ndarray:
+    """The camera's poses while the shutter of frame ``i`` is open: ``samples`` instants spread evenly over
+    ``exposure`` frame intervals centred on frame ``i`` (times clamped to the path's ends), interpolated
+    between the neighbouring frames (translation linearly, rotation by slerp).  ``samples``×4×4."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    n = len(world_from_cam)
+    t = i + exposure * ((np.arange(samples) + 0.5) / samples - 0.5)
+    t = np.clip(t, 0.0, n - 1.0)
+    out = np.tile(np.eye(4), (samples, 1, 1))
+    for k, tk in enumerate(t):
+        a = min(int(np.floor(tk)), n - 2) if n > 1 else 0
+        w = tk - a
+        A, B = world_from_cam[a], world_from_cam[min(a + 1, n - 1)]
+        rot = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([A[:3, :3], B[:3, :3]])))([w])
+        out[k, :3, :3] = rot.as_matrix()[0]
+        out[k, :3, 3] = (1.0 - w) * A[:3, 3] + w * B[:3, 3]
+    return out
+
+
+class CameraEffects:
+    """Motion blur, auto-exposure gain and sensor noise of ``conf`` (:class:`SynthConfig`), applied frame by
+    frame in order (the gain is a random walk); ``rng`` makes them deterministic."""
+
+    def __init__(self, conf: SynthConfig, rng: np.random.Generator):
+        self.conf, self.rng = conf, rng
+        self.log_gain = rng.normal(0.0, conf.gain_jitter) if conf.gain_jitter > 0 else 0.0
+        self.gains: list[float] = []
+
+    @property
+    def active(self) -> bool:
+        c = self.conf
+        return c.exposure > 0 or c.noise_std > 0 or c.gain_jitter > 0
+
+    def color(self, renderer: Renderer, world_from_cam: np.ndarray, i: int, still: np.ndarray) -> np.ndarray:
+        """Frame ``i``'s colour (H×W×3 uint8) from its still render ``still`` and the path ``world_from_cam``."""
+        c = self.conf
+        if not self.active:
+            return still
+        if c.exposure > 0 and c.blur_samples > 1:
+            acc = np.zeros(still.shape, np.float32)
+            mid = c.blur_samples // 2 if c.blur_samples % 2 else -1     # an odd count's middle is the still
+            for k, T in enumerate(exposure_poses(world_from_cam, i, c.exposure, c.blur_samples)):
+                acc += still if k == mid else renderer.render(T).color
+            img = acc / np.float32(c.blur_samples)
+        else:
+            img = still.astype(np.float32)
+        if c.gain_jitter > 0:
+            if self.gains:      # AR(1) in log gain: smooth, stationary std gain_jitter
+                rho = 0.98
+                self.log_gain = rho * self.log_gain + np.sqrt(1 - rho ** 2) * self.rng.normal(0.0, c.gain_jitter)
+            self.gains.append(float(np.exp(self.log_gain)))
+            img *= np.float32(self.gains[-1])
+        if c.noise_std > 0:
+            img += self.rng.normal(0.0, c.noise_std, img.shape).astype(np.float32)
+        return np.clip(img + np.float32(0.5), 0, 255).astype(np.uint8)
 
 
 def build_world(conf: SynthConfig) -> SynthWorld:
@@ -156,18 +227,21 @@ def generate(out: Path, conf: SynthConfig) -> Path:
     png = [int(cv2.IMWRITE_PNG_COMPRESSION), 3]
     seen_frames = {o.id: 0 for o in world.scene.objects}
     render_s = 0.0
+    # its own stream: the scene, textures and path of a seed do not depend on the effects
+    effects = CameraEffects(conf, np.random.default_rng(np.random.SeedSequence([conf.seed, 0x5A17, 0xEFF])))
     with staged_dir(out) as tmp:
         (tmp / "results").mkdir()
         (tmp / "gt" / "masks").mkdir(parents=True)
         for i in progress(range(conf.frames), desc="synth: rendering", total=conf.frames):
             t1 = time.perf_counter()
             r = world.renderer.render(world.path.world_from_cam[i])
+            color = effects.color(world.renderer, world.path.world_from_cam, i, r.color)
             render_s += time.perf_counter() - t1
             if np.any(r.depth_m >= MAX_DEPTH_M):  # pragma: no cover - rooms are far smaller
                 raise RuntimeError("depth beyond the uint16 range")
             depth_u16 = np.round(r.depth_m.astype(np.float64) * DEPTH_SCALE).astype(np.uint16)
             if not (cv2.imwrite(str(tmp / "results" / f"frame{i:06d}.jpg"),
-                                cv2.cvtColor(r.color, cv2.COLOR_RGB2BGR), jpeg)
+                                cv2.cvtColor(color, cv2.COLOR_RGB2BGR), jpeg)
                     and cv2.imwrite(str(tmp / "results" / f"depth{i:06d}.png"), depth_u16, png)
                     and cv2.imwrite(str(tmp / "gt" / "masks" / f"instance{i:06d}.png"), r.instance, png)
                     and cv2.imwrite(str(tmp / "gt" / "masks" / f"class{i:06d}.png"), r.coco, png)):
@@ -188,6 +262,8 @@ def generate(out: Path, conf: SynthConfig) -> Path:
                 "motion": {k: round(v, 6) for k, v in stats.items()},
                 "objects_seen_frames": {str(k): v for k, v in seen_frames.items()},
                 "posters": world.scene.posters, "triangles": int(len(world.scene.mesh.triangles)),
+                **({"gain": {"min": round(min(effects.gains), 6), "max": round(max(effects.gains), 6)}}
+                   if effects.gains else {}),
                 **world.scene.stats}
         write_json(tmp / "gt" / "scene.json", info)
     log.info("synth: wrote %d frames of %dx%d to %s (%.1f s setup, %.3f s/frame rendering)", conf.frames,

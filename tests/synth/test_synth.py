@@ -93,7 +93,9 @@ def test_texture_sample_is_exact_at_texel_centres():
 
 
 @pytest.mark.parametrize("bad", [{"rooms": 3}, {"num_objects": 20}, {"num_objects": 2}, {"frames": 1},
-                                 {"width": 8}, {"fov_deg": 150.0}, {"jpeg_quality": 80}, {"texture_size": 300}])
+                                 {"width": 8}, {"fov_deg": 150.0}, {"jpeg_quality": 80}, {"texture_size": 300},
+                                 {"exposure": 1.5}, {"blur_samples": 0}, {"noise_std": -1.0},
+                                 {"gain_jitter": 0.8}])
 def test_bad_config_is_a_config_error(bad, tmp_path):
     with pytest.raises(ConfigError):
         gen.generate(tmp_path / "x", dataclasses.replace(SMALL, **bad))
@@ -218,6 +220,37 @@ def test_same_seed_same_bytes_other_seed_other_scene(small_scene, tmp_path):
     a = json.loads((small_scene / "gt" / "objects.json").read_text())
     b = json.loads((other / "gt" / "objects.json").read_text())
     assert a["objects"] != b["objects"] and a["rooms"] != b["rooms"]
+
+
+def test_exposure_poses_interpolate_between_frames():
+    T0 = np.eye(4)
+    T1 = np.eye(4)
+    T1[:3, :3] = cv2.Rodrigues(np.array([0.0, 0.2, 0.0]))[0]
+    T1[:3, 3] = [0.1, 0.0, 0.0]
+    path = np.stack([T0, T1, T1])
+    P = gen.exposure_poses(path, 1, 1.0, 2)           # instants 0.75 and 1.25 of the frame interval
+    assert np.allclose(P[0][:3, 3], [0.075, 0, 0]) and np.allclose(P[1], T1)
+    assert np.isclose(cv2.Rodrigues(P[0][:3, :3])[0].ravel()[1], 0.15)
+    assert np.allclose(gen.exposure_poses(path, 0, 0.5, 3)[0], T0)     # clamped at the path's start
+    assert np.allclose(gen.exposure_poses(path, 1, 0.5, 3)[1], T1)     # an odd count's middle: the frame
+
+
+def test_camera_effects_blur_and_noise_the_colour_only(small_scene, tmp_path):
+    """Motion blur, gain and noise change the colour frames (blur lowers their sharpness); depth, masks and
+    poses stay the still frames'; the same config writes the same bytes."""
+    conf = dataclasses.replace(SMALL, exposure=1.0, blur_samples=5, noise_std=2.0, gain_jitter=0.05)
+    out = gen.generate(tmp_path / "fx", conf)
+    for name in ("results/depth000002.png", "gt/masks/instance000002.png", "traj.txt"):
+        assert (out / name).read_bytes() == (small_scene / name).read_bytes()
+    still = cv2.imread(str(small_scene / "results/frame000002.jpg"), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+    fx = cv2.imread(str(out / "results/frame000002.jpg"), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+    assert 1.0 < np.abs(fx - still).mean() < 40.0
+    blur = gen.generate(tmp_path / "blur", dataclasses.replace(SMALL, exposure=1.0, blur_samples=5))
+    b = cv2.imread(str(blur / "results/frame000002.jpg"), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+    assert cv2.Laplacian(b, cv2.CV_32F).var() < 0.9 * cv2.Laplacian(still, cv2.CV_32F).var()
+    gain = json.loads((out / "gt" / "scene.json").read_text())["gain"]
+    assert 0.8 < gain["min"] <= gain["max"] < 1.25
+    assert _digest(gen.generate(tmp_path / "again", conf)) == _digest(out)
 
 
 # ----------------------------------------------------------------------------------------------

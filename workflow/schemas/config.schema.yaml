@@ -34,6 +34,24 @@ properties:
       jpeg_quality:
         type: integer
         description: JPEG quality of the colour frames (95-100)
+      exposure:
+        type: number
+        description: 'motion blur: the fraction of the frame interval the shutter
+          is open, centred on the frame''s pose (0 = a still render; 0.5 = 1/60 s
+          at 30 fps, a handheld Kinect-style camera)'
+      blur_samples:
+        type: integer
+        description: 'renders averaged over the exposure (poses interpolated between
+          frames: translation linear, rotation slerp); with exposure 0 one render'
+      noise_std:
+        type: number
+        description: 'sensor noise: std of Gaussian noise in 8-bit levels, per pixel
+          and channel (0 = none)'
+      gain_jitter:
+        type: number
+        description: 'auto exposure: each frame''s brightness times a gain whose log
+          follows a smooth random walk (AR(1), 0.98 per frame) with this std (0.1
+          = about +-10 %; 0 = none)'
     description: Procedural indoor scene (rendered on CPU with Open3D RaycastingScene).
   subsample:
     type: object
