@@ -307,43 +307,41 @@ def test_recover_pose_and_batched_dlt_match_opencv():
     assert np.degrees(np.arccos(t @ T[:3, 3] / np.linalg.norm(T[:3, 3]))) < 0.5
 
 
-def test_consecutive_pair_with_too_few_inliers_is_bridged_by_the_window(shared_data):
-    """SUN3D fragment-1 frames 935/940/945: the pair 935->940 (1.3 cm baseline at ~2 m) leaves too few
-    essential-matrix inliers in front of the cameras, the pairs 935->945 and 940->945 are good: the
-    window places 940 by PnP on SIFT alone (no retry matcher configured), close to the ground truth."""
+def _window_bridging_pair_0_1(shared_data, ids, max_rot_deg):
+    """The SUN3D fragment-1 window ``ids`` placed without its pair 0-1 (SIFT alone): ``(out, frames, K)``."""
     fragment = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-1-rgbd-frames"
     if not fragment.is_dir():
         pytest.skip(f"{fragment} not found")
-    frames, poses, _, K = _sun3d(fragment, [935, 940, 945], size=(640, 480))
-    pred = _predictor(retry_features="none", stereo_width=160)
-    out = pred.predict(frames, K)
+    frames, poses, _, K = _sun3d(fragment, ids, size=(640, 480))
+    out = _predictor(retry_features="none", stereo_width=160).predict(frames, K)
     assert out.info["features"] == "sift" and "retried" not in out.info
     assert "0-1" not in out.info["pairs"] and {"0-2", "1-2"} <= set(out.info["pairs"])
     for j in (1, 2):
         gt = invert(poses[j]) @ poses[0]
-        assert rotation_angle_deg(gt[:3, :3].T @ out.cam_from_first[j][:3, :3]) < 1.5   # measured 1.0, 1.2 deg
+        assert rotation_angle_deg(gt[:3, :3].T @ out.cam_from_first[j][:3, :3]) < max_rot_deg
+    return out, frames, K
+
+
+def test_consecutive_pair_with_too_few_inliers_is_bridged_by_the_window(shared_data):
+    """SUN3D fragment-1 frames 935/940/945: the pair 935->940 (1.3 cm baseline at ~2 m) leaves too few
+    essential-matrix inliers in front of the cameras, the pairs 935->945 and 940->945 are good: the
+    window places 940 by PnP on SIFT alone (no retry matcher configured), close to the ground truth."""
+    out, frames, K = _window_bridging_pair_0_1(shared_data, [935, 940, 945], 1.5)   # measured 1.0, 1.2 deg
+    assert "too few essential-matrix inliers" in out.info["skipped_pairs"]["0-1"]
     with pytest.raises(PredictorFailure, match="too few essential-matrix inliers"):
-        pred.predict(frames[:2], K)     # the pair alone cannot be bridged
+        _predictor(retry_features="none", stereo_width=160).predict(frames[:2], K)  # the pair alone cannot
 
 
 def test_consecutive_pair_with_too_little_parallax_is_bridged_by_the_window(shared_data):
     """SUN3D fragment-1 starts slowly: 938->941 has 2.9 px of parallax (under min_parallax_px 3), but
     938->944 and 941->944 are well conditioned, so the window 938-941-944 places all three views and lists
-    the skipped pair.  935-938-941 cannot: both its consecutive pairs are too short (941 would join 935 only
-    through 938), and it still fails as too little motion."""
-    fragment = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-1-rgbd-frames"
-    if not fragment.is_dir():
-        pytest.skip(f"{fragment} not found")
-    frames, poses, _, K = _sun3d(fragment, [938, 941, 944], size=(640, 480))
-    pred = _predictor(retry_features="none", stereo_width=160)
-    out = pred.predict(frames, K)
-    assert "0-1" not in out.info["pairs"] and {"0-2", "1-2"} <= set(out.info["pairs"])
+    the skipped pair.  935-938-941 cannot: both its consecutive pairs are too short, which leaves 938 in
+    no pair, and it still fails as too little motion."""
+    out, _, _ = _window_bridging_pair_0_1(shared_data, [938, 941, 944], 1.0)
     assert "too small baseline" in out.info["skipped_pairs"]["0-1"]
-    for j in (1, 2):
-        gt = invert(poses[j]) @ poses[0]
-        assert rotation_angle_deg(gt[:3, :3].T @ out.cam_from_first[j][:3, :3]) < 1.0
+    fragment = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-1-rgbd-frames"
     frames, _, _, K = _sun3d(fragment, [935, 938, 941], size=(640, 480))
-    with pytest.raises(TooLittleMotion, match="too small baseline"):     # a new predictor: new frames
+    with pytest.raises(TooLittleMotion, match="too small baseline"):
         _predictor(retry_features="none", stereo_width=160).predict(frames, K)
 
 
