@@ -169,7 +169,7 @@ geometry:
   scale_source: auto  # non-metric predictors: per-window scale from the shared frames' depth ratio (confident pixels valid in both), from the ratio of the shared relative translation, or auto (translation ratio when the shared baseline is long enough and agrees with the depth ratio, else the depth ratio)
   scale_max_disagreement: 0.25  # non-metric predictors: depth and translation scale ratios differing by more than this (relative) make the window inconsistent (PredictorFailure: the keyframe is re-localised)
   scale_max_rel_mad: 0.15  # non-metric predictors: a depth-ratio scale whose per-pixel ratios spread more than this (relative MAD) is unreliable (the shared depth maps overlap only where one of them is wrong)
-  scale_motion_prior: true  # non-metric predictors: a 2-frame (re-localisation) window whose scale the shared depth cannot fix takes the previous step's length per frame (constant speed) instead of failing
+  scale_motion_prior: true  # non-metric predictors: a 2-frame (re-localisation) window whose scale the shared depth cannot fix takes the segment's speed (per frame; the median of its last three steps) instead of failing
   scale_min_baseline_m: 0.05  # non-metric predictors: shared baseline (world units) below which the translation ratio is not used
   shared_max_rotation_deg: 3.0  # non-metric predictors: a window whose relative rotation between the shared frames differs from the stored one by more than this fails (re-localised)
   anchor: last  # non-metric predictors: place the new frame from the mean of the shared frames' candidates, or relative to the most recent shared frame (metric predictors always use the mean)

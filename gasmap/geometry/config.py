@@ -355,7 +355,7 @@ class GeometryConfig:
                 "MAD) is unreliable (the shared depth maps overlap only where one of them is wrong)"})
     scale_motion_prior: bool = field(default=True, metadata={
         "help": "non-metric predictors: a 2-frame (re-localisation) window whose scale the shared depth cannot fix "
-                "takes the previous step's length per frame (constant speed) instead of failing"})
+                "takes the segment's speed (per frame; the median of its last three steps) instead of failing"})
     scale_min_baseline_m: float = field(default=0.05, metadata={
         "help": "non-metric predictors: shared baseline (world units) below which the translation ratio is not used"})
     shared_max_rotation_deg: float = field(default=3.0, metadata={

@@ -564,21 +564,25 @@ class TripletEngine:
 
     def _motion_prior_scale(self, frames: list[Frame], known: list[_Live], pred: WindowPrediction) -> float | None:
         """Scale of a 2-frame window whose shared depth cannot fix it: the new step as long (per frame of the
-        sequence) as the shared keyframe's own previous step (``geometry.scale_motion_prior``).  None when
-        off, or without a previous keyframe in the segment."""
+        sequence) as the segment moved per frame over the shared keyframe's last steps, their median over up
+        to three (``geometry.scale_motion_prior``; one short step, e.g. a bridge keyframe two frames after its
+        neighbour placed almost on it, must not set the speed: synthetic seed 1 with motion blur, 140->142
+        came out 11x too short and the rest of the sequence 11x too small, Sim(3) ATE 60 cm).  None when off,
+        or without a previous keyframe in the segment."""
         if not self.conf.scale_motion_prior:
             return None
         ref = known[0].rec
-        if ref.kf == 0 or self.keyframes[ref.kf - 1].segment != ref.segment:
+        recs = [k for k in self.keyframes[max(0, ref.kf - 3):ref.kf + 1] if k.segment == ref.segment]
+        if len(recs) < 2 or recs[-1] is not ref:
             return None
-        prev = self.keyframes[ref.kf - 1]
-        step = float(np.linalg.norm(ref.world_from_cam[:3, 3] - prev.world_from_cam[:3, 3]))
-        gap_prev = max(ref.frame_index - prev.frame_index, 1)
+        speeds = [np.linalg.norm(b.world_from_cam[:3, 3] - a.world_from_cam[:3, 3])
+                  / max(b.frame_index - a.frame_index, 1) for a, b in zip(recs[:-1], recs[1:])]
+        speed = float(np.median(speeds))
         gap_new = max(frames[-1].index - ref.frame_index, 1)
         t = float(np.linalg.norm(pred.cam_from_first[1][:3, 3]))
-        if step <= 0 or t <= 1e-12:
+        if speed <= 0 or t <= 1e-12:
             return None
-        return step * gap_new / gap_prev / t
+        return speed * gap_new / t
 
     def _store(self, frame: Frame, T: np.ndarray, depth: np.ndarray, conf: np.ndarray, K: np.ndarray,
                neighbours: list[_Live]) -> _Live:

@@ -270,6 +270,10 @@ class MonoMVSPredictor(Predictor):
                                      (matcher.name, frames[j].index), feats[j].xy, idx)
             for f, ft in zip(frames, feats):     # for the pairs that never share a window
                 self.match_store.keep_features((matcher.name, f.index), ft)
+        elif m.global_ba:       # spare: they join keyframes the global BA's own keypoints cannot
+            for (i, j), idx in info["inlier_pairs"].items():
+                self.match_store.add_spare((matcher.name, frames[i].index), feats[i].xy,
+                                           (matcher.name, frames[j].index), feats[j].xy, idx)
         if m.global_ba and own_sift:
             for f in frames:
                 if (BA_FEATURES, f.index) not in self.match_store.features:

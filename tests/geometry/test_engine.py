@@ -510,6 +510,37 @@ def test_engine_scales_an_unobservable_relocalisation_by_the_motion_prior(tmp_pa
     assert w4.status == "dropped" and "scale_max_rel_mad" in w4.failure
 
 
+class ShortStepFake(NoisyRelocFake):
+    """As NoisyRelocFake, and the full window ending at ``short`` places that frame a tenth of the way from
+    the window's middle frame (a bridge keyframe collapsed onto its neighbour)."""
+
+    short = 3
+
+    def predict(self, frames, K):
+        out = super().predict(frames, K)
+        if len(frames) == 3 and frames[-1].index == self.short:
+            E = out.cam_from_first
+            mid_from_new = E[1] @ invert(E[2])
+            mid_from_new[:3, 3] *= 0.1
+            E[2] = invert(mid_from_new) @ E[1]
+        return out
+
+
+def test_the_motion_prior_takes_the_median_speed_of_the_last_steps(tmp_path):
+    """Keyframe 3 comes out a tenth of its step from 2 and frame 4 can only be re-localised by the motion
+    prior: the median speed of the steps 0-1, 1-2, 2-3 is the true one, so the rest of the sequence keeps its
+    scale (the last step alone made every later step 10x too short)."""
+    frames, truth, K = _frames(8)          # constant steps
+    conf = GeometryConfig(conf_percentile=0.0, icp=False)
+    res = TripletEngine(ShortStepFake(truth, K, fail_frames={4}), conf, tmp_path / "a", K).run(frames)
+    w4 = next(w for w in res.windows if w.new_frame == 4)
+    assert w4.status == "relocalised" and w4.scale_method == "motion_prior"
+    c = {k.frame_index: k.world_from_cam[:3, 3] for k in res.keyframes}
+    first, last = np.linalg.norm(c[1] - c[0]), np.linalg.norm(c[7] - c[6])
+    assert np.linalg.norm(c[3] - c[2]) < 0.2 * first       # the collapsed step
+    assert abs(last / first - 1) < 0.02
+
+
 def test_refit_K_from_the_refinement_focal_estimate():
     from gasmap.geometry.engine import EngineResult
 

@@ -209,6 +209,33 @@ def test_match_more_pairs_finds_loops_on_features_no_window_matched():
         assert np.all(ids[a[1] // 10][idx[:, 0]] == ids[b[1] // 10][idx[:, 1]])
 
 
+def test_spare_matches_join_only_the_keyframes_no_pair_joins():
+    """Views 3 and 4 have no point in common in the BA's own keypoints (3 keeps the even points, 4 the odd
+    ones; as on motion-blurred frames, where guided matching finds too few): the windows' matches kept
+    spare join them, and no other consecutive pair."""
+    wfc, X = _views(n_views=8, n_points=500)
+    feats, ids = _features(wfc, X, np.random.default_rng(7).normal(size=(len(X), 32)))
+    frame_index = [10 * v for v in range(len(wfc))]
+    store = MatchStore()
+    for v, f in enumerate(feats):
+        own = f
+        if v in (3, 4):
+            k = ids[v] % 2 == v - 3
+            own = Features(f.xy[k], f.desc[k], f.scores[k], f.image_size)
+        store.keep_features(("ba", frame_index[v]), own)
+        if v:
+            _, a, b = np.intersect1d(ids[v - 1], ids[v], return_indices=True)
+            store.add_spare(("win", frame_index[v - 1]), feats[v - 1].xy, ("win", frame_index[v]), f.xy,
+                            np.c_[a, b])
+    stats = match_more_pairs(K, wfc, frame_index, store, max_gap=2, loop_pairs=0, min_inliers=20)
+    joined = {(a[1] // 10, b[1] // 10) for a, b in store.pairs}
+    assert stats["spare_pairs"] == 1 and (3, 4) in joined and ("win", 30) in store.keypoints
+    assert [k for k in store.pairs if k[0][0] == "win"] == [(("win", 30), ("win", 40))]
+    assert len(store.spare) == len(wfc) - 2                 # the other window pairs stay out
+    assert not any(b - a == 1 and (a, b) not in joined for a, b in zip(range(7), range(1, 8)))
+    assert store.nbytes() > sum(a.nbytes for a in store.spare.values()) > 0
+
+
 def test_global_ba_keeps_each_views_longest_tracks():
     pytest.importorskip("pycolmap")
     from gasmap.geometry.mono.global_ba import global_bundle_adjust

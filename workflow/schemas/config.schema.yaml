@@ -697,8 +697,8 @@ properties:
       scale_motion_prior:
         type: boolean
         description: 'non-metric predictors: a 2-frame (re-localisation) window whose
-          scale the shared depth cannot fix takes the previous step''s length per
-          frame (constant speed) instead of failing'
+          scale the shared depth cannot fix takes the segment''s speed (per frame;
+          the median of its last three steps) instead of failing'
       scale_min_baseline_m:
         type: number
         description: 'non-metric predictors: shared baseline (world units) below which

@@ -59,6 +59,10 @@ class MatchStore:
     #: ``features[key]``: the frame's :class:`~gasmap.geometry.mono.features.Features` (keypoints and
     #: descriptors), kept so that :func:`match_more_pairs` can match frames that never shared a window
     features: dict = field(default_factory=dict)
+    #: ``spare[(key_a, key_b)]``: matches kept out of the adjustment (the windows' own SIFT matches where
+    #: the global BA has SIFT keypoints of its own); :func:`match_more_pairs` uses them only to join two
+    #: consecutive keyframes that no other pair joins
+    spare: dict = field(default_factory=dict)
 
     def keep_features(self, key, feats) -> None:
         self.features.setdefault(key, feats)
@@ -66,12 +70,31 @@ class MatchStore:
     def nbytes(self) -> int:
         """Bytes of the arrays held (keypoints, pair indices, the kept features)."""
         feats = sum(f.xy.nbytes + f.desc.nbytes + f.scores.nbytes for f in self.features.values())
-        return feats + sum(a.nbytes for a in self.keypoints.values()) + sum(a.nbytes for a in self.pairs.values())
+        return feats + sum(a.nbytes for d in (self.keypoints, self.pairs, self.spare) for a in d.values())
 
     def add(self, key_a, xy_a: np.ndarray, key_b, xy_b: np.ndarray, idx: np.ndarray) -> None:
         self.keypoints.setdefault(key_a, np.asarray(xy_a, np.float32))
         self.keypoints.setdefault(key_b, np.asarray(xy_b, np.float32))
         self.pairs[(key_a, key_b)] = np.asarray(idx, np.int32)
+
+    def add_spare(self, key_a, xy_a: np.ndarray, key_b, xy_b: np.ndarray, idx: np.ndarray) -> None:
+        self.keypoints.setdefault(key_a, np.asarray(xy_a, np.float32))
+        self.keypoints.setdefault(key_b, np.asarray(xy_b, np.float32))
+        self.spare[(key_a, key_b)] = np.asarray(idx, np.int32)
+
+    def join_gaps(self, frame_index: list[int]) -> int:
+        """Where no pair joins two consecutive keyframes of ``frame_index``, the spare pairs between them
+        become pairs.  Returns how many did."""
+        joined = {frozenset((a[1], b[1])) for a, b in self.pairs}
+        used = 0
+        for f, g in zip(frame_index[:-1], frame_index[1:]):
+            if frozenset((f, g)) in joined:
+                continue
+            for (ka, kb), idx in list(self.spare.items()):
+                if {ka[1], kb[1]} == {f, g} and len(idx):
+                    self.pairs[(ka, kb)] = self.spare.pop((ka, kb))
+                    used += 1
+        return used
 
     def tracks(self, views: dict[int, int]) -> tuple[np.ndarray, np.ndarray]:
         """Tracks over the frames in ``views`` (frame index -> view number).
@@ -115,6 +138,7 @@ class MatchStore:
     def forget_before(self, frame_index: int) -> None:
         """Drop everything of frames before ``frame_index`` (memory bound for long sequences)."""
         self.pairs = {k: v for k, v in self.pairs.items() if k[0][1] >= frame_index and k[1][1] >= frame_index}
+        self.spare = {k: v for k, v in self.spare.items() if k[0][1] >= frame_index and k[1][1] >= frame_index}
         self.keypoints = {k: v for k, v in self.keypoints.items() if k[1] >= frame_index}
         self.features = {k: v for k, v in self.features.items() if k[1] >= frame_index}
 
@@ -346,6 +370,10 @@ def _match_more_pairs(K, world_from_cam, frame_index, matches, *, max_gap, loop_
     for p, q in near:
         _match_pair(p, q, K, cfw, world_from_cam, by_frame, matches, stats, gate_px=epipolar_gate_px, ratio=ratio,
                     ransac_px=ransac_px, max_rotation_diff_deg=max_rotation_diff_deg, min_inliers=min_inliers)
+    # two consecutive keyframes no pair joins (too few keypoints for guided matching, e.g. motion blur)
+    # would split the adjustment in two, the second part free to move: their window's matches join them
+    stats["spare_pairs"] = matches.join_gaps([int(f) for f in frame_index])
+    stats["pairs_added"] += stats["spare_pairs"]
     if loop_pairs <= 0 or N <= max_gap + 1:
         return stats
     # loop candidates from the tracks of every near pair, those just matched included
