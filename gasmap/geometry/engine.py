@@ -573,7 +573,7 @@ class TripletEngine:
             return None
         ref = known[0].rec
         recs = [k for k in self.keyframes[max(0, ref.kf - 3):ref.kf + 1] if k.segment == ref.segment]
-        if len(recs) < 2 or recs[-1] is not ref:
+        if len(recs) < 2:
             return None
         speeds = [np.linalg.norm(b.world_from_cam[:3, 3] - a.world_from_cam[:3, 3])
                   / max(b.frame_index - a.frame_index, 1) for a, b in zip(recs[:-1], recs[1:])]

@@ -264,16 +264,15 @@ class MonoMVSPredictor(Predictor):
         own_sift = m.global_ba_keypoints > 0
         # the window's inlier matches, for the global adjustment after chaining; SIFT's not where the
         # global BA has SIFT keypoints of its own (see refine_trajectory)
-        if m.global_ba and not (own_sift and matcher.name == "sift"):
+        if m.global_ba:
+            # spare where the global BA has its own SIFT: they only join keyframes its keypoints cannot
+            spare = own_sift and matcher.name == "sift"
             for (i, j), idx in info["inlier_pairs"].items():
                 self.match_store.add((matcher.name, frames[i].index), feats[i].xy,
-                                     (matcher.name, frames[j].index), feats[j].xy, idx)
-            for f, ft in zip(frames, feats):     # for the pairs that never share a window
-                self.match_store.keep_features((matcher.name, f.index), ft)
-        elif m.global_ba:       # spare: they join keyframes the global BA's own keypoints cannot
-            for (i, j), idx in info["inlier_pairs"].items():
-                self.match_store.add_spare((matcher.name, frames[i].index), feats[i].xy,
-                                           (matcher.name, frames[j].index), feats[j].xy, idx)
+                                     (matcher.name, frames[j].index), feats[j].xy, idx, spare=spare)
+            if not spare:
+                for f, ft in zip(frames, feats):     # for the pairs that never share a window
+                    self.match_store.keep_features((matcher.name, f.index), ft)
         if m.global_ba and own_sift:
             for f in frames:
                 if (BA_FEATURES, f.index) not in self.match_store.features:
@@ -376,8 +375,7 @@ class MonoMVSPredictor(Predictor):
         The skipped pairs are listed in the window's ``skipped_pairs``."""
         m = self.mono
         inlier_pairs, rel, stats = {}, {}, {}
-        skipped: list[PredictorFailure] = []
-        skipped_pairs: dict[str, str] = {}
+        skipped: dict[str, PredictorFailure] = {}
         for (i, j), idx in pairs.items():
             what = f"frames {frames[i].frame_id}->{frames[j].frame_id}"
             # a pair recurs in the next windows (a window of 3 slides by one): its RANSAC result is cached
@@ -396,8 +394,7 @@ class MonoMVSPredictor(Predictor):
             r = self._pair_cache[key]
             if isinstance(r, PredictorFailure):
                 if j == i + 1 and isinstance(r, (TooFewMatches, TooLittleMotion)):
-                    skipped.append(r)
-                    skipped_pairs[f"{i}-{j}"] = str(r)
+                    skipped[f"{i}-{j}"] = r
                 elif j == i + 1:
                     raise r
                 continue   # a non-consecutive pair only adds tracks; skip it when it fails
@@ -416,8 +413,9 @@ class MonoMVSPredictor(Predictor):
                          cycle_deg)
         if skipped and not _joined_to_first(len(frames), list(rel)):
             # too few matches first: the next matcher may find them (nothing finds parallax)
-            raise next((r for r in skipped if isinstance(r, TooFewMatches)), skipped[0])
-        return inlier_pairs, rel, stats, dropped, cycle_deg, skipped_pairs
+            first = list(skipped.values())
+            raise next((r for r in first if isinstance(r, TooFewMatches)), first[0])
+        return inlier_pairs, rel, stats, dropped, cycle_deg, {k: str(r) for k, r in skipped.items()}
 
     def _poses(self, frames, feats, pairs, K, refine_focal: bool):
         """Initial poses (E for view 0 and its best-conditioned partner, :func:`initial_pair`; PnP for

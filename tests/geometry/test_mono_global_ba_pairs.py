@@ -225,8 +225,8 @@ def test_spare_matches_join_only_the_keyframes_no_pair_joins():
         store.keep_features(("ba", frame_index[v]), own)
         if v:
             _, a, b = np.intersect1d(ids[v - 1], ids[v], return_indices=True)
-            store.add_spare(("win", frame_index[v - 1]), feats[v - 1].xy, ("win", frame_index[v]), f.xy,
-                            np.c_[a, b])
+            store.add(("win", frame_index[v - 1]), feats[v - 1].xy, ("win", frame_index[v]), f.xy, np.c_[a, b],
+                      spare=True)
     stats = match_more_pairs(K, wfc, frame_index, store, max_gap=2, loop_pairs=0, min_inliers=20)
     joined = {(a[1] // 10, b[1] // 10) for a, b in store.pairs}
     assert stats["spare_pairs"] == 1 and (3, 4) in joined and ("win", 30) in store.keypoints

@@ -72,15 +72,12 @@ class MatchStore:
         feats = sum(f.xy.nbytes + f.desc.nbytes + f.scores.nbytes for f in self.features.values())
         return feats + sum(a.nbytes for d in (self.keypoints, self.pairs, self.spare) for a in d.values())
 
-    def add(self, key_a, xy_a: np.ndarray, key_b, xy_b: np.ndarray, idx: np.ndarray) -> None:
+    def add(self, key_a, xy_a: np.ndarray, key_b, xy_b: np.ndarray, idx: np.ndarray, spare: bool = False
+            ) -> None:
+        """Keep a pair's matches (``spare``: among the spare ones, see :attr:`spare`)."""
         self.keypoints.setdefault(key_a, np.asarray(xy_a, np.float32))
         self.keypoints.setdefault(key_b, np.asarray(xy_b, np.float32))
-        self.pairs[(key_a, key_b)] = np.asarray(idx, np.int32)
-
-    def add_spare(self, key_a, xy_a: np.ndarray, key_b, xy_b: np.ndarray, idx: np.ndarray) -> None:
-        self.keypoints.setdefault(key_a, np.asarray(xy_a, np.float32))
-        self.keypoints.setdefault(key_b, np.asarray(xy_b, np.float32))
-        self.spare[(key_a, key_b)] = np.asarray(idx, np.int32)
+        (self.spare if spare else self.pairs)[(key_a, key_b)] = np.asarray(idx, np.int32)
 
     def join_gaps(self, frame_index: list[int]) -> int:
         """Where no pair joins two consecutive keyframes of ``frame_index``, the spare pairs between them
