@@ -19,7 +19,8 @@ mono scene (every ``--stride``-th frame, moved to a sharper neighbour where it i
 * pycolmap SfM (``colmap.run_sfm``) on the same keyframes with the same K (a fixed PINHOLE camera, no
   distortion refined: the same model as ours): Sim(3) ATE RMSE; both on only the keyframes both placed
   (``engine_on_sfm_keyframes``, ``sfm_on_common_keyframes``); the distance between the two trajectories
-  (``engine_vs_sfm``, metres); with ``--sfm-repeats N`` pycolmap runs N times and its ATE's
+  (``engine_vs_sfm``, metres) and how much of their error against GT they share (``residual_correlation``,
+  see :func:`sfm_summary`); with ``--sfm-repeats N`` pycolmap runs N times and its ATE's
   min/median/max is reported (``sfm_ate_sim3_rmse_m_stats``), since it varies from run to run;
 * when the scene has sensor depth, ``depth_consistency``: a GT-pose-free yardstick
   (:func:`gasmap.eval.depth_consistency.depth_consistency`: how well each trajectory explains the sensor
@@ -59,13 +60,20 @@ from gasmap.subsample_config import SubsampleConfig
 log = logging.getLogger("bench_mono")
 
 
+def sim3_residuals(est_world_from_cam: np.ndarray, gt_world_from_cam: np.ndarray):
+    """Camera centres after the Sim(3) fit (Umeyama, scale estimated) minus GT's: ``(N×3 m, scale)``."""
+    a, b = est_world_from_cam[:, :3, 3], gt_world_from_cam[:, :3, 3]
+    s, R, t = umeyama(a, b, with_scale=True)
+    return (a @ R.T) * s + t - b, s
+
+
 def sim3_ate(est_world_from_cam: np.ndarray, gt_world_from_cam: np.ndarray) -> dict:
     """Sim(3)-aligned ATE RMSE (m) of camera centres (Umeyama, scale estimated)."""
     a, b = est_world_from_cam[:, :3, 3], gt_world_from_cam[:, :3, 3]
     if len(a) < 3:
         return {"ate_sim3_rmse_m": None, "n": int(len(a))}
-    s, R, t = umeyama(a, b, with_scale=True)
-    err = np.linalg.norm((a @ R.T) * s + t - b, axis=1)
+    res, s = sim3_residuals(est_world_from_cam, gt_world_from_cam)
+    err = np.linalg.norm(res, axis=1)
     # scale drift: aligned step lengths over GT step lengths, first vs last quarter of the sequence
     step_e = np.linalg.norm(np.diff(a, axis=0), axis=1) * s
     step_g = np.linalg.norm(np.diff(b, axis=0), axis=1)
@@ -120,7 +128,12 @@ def sfm_summary(sfm, gt_T: np.ndarray, frames: list, engine_poses: dict, seconds
     both placed: ``engine_on_sfm_keyframes`` / ``sfm_on_common_keyframes`` (each vs GT), and
     ``engine_vs_sfm`` (the engine's camera centres Sim(3)-aligned to pycolmap's, after pycolmap's were
     brought into GT's metric frame by their own Sim(3) fit: how far apart the two image-only solutions
-    are, in metres, whatever the reference poses' own error)."""
+    are, in metres, whatever the reference poses' own error); ``residual_correlation``: the correlation of
+    the two solutions' residuals against GT (camera centres after each one's own Sim(3) fit, coordinates
+    pooled).  Near 1 with ``engine_vs_sfm`` well below either ATE, most of what both ATEs measure is
+    error they share, the reference poses' own among it (SUN3D: 0.84-0.99, the two solutions 2-9 mm
+    apart, each about 1.2 cm from GT), and a difference between the two ATEs smaller than
+    ``engine_vs_sfm`` says little about which is closer to the truth."""
     reg = np.asarray(sfm.registered, bool)
     if reg.sum() < 3:
         return {"registered": int(reg.sum()), "failure": sfm.stats.get("failure"), "seconds": seconds}
@@ -136,7 +149,10 @@ def sfm_summary(sfm, gt_T: np.ndarray, frames: list, engine_poses: dict, seconds
         s, R, t = umeyama(sfm_wfc[:, :3, 3], gt_T[both][:, :3, 3], with_scale=True)
         metric = sfm_wfc.copy()
         metric[:, :3, 3] = (sfm_wfc[:, :3, 3] @ R.T) * s + t
-        out["engine_vs_sfm"] = sim3_ate(np.stack([engine_poses[frames[i].index] for i in both]), metric)
+        eng_wfc = np.stack([engine_poses[frames[i].index] for i in both])
+        out["engine_vs_sfm"] = sim3_ate(eng_wfc, metric)
+        r_eng, r_sfm = sim3_residuals(eng_wfc, gt_T[both])[0], sim3_residuals(sfm_wfc, gt_T[both])[0]
+        out["residual_correlation"] = float(np.corrcoef(r_eng.ravel(), r_sfm.ravel())[0, 1])
     return out
 
 
@@ -414,8 +430,10 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
             first = runs[0]
             summary["sfm"] = {k: v for k, v in first.items() if k not in ("engine_on_sfm_keyframes",
                                                                           "sfm_on_common_keyframes",
-                                                                          "engine_vs_sfm")}
-            for k in ("engine_on_sfm_keyframes", "sfm_on_common_keyframes", "engine_vs_sfm"):
+                                                                          "engine_vs_sfm",
+                                                                          "residual_correlation")}
+            for k in ("engine_on_sfm_keyframes", "sfm_on_common_keyframes", "engine_vs_sfm",
+                      "residual_correlation"):
                 if k in first:
                     summary[k] = first[k]
             if len(runs) > 1:
@@ -423,7 +441,9 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
                 # parity claim is against a stated statistic of several runs
                 ate = [r["ate_sim3_rmse_m"] for r in runs if r.get("ate_sim3_rmse_m") is not None]
                 summary["sfm_runs"] = [{k: r.get(k) for k in ("ate_sim3_rmse_m", "registered", "seconds",
-                                                              "cpu_seconds_main")} for r in runs]
+                                                              "cpu_seconds_main", "residual_correlation")}
+                                       | {"engine_vs_sfm_m": (r.get("engine_vs_sfm") or {}).get("ate_sim3_rmse_m")}
+                                       for r in runs]
                 if ate:
                     summary["sfm_ate_sim3_rmse_m_stats"] = {"min": float(np.min(ate)), "median": float(np.median(ate)),
                                                             "max": float(np.max(ate)), "runs": len(ate)}
