@@ -58,19 +58,23 @@ def test_tracks_join_pairwise_matches_across_windows():
     assert np.abs(uv - first).max() < 1e-3
 
 
-@pytest.mark.parametrize("loss,scale_px", [("cauchy", 1.0), ("cauchy", 1.5), ("huber", 1.5)])
-def test_global_ba_removes_accumulated_chain_drift(loss, scale_px):
-    wfc, X = _scene()
-    store = _store(wfc, X)
-    # the chain: each step's rotation off by 0.3 deg about z and its length off by up to 5 %
-    rng = np.random.default_rng(2)
+def _drifted(wfc, seed=2):
+    """The chain: each step's rotation off by 0.3 deg about z and its length off by up to 5 %."""
+    rng = np.random.default_rng(seed)
     drifted = [wfc[0]]
     for i in range(1, len(wfc)):
         step = invert(wfc[i - 1]) @ wfc[i]
         step[:3, 3] *= 1 + rng.uniform(-0.05, 0.05)
         step = make_T(Rotation.from_euler("z", 0.3, degrees=True).as_matrix(), [0, 0, 0]) @ step
         drifted.append(drifted[-1] @ step)
-    drifted = np.stack(drifted)
+    return np.stack(drifted)
+
+
+@pytest.mark.parametrize("loss,scale_px", [("cauchy", 1.0), ("cauchy", 1.5), ("huber", 1.5)])
+def test_global_ba_removes_accumulated_chain_drift(loss, scale_px):
+    wfc, X = _scene()
+    store = _store(wfc, X)
+    drifted = _drifted(wfc)
     # COLMAP's gauge fixes the first pose and one coordinate of the second: compare at the refined scale
     res = global_bundle_adjust(K, drifted, [10 * i for i in range(len(wfc))], store, loss=loss,
                                loss_scale_px=scale_px)
@@ -161,7 +165,34 @@ def test_global_ba_rejected_result_keeps_its_stats_and_focal_estimate(monkeypatc
     assert res is not None and res.world_from_cam is None and res.depth_scale is None
     assert res.stats["accepted"] is False and "reprojection" in res.stats["rejected"]
     assert res.stats["final_inlier_rmse_px"] > res.stats["chain_inlier_rmse_px"]
+    assert res.stats["final_robust_cost"] > res.stats["chain_robust_cost"]
     assert res.stats["focal_estimate_px"] == pytest.approx(500.0, rel=0.003)
     monkeypatch.setattr(colmap, "bundle_adjust", real)
     ok = global_bundle_adjust(K, wfc, [10 * i for i in range(len(wfc))], _store(wfc, X, noise_px=0.2))
     assert ok.stats["accepted"] is True and ok.world_from_cam is not None
+
+
+def test_a_few_points_sent_far_off_do_not_reject_a_better_adjustment(monkeypatch):
+    """The solver can send a few near-singular points far off (SUN3D fragment-2 at stride 4: 3 of 3673
+    observations at up to 2900 px after it).  Their errors dominate the RMSE, not the robust cost the
+    solver minimised: the adjustment, far better everywhere else, is kept."""
+    from gasmap.geometry import colmap
+    real = colmap.bundle_adjust
+
+    def far_off(*a, **kw):
+        res = real(*a, **kw)
+        pts = res.points.copy()
+        pts[:3] += [0.0, 40.0, 0.0]
+        return res._replace(points=pts)
+
+    wfc, X = _scene()
+    drifted = _drifted(wfc)
+    ids = [10 * i for i in range(len(wfc))]
+    monkeypatch.setattr(colmap, "bundle_adjust", far_off)
+    res = global_bundle_adjust(K, drifted, ids, _store(wfc, X))
+    st = res.stats
+    assert st["final_inlier_rmse_px"] > st["chain_inlier_rmse_px"]          # the RMSE would reject it
+    assert st["final_inlier_median_px"] < 0.5 * st["chain_inlier_median_px"]
+    assert st["final_robust_cost"] < st["chain_robust_cost"] and st["accepted"] is True
+    s = np.linalg.norm(res.world_from_cam[1][:3, 3]) / np.linalg.norm(wfc[1][:3, 3])
+    assert np.linalg.norm(res.world_from_cam[:, :3, 3] / s - wfc[:, :3, 3], axis=1).max() < 0.01

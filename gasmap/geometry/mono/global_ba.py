@@ -17,8 +17,9 @@ scale taken from the shared frames) accumulate along the sequence.  After chaini
    twice: first only the points seen three or more times (a wrong two-view match fits its pair's
    epipolar gate and cannot show itself; a longer track can), then every observation within the
    inlier gate of the first pass's poses, the two-view points triangulated again under them;
-3. the result is kept only when it lowers the reprojection RMSE of the final inlier observations
-   below the chained poses' (the only yardstick without ground truth).
+3. the result is kept only when it lowers the solver's own robust cost (the same loss) of the final
+   inlier observations below the chained poses' (the only yardstick without ground truth; not their
+   RMSE, which a few points sent far off can dominate).
 
 The gauge is COLMAP's: the first keyframe fixed and one translation coordinate of the second, so the
 result stays in the chain's world frame and scale.
@@ -138,6 +139,21 @@ class MatchStore:
         self.spare = {k: v for k, v in self.spare.items() if k[0][1] >= frame_index and k[1][1] >= frame_index}
         self.keypoints = {k: v for k, v in self.keypoints.items() if k[1] >= frame_index}
         self.features = {k: v for k, v in self.features.items() if k[1] >= frame_index}
+
+
+def robust_cost(residual_px: np.ndarray, loss: str, scale_px: float) -> float:
+    """Ceres's robust cost of reprojection errors ``residual_px`` (pixels): ``trivial`` (least squares),
+    ``huber`` or ``cauchy`` with scale ``scale_px``, summed over the observations (half of Ceres's sum of
+    ρ(s), s the squared error, constant factors aside)."""
+    s = np.square(residual_px, dtype=np.float64)
+    c2 = float(scale_px) ** 2
+    if loss == "cauchy":
+        rho = c2 * np.log1p(s / c2)
+    elif loss == "huber":
+        rho = np.where(s <= c2, s, 2.0 * np.sqrt(c2 * s) - c2)
+    else:
+        rho = s
+    return float(np.sum(rho))
 
 
 def triangulate_tracks(K: np.ndarray, cam_from_world: np.ndarray, track: np.ndarray, view: np.ndarray,
@@ -456,7 +472,7 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     shared fx, fy at K's aspect ratio, principal point fixed); its value goes to
     ``stats["focal_estimate_px"]`` and nothing else (the poses come from the passes with K fixed).
     Returns None when there is too little to adjust (fewer than 3 keyframes or 50 tracks).  When the
-    solver's result is unusable or does not lower the reprojection RMSE below the chained poses', the
+    solver's result is unusable or does not lower the robust reprojection cost below the chained poses', the
     result has no poses (``world_from_cam`` None: keep the chain) but keeps its ``stats``, the focal
     estimate among them (a focal far off is one reason a fixed-K adjustment can fail)."""
     from gasmap.geometry import colmap
@@ -563,17 +579,25 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
         return GlobalBAResult(None, None, {**stats, "accepted": False,
                                            "rejected": f"solver result not usable ({res.stats['termination']})"})
     # keep the chain unless the adjustment explains the same observations better (no other yardstick
-    # exists without ground truth): RMSE over the final inliers, chained poses with their DLT points
+    # exists without ground truth): the solver's own robust cost over the final inliers, chained poses with
+    # their DLT points.  Not their RMSE: a few points the solver sent far off (a near-singular step; SUN3D
+    # fragment-2 at stride 4, 3 of 3673 observations at up to 2900 px, the median 0.67 -> 0.45 px) make
+    # it 54 px and would keep a chain 3 times worse than the adjustment.
     uv0, _ = project_observations(K, cfw, X_k, view_k, track_k)
     uv1, _ = project_observations(K, res.cam_from_world, res.points, view_k, track_k)
-    chain_px = float(np.sqrt(np.mean(np.sum((uv0 - xy_k)[inl] ** 2, axis=1))))
-    final_px = float(np.sqrt(np.mean(np.sum((uv1 - xy_k)[inl] ** 2, axis=1))))
-    stats.update({"chain_inlier_rmse_px": chain_px, "final_inlier_rmse_px": final_px})
-    if not final_px < chain_px:
-        log.warning("global BA did not lower the reprojection error (%.3f -> %.3f px): chained poses kept",
-                    chain_px, final_px)
+    e0 = np.linalg.norm((uv0 - xy_k)[inl], axis=1)
+    e1 = np.linalg.norm((uv1 - xy_k)[inl], axis=1)
+    e0, e1 = np.where(np.isfinite(e0), e0, 1e6), np.where(np.isfinite(e1), e1, 1e6)
+    chain_cost, final_cost = robust_cost(e0, loss, loss_scale_px), robust_cost(e1, loss, loss_scale_px)
+    stats.update({"chain_inlier_rmse_px": float(np.sqrt(np.mean(e0 ** 2))),
+                  "final_inlier_rmse_px": float(np.sqrt(np.mean(e1 ** 2))),
+                  "chain_inlier_median_px": float(np.median(e0)), "final_inlier_median_px": float(np.median(e1)),
+                  "chain_robust_cost": chain_cost, "final_robust_cost": final_cost})
+    if not final_cost < chain_cost:
+        log.warning("global BA did not lower the robust reprojection cost (%.1f -> %.1f; median %.3f -> %.3f "
+                    "px): chained poses kept", chain_cost, final_cost, np.median(e0), np.median(e1))
         return GlobalBAResult(None, None, {**stats, "accepted": False,
-                                           "rejected": "did not lower the inlier reprojection RMSE"})
+                                           "rejected": "did not lower the robust reprojection cost"})
     stats["accepted"] = True
     # per-keyframe depth factor: point depth after / before, median over the keyframe's inlier tracks
     _, z_before = project_observations(K, cfw, X_k, view_k, track_k)
