@@ -1,7 +1,8 @@
 """Benchmark of the monocular predictor ``mono_mvs`` on sequences with ground truth.
 
     .venv/bin/python bench/bench_mono.py SCENE [SCENE ...] [--stride 10] [--max-keyframes 30] [--sharpest-of 5]
-        [--features disk_lightglue] [--no-engine] [--no-sfm] [--sfm-repeats 3] [--no-depth-consistency]
+        [--features disk_lightglue] [--no-engine] [--no-sfm] [--sfm-repeats 3] [--engine-seeds 3]
+        [--no-depth-consistency]
         [--set mono.key=value ...] [-o results.json]
 
 For each scene (any layout gasmap reads; it needs GT poses, GT depth is used only for the depth
@@ -21,7 +22,9 @@ mono scene (every ``--stride``-th frame, moved to a sharper neighbour where it i
   (``engine_on_sfm_keyframes``, ``sfm_on_common_keyframes``); the distance between the two trajectories
   (``engine_vs_sfm``, metres) and how much of their error against GT they share (``residual_correlation``,
   see :func:`sfm_summary`); with ``--sfm-repeats N`` pycolmap runs N times and its ATE's
-  min/median/max is reported (``sfm_ate_sim3_rmse_m_stats``), since it varies from run to run;
+  min/median/max is reported (``sfm_ate_sim3_rmse_m_stats``), since it varies from run to run; the
+  engine is deterministic, but how much its result owes to RANSAC's sampling is measured the same way
+  with ``--engine-seeds N`` (``geometry.mono.ransac_seed`` 0..N-1, ``engine_ate_sim3_rmse_m_stats``);
 * when the scene has sensor depth, ``depth_consistency``: a GT-pose-free yardstick
   (:func:`gasmap.eval.depth_consistency.depth_consistency`: how well each trajectory explains the sensor
   depth of every overlapping keyframe pair, each trajectory at the scale that fits the depth best) for the
@@ -468,6 +471,29 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
     return result
 
 
+def engine_seed_runs(scenes: list[dict], args, raw: dict) -> None:
+    """The engine again with ``mono.ransac_seed`` 1..N-1 (engine only); each scene's summary gets
+    ``engine_seed_runs`` and ``engine_ate_sim3_rmse_m_stats`` over all N (seed 0 = the main run)."""
+    import copy
+
+    quiet = argparse.Namespace(**{**vars(args), "no_sfm": True, "no_depth_consistency": True, "engine_seeds": 1})
+    for seed in range(1, args.engine_seeds):
+        r = copy.deepcopy(raw)
+        r.setdefault("mono", {})["ransac_seed"] = seed
+        conf = from_dict(GeometryConfig, r, "geometry")
+        for res in scenes:
+            e = bench_scene(res["summary"]["scene"], quiet, conf)["summary"].get("engine", {})
+            res["summary"].setdefault("engine_seed_runs", []).append(
+                {"seed": seed, "ate_sim3_rmse_m": e.get("ate_sim3_rmse_m"), "placed": e.get("placed")})
+    for res in scenes:
+        s = res["summary"]
+        ate = [x for x in [s.get("engine", {}).get("ate_sim3_rmse_m")]
+               + [r["ate_sim3_rmse_m"] for r in s.get("engine_seed_runs", [])] if x is not None]
+        if ate:
+            s["engine_ate_sim3_rmse_m_stats"] = {"min": float(np.min(ate)), "median": float(np.median(ate)),
+                                                 "max": float(np.max(ate)), "runs": len(ate)}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("scenes", nargs="+")
@@ -484,6 +510,10 @@ def main(argv=None) -> int:
     parser.add_argument("--sfm-repeats", type=int, default=1,
                         help="run pycolmap's SfM this many times (it is not deterministic) and report "
                              "min/median/max of its ATE")
+    parser.add_argument("--engine-seeds", type=int, default=1,
+                        help="run the engine this many times, with geometry.mono.ransac_seed 0..N-1 (the windows' "
+                             "RANSAC on the matches in another order), and report min/median/max of its ATE: "
+                             "how much of it is RANSAC's luck, to set beside pycolmap's run-to-run spread")
     parser.add_argument("--no-depth-consistency", action="store_true",
                         help="skip the sensor-depth yardstick (computed when the scene has depth)")
     parser.add_argument("-o", "--out", default=None, help="write the full JSON here")
@@ -496,6 +526,8 @@ def main(argv=None) -> int:
         raw.setdefault("mono", {})["features"] = args.features
     conf = from_dict(GeometryConfig, raw, "geometry")
     results = {"config": to_dict(conf), "scenes": [bench_scene(p, args, conf) for p in args.scenes]}
+    if args.engine_seeds > 1 and not args.no_engine:
+        engine_seed_runs(results["scenes"], args, raw)
     for r in results["scenes"]:
         print(json.dumps(r["summary"], indent=1, default=float))
     if args.out:

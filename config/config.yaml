@@ -75,6 +75,7 @@ geometry:
     root_sift: true  # RootSIFT descriptors (L1-normalised, square-rooted) for sift: more essential-matrix inliers
     match_ratio: 0.8  # Lowe ratio test of the OpenCV matchers
     ransac_px: 1.0  # essential-matrix RANSAC threshold (px, full res)
+    ransac_seed: 0  # order in which the windows' essential-matrix RANSAC sees each pair's matches: 0 = as matched, other values a seeded permutation.  For measuring how much a trajectory owes to RANSAC's sampling (bench/bench_mono.py --engine-seeds). SUN3D, 5 seeds: the median Sim(3) ATE within -8..+22 % of seed 0's, and 2 of 14 fragment/stride configurations have a seed at 2.5-2.8 cm
     min_matches: 60  # fewer matches in a pair -> PredictorFailure
     min_inliers: 40  # fewer pose inliers -> PredictorFailure
     init_parallax_px: 20.0  # a window starts from the pair (0, j) with most E inliers x min(1, parallax / this px)

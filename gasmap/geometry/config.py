@@ -93,6 +93,11 @@ class MonoConfig:
         "help": "RootSIFT descriptors (L1-normalised, square-rooted) for sift: more essential-matrix inliers"})
     match_ratio: float = field(default=0.8, metadata={"help": "Lowe ratio test of the OpenCV matchers"})
     ransac_px: float = field(default=1.0, metadata={"help": "essential-matrix RANSAC threshold (px, full res)"})
+    ransac_seed: int = field(default=0, metadata={
+        "help": "order in which the windows' essential-matrix RANSAC sees each pair's matches: 0 = as matched, "
+                "other values a seeded permutation.  For measuring how much a trajectory owes to RANSAC's "
+                "sampling (bench/bench_mono.py --engine-seeds). SUN3D, 5 seeds: the median Sim(3) ATE within "
+                "-8..+22 % of seed 0's, and 2 of 14 fragment/stride configurations have a seed at 2.5-2.8 cm"})
     min_matches: int = field(default=60, metadata={"help": "fewer matches in a pair -> PredictorFailure"})
     min_inliers: int = field(default=40, metadata={"help": "fewer pose inliers -> PredictorFailure"})
     init_parallax_px: float = field(default=20.0, metadata={

@@ -111,6 +111,8 @@ class MonoMVSPredictor(Predictor):
             raise ConfigError("geometry.mono.zncc_window and aggregation_window must be odd")
         if m.global_ba_rounds < 1:
             raise ConfigError(f"geometry.mono.global_ba_rounds must be >= 1, got {m.global_ba_rounds}")
+        if m.ransac_seed < 0:
+            raise ConfigError(f"geometry.mono.ransac_seed must be >= 0, got {m.ransac_seed}")
         if m.stereo_width < 32 or m.num_planes < 8:
             raise ConfigError("geometry.mono: stereo_width >= 32 and num_planes >= 8 required")
         self._matcher = None
@@ -386,7 +388,8 @@ class MonoMVSPredictor(Predictor):
                 try:
                     self._pair_cache[key] = relative_pose(xa, xb, K, ransac_px=m.ransac_px, min_matches=m.min_matches,
                                                           min_inliers=m.min_inliers,
-                                                          min_parallax_px=m.min_parallax_px, what=what)
+                                                          min_parallax_px=m.min_parallax_px, what=what,
+                                                          seed=m.ransac_seed)
                 except PredictorFailure as exc:
                     self._pair_cache[key] = exc
                 while len(self._pair_cache) > 2 * _CACHE:

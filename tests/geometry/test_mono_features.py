@@ -11,6 +11,7 @@ import pytest
 cv2 = pytest.importorskip("cv2")
 
 from gasmap.config import from_dict
+from gasmap.errors import ConfigError
 from gasmap.core.transforms import invert, make_T, rotation_angle_deg
 from gasmap.datasets import open_sequence
 from gasmap.geometry.config import GeometryConfig
@@ -207,6 +208,36 @@ def test_relative_pose_reruns_ransac_when_its_essential_matrix_puts_points_behin
     answers[0] = answers[1]
     relpose.relative_pose(xa, xb, K)
     assert len(calls) == 1
+
+
+def test_ransac_seed_permutes_the_matches_ransac_sees(monkeypatch):
+    """geometry.mono.ransac_seed: 0 = the matches in their own order, another seed = a fixed permutation
+    of them (the same for the same seed); the pose is the same motion either way on clean matches."""
+    import gasmap.geometry.mono.relpose as relpose
+    rng = np.random.default_rng(6)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    X = np.c_[rng.uniform(-1.5, 1.5, 300), rng.uniform(-1, 1, 300), rng.uniform(2, 5, 300)]
+    T = make_T(cv2.Rodrigues(np.array([0.0, 0.1, 0.02]))[0], [-0.3, 0.02, 0.05])
+    xa = X[:, :2] / X[:, 2:] * 500 + [320, 240]
+    Xb = X @ T[:3, :3].T + T[:3, 3]
+    xb = Xb[:, :2] / Xb[:, 2:] * 500 + [320, 240] + rng.normal(0, 0.3, (len(X), 2))
+    seen = []
+    real = relpose.cv2.findEssentialMat
+
+    def spy(*args, **kwargs):
+        seen.append(args[0].copy())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(relpose.cv2, "findEssentialMat", spy)
+    poses = {seed: relpose.relative_pose(xa, xb, K, seed=seed).cam_b_from_a for seed in (0, 4, 4)}
+    first = [a for a in seen if len(a) == len(xa)]
+    assert np.array_equal(first[0], xa)                                    # seed 0: as matched
+    assert not np.array_equal(first[1], xa) and np.array_equal(first[1], first[2])
+    assert np.allclose(np.sort(first[1], 0), np.sort(xa, 0))              # the same matches
+    for P in poses.values():
+        assert rotation_angle_deg(P[:3, :3].T @ T[:3, :3]) < 1.0
+    with pytest.raises(ConfigError, match="ransac_seed"):
+        get_predictor("mono_mvs", from_dict(GeometryConfig, {"mono": {"ransac_seed": -1}}, "geometry"))
 
 
 def test_sampson_distance_by_hand():

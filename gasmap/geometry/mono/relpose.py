@@ -136,7 +136,7 @@ def _msac_cost(R, t, xa, xb, K, ransac_px: float) -> float:
 
 def _essential_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, ransac_px: float, what: str,
                     attempts: int = 4, min_front_ratio: float = 0.9,
-                    planar_ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    planar_ratio: float = 0.8, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """RANSAC essential matrix, decomposed by :func:`recover_pose`; ``(R, t, inliers)``.
 
     RANSAC scores an E by its epipolar inliers only.  Under a strong rotation with a short baseline a
@@ -145,6 +145,9 @@ def _essential_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, ransac_px: fl
     against 779 / 779 / 0.4 deg for the true E).  When fewer than ``min_front_ratio`` of the epipolar
     inliers end up in front, RANSAC is rerun on the matches in another (seeded, so deterministic) order,
     up to ``attempts`` times, and the decomposition with the most points in front is kept.
+    ``seed`` > 0 permutes the matches before the first run too (OpenCV's RANSAC samples in a fixed
+    sequence, so the input order is what varies its samples): a way to measure how much a result owes
+    to RANSAC's luck (``geometry.mono.ransac_seed``).
 
     On a (nearly) planar scene the five-point solutions come in pairs that explain the plane's matches
     equally well (the two motions of a homography's decomposition), and RANSAC keeps whichever it
@@ -155,8 +158,8 @@ def _essential_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, ransac_px: fl
     compete with RANSAC's: the one with the lowest truncated-quadratic (MSAC) Sampson cost over all
     matches whose points lie in front is kept (120->130: 0.07 deg, 639 inliers; 140->150: 9.7 -> 0.07 deg)."""
     best, best_epipolar = None, None
-    order = np.arange(len(xa))
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(xa)) if seed else np.arange(len(xa))
     for _ in range(attempts):
         E, mask = cv2.findEssentialMat(xa[order], xb[order], K, method=cv2.RANSAC, prob=0.9999,
                                        threshold=ransac_px, maxIters=5000)
@@ -218,12 +221,12 @@ def homography_motions(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, ransac_px:
 
 def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: float = 1.0,
                   min_matches: int = 40, min_inliers: int = 30, min_parallax_px: float = 2.0,
-                  what: str = "pair") -> TwoViewResult:
+                  what: str = "pair", seed: int = 0) -> TwoViewResult:
     """Essential-matrix relative pose of two views sharing intrinsics ``K``.
 
     ``xa``, ``xb``: M×2 matched pixels.  Raises PredictorFailure (reason in the message) when there are
     too few matches or inliers, or when the motion is (close to) a pure rotation / zero baseline, where
-    the translation direction is undetermined.
+    the translation direction is undetermined.  ``seed``: see :func:`_essential_pose`.
     """
     n = len(xa)
     if n < min_matches:
@@ -232,7 +235,7 @@ def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: f
     if np.median(flow) < 0.25 * min_parallax_px:
         raise TooLittleMotion(f"{what}: zero baseline (median flow {np.median(flow):.2f} px; identical frames?)")
     _check_rotation_only(xa, xb, K, ransac_px, min_parallax_px, what)
-    R, t, inl = _essential_pose(xa, xb, K, ransac_px, what)
+    R, t, inl = _essential_pose(xa, xb, K, ransac_px, what, seed=seed)
     if int(inl.sum()) < min_inliers:
         raise TooFewMatches(f"{what}: too few essential-matrix inliers ({int(inl.sum())} of {n} < {min_inliers})")
     par = float(np.median(rotation_compensated_flow(xa[inl], xb[inl], K, K, R)))
