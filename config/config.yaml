@@ -81,6 +81,8 @@ geometry:
     init_parallax_px: 20.0  # a window starts from the pair (0, j) with most E inliers x min(1, parallax / this px)
     min_parallax_px: 3.0  # median rotation-compensated flow below this (px) = pure rotation -> failure
     max_cycle_deg: 5.0  # a window's pairwise rotations must close around each 3-cycle within this (deg), else the pose of the pair in most broken cycles (among equals a non-consecutive one) is dropped and its matches re-checked under the window's poses: a wrong E was 13-83 deg off on synthetic scenes, correct windows close within 1.7 deg on SUN3D (4.9 on fragment-2 at stride 5); 0 = off
+    cycle_recheck_deg: 2.0  # a window of three whose pairwise rotations close only within more than this (deg) has each pair's essential matrix estimated again on its matches in cycle_recheck_runs - 1 more orders; of the combinations that close the cycle within this, the one that fits the matches best is kept (RANSAC stops at whichever model first looks confident, and on short baselines wrong ones do: SUN3D fragment-2, a window's third view 3.4 deg off -> 0.75); 0 = off
+    cycle_recheck_runs: 4  # estimates of each pair's essential matrix compared by the cycle re-check (the first one included)
     min_texture: 4.0  # grey std (0..255) of a frame's gradients below this = textureless -> failure
     bundle_adjust: true  # bundle-adjust poses and points over the window
     window_ba: colmap  # window bundle adjustment: pycolmap (Ceres) or our SciPy solver (always used for self-calibration)

@@ -109,6 +109,14 @@ class MonoConfig:
                 "the pair in most broken cycles (among equals a non-consecutive one) is dropped and its matches "
                 "re-checked under the window's poses: a wrong E was 13-83 deg off on synthetic scenes, correct "
                 "windows close within 1.7 deg on SUN3D (4.9 on fragment-2 at stride 5); 0 = off"})
+    cycle_recheck_deg: float = field(default=2.0, metadata={
+        "help": "a window of three whose pairwise rotations close only within more than this (deg) has each "
+                "pair's essential matrix estimated again on its matches in cycle_recheck_runs - 1 more orders; of "
+                "the combinations that close the cycle within this, the one that fits the matches best is kept "
+                "(RANSAC stops at whichever model first looks confident, and on short baselines wrong ones do: "
+                "SUN3D fragment-2, a window's third view 3.4 deg off -> 0.75); 0 = off"})
+    cycle_recheck_runs: int = field(default=4, metadata={
+        "help": "estimates of each pair's essential matrix compared by the cycle re-check (the first one included)"})
     min_texture: float = field(
         default=4.0, metadata={"help": "grey std (0..255) of a frame's gradients below this = textureless -> failure"})
     bundle_adjust: bool = field(default=True, metadata={"help": "bundle-adjust poses and points over the window"})

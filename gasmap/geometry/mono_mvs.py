@@ -41,6 +41,7 @@ fails — kept for later windows and reported in ``info["K_source"]`` / ``info["
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
 from collections import OrderedDict
@@ -56,8 +57,8 @@ from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
 from gasmap.geometry.mono.global_ba import (EPIPOLAR_GATE_PX, MatchStore, epipolar_shift_px, global_bundle_adjust,
                                             match_more_pairs, project_observations)
 from gasmap.geometry.mono.features import Features, get_matcher
-from gasmap.geometry.mono.relpose import (TooFewMatches, initial_pair, pnp_pose, pose_from_pair, relative_pose,
-                                          rotation_cycle_outliers, sampson_px, triangulate)
+from gasmap.geometry.mono.relpose import (TooFewMatches, initial_pair, msac_cost, pnp_pose, pose_from_pair,
+                                          relative_pose, rotation_cycle_outliers, sampson_px, triangulate)
 from gasmap.geometry.mono.stereo import consistency_count, plane_sweep
 from gasmap.geometry.predictor import (Predictor, TrajectoryRefinement, WindowPrediction,
                                       known_rotation_error_deg)
@@ -113,6 +114,8 @@ class MonoMVSPredictor(Predictor):
             raise ConfigError(f"geometry.mono.global_ba_rounds must be >= 1, got {m.global_ba_rounds}")
         if m.ransac_seed < 0:
             raise ConfigError(f"geometry.mono.ransac_seed must be >= 0, got {m.ransac_seed}")
+        if m.cycle_recheck_runs < 1:
+            raise ConfigError(f"geometry.mono.cycle_recheck_runs must be >= 1, got {m.cycle_recheck_runs}")
         if m.stereo_width < 32 or m.num_planes < 8:
             raise ConfigError("geometry.mono: stereo_width >= 32 and num_planes >= 8 required")
         self._matcher = None
@@ -374,7 +377,9 @@ class MonoMVSPredictor(Predictor):
         epipolar inliers in front; the pairs 0-2 and 1-2 place the view by PnP instead of a retry with the
         learned matcher, ~70x the CPU.  Too little parallax: a slow start, fragment-1 at stride 3, frames
         938->941 (2.9 px), where the window 938-941-944 failed and the segment began two keyframes late.
-        The skipped pairs are listed in the window's ``skipped_pairs``."""
+        The skipped pairs are listed in the window's ``skipped_pairs``.  A cycle that closes badly is
+        re-checked first (:meth:`_recheck_cycle`, ``cycle_recheck`` in the window's info), then broken
+        cycles drop a pair (``mono.max_cycle_deg``)."""
         m = self.mono
         inlier_pairs, rel, stats = {}, {}, {}
         skipped: dict[str, PredictorFailure] = {}
@@ -405,6 +410,13 @@ class MonoMVSPredictor(Predictor):
             rel[(i, j)] = r
             stats[f"{i}-{j}"] = {"matches": r.n_matches, "inliers": int(r.inliers.sum()),
                                  "parallax_px": round(r.parallax_px, 2)}
+        recheck = self._recheck_cycle(frames, feats, pairs, K, rel)
+        if recheck:
+            for (i, j), r in recheck.pop("chosen").items():
+                rel[(i, j)] = r
+                inlier_pairs[(i, j)] = pairs[(i, j)][r.inliers]
+                stats[f"{i}-{j}"] = {"matches": r.n_matches, "inliers": int(r.inliers.sum()),
+                                     "parallax_px": round(r.parallax_px, 2)}
         dropped, cycle_deg = [], 0.0
         if m.max_cycle_deg > 0:   # a wrong essential matrix breaks the window's rotation cycles
             dropped, cycle_deg = rotation_cycle_outliers(rel, m.max_cycle_deg)
@@ -418,7 +430,60 @@ class MonoMVSPredictor(Predictor):
             # too few matches first: the next matcher may find them (nothing finds parallax)
             first = list(skipped.values())
             raise next((r for r in first if isinstance(r, TooFewMatches)), first[0])
-        return inlier_pairs, rel, stats, dropped, cycle_deg, {k: str(r) for k, r in skipped.items()}
+        return inlier_pairs, rel, stats, dropped, cycle_deg, {k: str(r) for k, r in skipped.items()}, recheck
+
+    def _recheck_cycle(self, frames, feats, pairs, K, rel) -> dict | None:
+        """A window of three whose pairwise rotations close only within more than ``mono.cycle_recheck_deg``:
+        each pair's essential matrix again on its matches in ``cycle_recheck_runs - 1`` more (seeded)
+        orders; of the combinations of the estimates that close the cycle within that threshold, the one
+        that fits the matches best is kept.  On a short baseline RANSAC stops at whichever model first
+        looks confident, and wrong ones do: SUN3D fragment-2, frames 3188/3192/3196 with ``ransac_seed``
+        1, half of eight orders of the 147 matches of 3192->3196 gave a rotation 2.8-3.4 deg off; the
+        window's third view came out 3.4 deg off (cycle 3.3 deg), 0.8 deg after the re-check.  Returns
+        ``{"chosen": {pair: TwoViewResult}, "before_deg", "after_deg"}``, or None (nothing to change)."""
+        m = self.mono
+        if m.cycle_recheck_deg <= 0 or m.cycle_recheck_runs < 2 or len(rel) != 3:
+            return None
+        _, before = rotation_cycle_outliers(rel, np.inf)
+        if before <= m.cycle_recheck_deg:
+            return None
+        keys = sorted(rel)
+        cands = {}
+        for i, j in keys:
+            idx = pairs[(i, j)]
+            cands[(i, j)] = [rel[(i, j)]]
+            for k in range(m.cycle_recheck_runs - 1):
+                try:
+                    cands[(i, j)].append(relative_pose(
+                        feats[i].xy[idx[:, 0]], feats[j].xy[idx[:, 1]], K, ransac_px=m.ransac_px,
+                        min_matches=m.min_matches, min_inliers=m.min_inliers, min_parallax_px=m.min_parallax_px,
+                        what=f"frames {frames[i].frame_id}->{frames[j].frame_id}",
+                        seed=1000 * m.ransac_seed + 1 + k))
+                except PredictorFailure:
+                    continue
+        # the combinations that close the cycle within cycle_recheck_deg; of those the one whose pairs fit
+        # their matches best (the sum of their MSAC costs), not the one that closes best: two wrong estimates
+        # can agree with each other and a third (fragment-2, frames 3193/3196/3199 with ransac_seed 4: the
+        # best-closing one, 0.26 deg, turned both views 3.4 and 4.9 deg; the best-fitting one, 1.97 deg,
+        # 0.2 and 0.4 deg)
+        cost = {}
+        for k in keys:
+            idx = pairs[k]
+            xa, xb = feats[k[0]].xy[idx[:, 0]], feats[k[1]].xy[idx[:, 1]]
+            cost[k] = [msac_cost(r.cam_b_from_a[:3, :3], r.cam_b_from_a[:3, 3], xa, xb, K, m.ransac_px)
+                       for r in cands[k]]
+        best, best_deg, best_cost = None, before, np.inf
+        for pick in itertools.product(*(range(len(cands[k])) for k in keys)):
+            combo = [cands[k][c] for k, c in zip(keys, pick)]
+            _, deg = rotation_cycle_outliers(dict(zip(keys, combo)), np.inf)
+            c = sum(cost[k][p] for k, p in zip(keys, pick))
+            if deg <= m.cycle_recheck_deg and c < best_cost:
+                best, best_deg, best_cost = combo, deg, c
+        log.info("mono_mvs: window at %s: rotation cycle %.2f deg, %.2f after estimating its pairs again",
+                 frames[0].frame_id, before, best_deg)
+        if best is None:
+            return None
+        return {"chosen": dict(zip(keys, best)), "before_deg": round(before, 3), "after_deg": round(best_deg, 3)}
 
     def _poses(self, frames, feats, pairs, K, refine_focal: bool):
         """Initial poses (E for view 0 and its best-conditioned partner, :func:`initial_pair`; PnP for
@@ -431,7 +496,8 @@ class MonoMVSPredictor(Predictor):
         again and the window adjusted once more from those poses.  Synthetic seed 1, window 120-130-140:
         the long pair's E was 17.8 deg off with 196 of 200 matches inliers."""
         m = self.mono
-        inlier_pairs, rel, stats, dropped, cycle_deg, skipped_pairs = self._pair_geometry(frames, feats, pairs, K)
+        inlier_pairs, rel, stats, dropped, cycle_deg, skipped_pairs, recheck = self._pair_geometry(frames, feats,
+                                                                                                  pairs, K)
         poses, X, obs, info = self._solve(frames, feats, inlier_pairs, rel, K, refine_focal)
         again = False
         for i, j in sorted(dropped):
@@ -456,6 +522,8 @@ class MonoMVSPredictor(Predictor):
         info.update({"pairs": stats, "rotation_cycle_deg": round(cycle_deg, 3)})
         if skipped_pairs:
             info["skipped_pairs"] = skipped_pairs
+        if recheck:
+            info["cycle_recheck"] = recheck
         return poses, X, obs, info
 
     def _solve(self, frames, feats, inlier_pairs, rel, K, refine_focal: bool, init=None):

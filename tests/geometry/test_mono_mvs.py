@@ -424,6 +424,34 @@ def test_window_drops_a_wrong_essential_matrix_and_reverifies_its_matches(shared
         assert rotation_angle_deg(gt[:3, :3].T @ out.cam_from_first[j][:3, :3]) < 1.5
 
 
+def test_a_badly_closing_cycle_gets_its_pairs_estimated_again(shared_data):
+    """SUN3D fragment-2 frames 3188/3192/3196, RANSAC on the matches in the order of ransac_seed 1: the
+    pair 3192->3196 (147 matches) comes out 3.4 deg off and the cycle closes within 3.3 deg, under
+    max_cycle_deg, so nothing is dropped and the third view is 3.4 deg off.  The re-check estimates
+    the three pairs again and keeps, of the combinations that close the cycle within
+    cycle_recheck_deg, the one that fits the matches best (measured: cycle 0.96 deg, the third view
+    0.75 deg off)."""
+    fragment = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-2-rgbd-frames"
+    if not fragment.is_dir():
+        pytest.skip(f"{fragment} not found")
+    frames, poses, _, K = _sun3d(fragment, [3188, 3192, 3196], size=(640, 480))
+    gt = invert(poses[2]) @ poses[0]
+
+    def err(out):
+        return rotation_angle_deg(gt[:3, :3].T @ out.cam_from_first[2][:3, :3])
+
+    off = _predictor(ransac_seed=1, cycle_recheck_deg=0.0, retry_features="none").predict(frames, K)
+    assert off.info["rotation_cycle_deg"] > 2.0 and err(off) > 2.5 and "cycle_recheck" not in off.info
+    on = _predictor(ransac_seed=1, retry_features="none").predict(frames, K)
+    rc = on.info["cycle_recheck"]
+    assert rc["before_deg"] > 2.0 and rc["after_deg"] <= 2.0 and on.info["rotation_cycle_deg"] <= 2.0
+    assert err(on) < 1.5
+    # a cycle that closes well is left alone
+    frames, _, _, K = _sun3d(fragment, [3160, 3170, 3180], size=(640, 480))
+    out = _predictor(retry_features="none").predict(frames, K)
+    assert out.info["rotation_cycle_deg"] < 2.0 and "cycle_recheck" not in out.info
+
+
 def test_window_disagreeing_with_the_known_poses_is_redone_with_the_next_matcher(shared_data, monkeypatch):
     """SUN3D fragment-2 frames 3160/3170/3180.  Given the engine's poses of the first two frames, the window
     keeps its own solution when it agrees with them; when it turns them more than

@@ -306,6 +306,19 @@ properties:
               under the window''s poses: a wrong E was 13-83 deg off on synthetic
               scenes, correct windows close within 1.7 deg on SUN3D (4.9 on fragment-2
               at stride 5); 0 = off'
+          cycle_recheck_deg:
+            type: number
+            description: 'a window of three whose pairwise rotations close only within
+              more than this (deg) has each pair''s essential matrix estimated again
+              on its matches in cycle_recheck_runs - 1 more orders; of the combinations
+              that close the cycle within this, the one that fits the matches best
+              is kept (RANSAC stops at whichever model first looks confident, and
+              on short baselines wrong ones do: SUN3D fragment-2, a window''s third
+              view 3.4 deg off -> 0.75); 0 = off'
+          cycle_recheck_runs:
+            type: integer
+            description: estimates of each pair's essential matrix compared by the
+              cycle re-check (the first one included)
           min_texture:
             type: number
             description: grey std (0..255) of a frame's gradients below this = textureless

@@ -129,7 +129,8 @@ def sampson_px(R: np.ndarray, t: np.ndarray, xa: np.ndarray, xb: np.ndarray, K: 
     return np.abs(np.einsum("ij,ij->i", hb, Fa)) / np.sqrt(np.maximum(den, 1e-300))
 
 
-def _msac_cost(R, t, xa, xb, K, ransac_px: float) -> float:
+def msac_cost(R, t, xa, xb, K, ransac_px: float) -> float:
+    """Truncated-quadratic (MSAC) Sampson cost of the matches under ``cam_b_from_a = (R, t)``."""
     e = sampson_px(R, t, xa, xb, K)
     return float(np.sum(np.minimum(e, ransac_px) ** 2))
 
@@ -181,7 +182,7 @@ def _essential_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, ransac_px: fl
     motions, h_inliers = homography_motions(xa[best_epipolar], xb[best_epipolar], K, ransac_px, max_iters=100)
     if h_inliers < planar_ratio * best_epipolar.sum():
         return best     # not planar: the five-point solution is unambiguous
-    cost = _msac_cost(best[0], best[1], xa, xb, K, ransac_px)
+    cost = msac_cost(best[0], best[1], xa, xb, K, ransac_px)
     for Rh, th in motions:
         mask = sampson_px(Rh, th, xa, xb, K) < ransac_px
         if mask.sum() < 8:
@@ -190,7 +191,7 @@ def _essential_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, ransac_px: fl
         R, t, inl = recover_pose(tx @ Rh, xa, xb, K, mask)
         if inl.sum() < min_front_ratio * mask.sum():
             continue
-        c = _msac_cost(R, t, xa, xb, K, ransac_px)
+        c = msac_cost(R, t, xa, xb, K, ransac_px)
         if c < cost:
             best, cost = (R, t, inl), c
     return best
