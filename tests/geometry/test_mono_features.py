@@ -174,17 +174,26 @@ def test_a_view_without_shared_tracks_fails_the_window_without_a_retry():
     assert u == 1 and np.allclose(T, Tb, atol=1e-9)
 
 
+def _two_views(seed: int, n: int, rotvec, noise_px: float = 0.0):
+    """``(K, cam_b_from_a, xa, xb)``: n points 2-5 m in front of camera a (the identity) seen by camera b
+    (rotation ``rotvec``, a 30 cm step), b's pixels with Gaussian noise of ``noise_px``."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    X = np.c_[rng.uniform(-1.5, 1.5, n), rng.uniform(-1, 1, n), rng.uniform(2, 5, n)]
+    T = make_T(cv2.Rodrigues(np.array(rotvec, np.float64))[0], [-0.3, 0.02, 0.05])
+    xa = X[:, :2] / X[:, 2:] * 500 + [320, 240]
+    Xb = X @ T[:3, :3].T + T[:3, 3]
+    xb = Xb[:, :2] / Xb[:, 2:] * 500 + [320, 240]
+    if noise_px:
+        xb = xb + rng.normal(0, noise_px, xb.shape)
+    return K, T, xa, xb
+
+
 def test_relative_pose_reruns_ransac_when_its_essential_matrix_puts_points_behind(monkeypatch):
     """A RANSAC essential matrix that fits the matches but puts half of them behind a camera (seen on
     synthetic seed 1, frames 240->250) is replaced by a rerun whose decomposition keeps them in front."""
     import gasmap.geometry.mono.relpose as relpose
-    rng = np.random.default_rng(5)
-    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
-    X = np.c_[rng.uniform(-1.5, 1.5, 200), rng.uniform(-1, 1, 200), rng.uniform(2, 5, 200)]
-    T = make_T(cv2.Rodrigues(np.array([0.0, 0.2, 0.02]))[0], [-0.3, 0.02, 0.05])
-    xa = X[:, :2] / X[:, 2:] * 500 + [320, 240]
-    Xb = X @ T[:3, :3].T + T[:3, 3]
-    xb = Xb[:, :2] / Xb[:, 2:] * 500 + [320, 240]
+    K, T, xa, xb = _two_views(5, 200, [0.0, 0.2, 0.02])
     true_E, _ = cv2.findEssentialMat(xa, xb, K, method=cv2.RANSAC, prob=0.9999, threshold=1.0)
     # a wrong E: the true one's rotation with the translation turned by 90 degrees
     t_wrong = np.cross(T[:3, 3], [0.0, 1.0, 0.0])
@@ -214,13 +223,7 @@ def test_ransac_seed_permutes_the_matches_ransac_sees(monkeypatch):
     """geometry.mono.ransac_seed: 0 = the matches in their own order, another seed = a fixed permutation
     of them (the same for the same seed); the pose is the same motion either way on clean matches."""
     import gasmap.geometry.mono.relpose as relpose
-    rng = np.random.default_rng(6)
-    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
-    X = np.c_[rng.uniform(-1.5, 1.5, 300), rng.uniform(-1, 1, 300), rng.uniform(2, 5, 300)]
-    T = make_T(cv2.Rodrigues(np.array([0.0, 0.1, 0.02]))[0], [-0.3, 0.02, 0.05])
-    xa = X[:, :2] / X[:, 2:] * 500 + [320, 240]
-    Xb = X @ T[:3, :3].T + T[:3, 3]
-    xb = Xb[:, :2] / Xb[:, 2:] * 500 + [320, 240] + rng.normal(0, 0.3, (len(X), 2))
+    K, T, xa, xb = _two_views(6, 300, [0.0, 0.1, 0.02], noise_px=0.3)
     seen = []
     real = relpose.cv2.findEssentialMat
 
