@@ -448,8 +448,7 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
                                        | {"engine_vs_sfm_m": (r.get("engine_vs_sfm") or {}).get("ate_sim3_rmse_m")}
                                        for r in runs]
                 if ate:
-                    summary["sfm_ate_sim3_rmse_m_stats"] = {"min": float(np.min(ate)), "median": float(np.median(ate)),
-                                                            "max": float(np.max(ate)), "runs": len(ate)}
+                    summary["sfm_ate_sim3_rmse_m_stats"] = spread(ate)
     if engine_poses:
         keep = [k for k, f in enumerate(frames) if f.index in engine_poses]
         summary["relative_rotation_vs_dataset"] = {
@@ -471,6 +470,12 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
     return result
 
 
+def spread(values: list[float]) -> dict:
+    """min / median / max of several runs' values, and how many."""
+    return {"min": float(np.min(values)), "median": float(np.median(values)), "max": float(np.max(values)),
+            "runs": len(values)}
+
+
 def engine_seed_runs(scenes: list[dict], args, raw: dict) -> None:
     """The engine again with ``mono.ransac_seed`` 1..N-1 (engine only); each scene's summary gets
     ``engine_seed_runs`` and ``engine_ate_sim3_rmse_m_stats`` over all N (seed 0 = the main run)."""
@@ -490,8 +495,7 @@ def engine_seed_runs(scenes: list[dict], args, raw: dict) -> None:
         ate = [x for x in [s.get("engine", {}).get("ate_sim3_rmse_m")]
                + [r["ate_sim3_rmse_m"] for r in s.get("engine_seed_runs", [])] if x is not None]
         if ate:
-            s["engine_ate_sim3_rmse_m_stats"] = {"min": float(np.min(ate)), "median": float(np.median(ate)),
-                                                 "max": float(np.max(ate)), "runs": len(ate)}
+            s["engine_ate_sim3_rmse_m_stats"] = spread(ate)
 
 
 def main(argv=None) -> int:

@@ -383,18 +383,20 @@ class MonoMVSPredictor(Predictor):
         m = self.mono
         inlier_pairs, rel, stats = {}, {}, {}
         skipped: dict[str, PredictorFailure] = {}
+
+        def keep(i, j, r):
+            inlier_pairs[(i, j)] = pairs[(i, j)][r.inliers]
+            rel[(i, j)] = r
+            stats[f"{i}-{j}"] = {"matches": r.n_matches, "inliers": int(r.inliers.sum()),
+                                 "parallax_px": round(r.parallax_px, 2)}
+
         for (i, j), idx in pairs.items():
-            what = f"frames {frames[i].frame_id}->{frames[j].frame_id}"
             # a pair recurs in the next windows (a window of 3 slides by one): its RANSAC result is cached
             key = (frames[i].index, frames[i].frame_id, frames[j].index, frames[j].frame_id,
                    hash(idx.tobytes()), hash(feats[i].xy.tobytes()), np.asarray(K).tobytes())
             if key not in self._pair_cache:
-                xa, xb = feats[i].xy[idx[:, 0]], feats[j].xy[idx[:, 1]]
                 try:
-                    self._pair_cache[key] = relative_pose(xa, xb, K, ransac_px=m.ransac_px, min_matches=m.min_matches,
-                                                          min_inliers=m.min_inliers,
-                                                          min_parallax_px=m.min_parallax_px, what=what,
-                                                          seed=m.ransac_seed)
+                    self._pair_cache[key] = self._pair_pose(frames, feats, i, j, idx, K, m.ransac_seed)
                 except PredictorFailure as exc:
                     self._pair_cache[key] = exc
                 while len(self._pair_cache) > 2 * _CACHE:
@@ -406,17 +408,11 @@ class MonoMVSPredictor(Predictor):
                 elif j == i + 1:
                     raise r
                 continue   # a non-consecutive pair only adds tracks; skip it when it fails
-            inlier_pairs[(i, j)] = idx[r.inliers]
-            rel[(i, j)] = r
-            stats[f"{i}-{j}"] = {"matches": r.n_matches, "inliers": int(r.inliers.sum()),
-                                 "parallax_px": round(r.parallax_px, 2)}
+            keep(i, j, r)
         recheck = self._recheck_cycle(frames, feats, pairs, K, rel)
         if recheck:
             for (i, j), r in recheck.pop("chosen").items():
-                rel[(i, j)] = r
-                inlier_pairs[(i, j)] = pairs[(i, j)][r.inliers]
-                stats[f"{i}-{j}"] = {"matches": r.n_matches, "inliers": int(r.inliers.sum()),
-                                     "parallax_px": round(r.parallax_px, 2)}
+                keep(i, j, r)
         dropped, cycle_deg = [], 0.0
         if m.max_cycle_deg > 0:   # a wrong essential matrix breaks the window's rotation cycles
             dropped, cycle_deg = rotation_cycle_outliers(rel, m.max_cycle_deg)
@@ -431,6 +427,18 @@ class MonoMVSPredictor(Predictor):
             first = list(skipped.values())
             raise next((r for r in first if isinstance(r, TooFewMatches)), first[0])
         return inlier_pairs, rel, stats, dropped, cycle_deg, {k: str(r) for k, r in skipped.items()}, recheck
+
+    @staticmethod
+    def _pair_pixels(feats, i, j, idx) -> tuple[np.ndarray, np.ndarray]:
+        return feats[i].xy[idx[:, 0]], feats[j].xy[idx[:, 1]]
+
+    def _pair_pose(self, frames, feats, i, j, idx, K, seed: int):
+        """:func:`relative_pose` of views i and j on their matches ``idx`` (RANSAC order ``seed``)."""
+        m = self.mono
+        xa, xb = self._pair_pixels(feats, i, j, idx)
+        return relative_pose(xa, xb, K, ransac_px=m.ransac_px, min_matches=m.min_matches,
+                             min_inliers=m.min_inliers, min_parallax_px=m.min_parallax_px,
+                             what=f"frames {frames[i].frame_id}->{frames[j].frame_id}", seed=seed)
 
     def _recheck_cycle(self, frames, feats, pairs, K, rel) -> dict | None:
         """A window of three whose pairwise rotations close only within more than ``mono.cycle_recheck_deg``:
@@ -448,30 +456,23 @@ class MonoMVSPredictor(Predictor):
         if before <= m.cycle_recheck_deg:
             return None
         keys = sorted(rel)
-        cands = {}
+        cands, cost = {}, {}
         for i, j in keys:
-            idx = pairs[(i, j)]
             cands[(i, j)] = [rel[(i, j)]]
             for k in range(m.cycle_recheck_runs - 1):
                 try:
-                    cands[(i, j)].append(relative_pose(
-                        feats[i].xy[idx[:, 0]], feats[j].xy[idx[:, 1]], K, ransac_px=m.ransac_px,
-                        min_matches=m.min_matches, min_inliers=m.min_inliers, min_parallax_px=m.min_parallax_px,
-                        what=f"frames {frames[i].frame_id}->{frames[j].frame_id}",
-                        seed=1000 * m.ransac_seed + 1 + k))
+                    cands[(i, j)].append(self._pair_pose(frames, feats, i, j, pairs[(i, j)], K,
+                                                         1000 * m.ransac_seed + 1 + k))
                 except PredictorFailure:
                     continue
+            xa, xb = self._pair_pixels(feats, i, j, pairs[(i, j)])
+            cost[(i, j)] = [msac_cost(r.cam_b_from_a[:3, :3], r.cam_b_from_a[:3, 3], xa, xb, K, m.ransac_px)
+                            for r in cands[(i, j)]]
         # the combinations that close the cycle within cycle_recheck_deg; of those the one whose pairs fit
         # their matches best (the sum of their MSAC costs), not the one that closes best: two wrong estimates
         # can agree with each other and a third (fragment-2, frames 3193/3196/3199 with ransac_seed 4: the
         # best-closing one, 0.26 deg, turned both views 3.4 and 4.9 deg; the best-fitting one, 1.97 deg,
         # 0.2 and 0.4 deg)
-        cost = {}
-        for k in keys:
-            idx = pairs[k]
-            xa, xb = feats[k[0]].xy[idx[:, 0]], feats[k[1]].xy[idx[:, 1]]
-            cost[k] = [msac_cost(r.cam_b_from_a[:3, :3], r.cam_b_from_a[:3, 3], xa, xb, K, m.ransac_px)
-                       for r in cands[k]]
         best, best_deg, best_cost = None, before, np.inf
         for pick in itertools.product(*(range(len(cands[k])) for k in keys)):
             combo = [cands[k][c] for k, c in zip(keys, pick)]

@@ -595,7 +595,8 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
                   "chain_robust_cost": chain_cost, "final_robust_cost": final_cost})
     if not final_cost < chain_cost:
         log.warning("global BA did not lower the robust reprojection cost (%.1f -> %.1f; median %.3f -> %.3f "
-                    "px): chained poses kept", chain_cost, final_cost, np.median(e0), np.median(e1))
+                    "px): chained poses kept", chain_cost, final_cost, stats["chain_inlier_median_px"],
+                    stats["final_inlier_median_px"])
         return GlobalBAResult(None, None, {**stats, "accepted": False,
                                            "rejected": "did not lower the robust reprojection cost"})
     stats["accepted"] = True
