@@ -366,6 +366,7 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
                           "failures": res.failures, "seconds": time.perf_counter() - t0,
                           # scored on the listed keyframes only (pycolmap's), not on these
                           "bridge_keyframes": [w.new_frame for w in res.windows if w.status == "bridge"],
+                          "weak_windows": [w.weak for w in res.windows if w.weak],
                           "window_failures": [w.failure for w in res.windows if w.failure][:5],
                           "refinement": res.refinement, "focal_check": focal_check}
                 if res.refinement:

@@ -70,6 +70,12 @@ What we do (and where we differ)
   ``windows.csv``).  Three keyframes whose views overlap only pairwise (a close occluder sweeping past)
   leave the window's scale unobservable from keyframes alone; a frame between them restores the
   3-view tracks (synthetic seed 0, 130-140-150: Sim(3) ATE 1.16 -> 0.29 cm, no more 3.4 % scale jump).
+  A window that succeeds but that the predictor reports **weak** (``WindowPrediction.weak``; ``mono_mvs``:
+  the new keyframe matched fewer than ``mono.weak_pair_matches`` times with the previous one) is placed
+  again through the frame midway (``geometry.bridge_weak``): synthetic handheld scenes (motion blur past
+  a close occluder), 120-130-140 turned its new view 7 deg off and the global BA could not pull it back
+  (Sim(3) ATE 7.6 -> 3.8 cm).  When the frame fails after the bridge its weak placement is kept and the
+  bridge leaves the live window (the next window would take its scale from the two).
   Otherwise the new keyframe is **re-localised** against each of the last ``geometry.relocalise_keyframes``
   keyframes (a 2-frame window).  A keyframe that cannot be placed at all is **dropped** (never given a
   guessed pose).  After ``relocalise_keyframes`` consecutive drops tracking is lost and a **new segment**
@@ -342,6 +348,7 @@ class WindowRecord:
     scale_rel_mad: float = float("nan")        # relative MAD of the per-pixel depth ratios
     shared_rot_err_deg: float = float("nan")   # non-metric: predicted vs stored rotation between shared frames
     failure: str = ""
+    weak: str = ""                  # why the predictor found the new frame weakly tied (see bridge_weak)
     predict_s: float = 0.0
     icp_s: float = 0.0
 
@@ -482,6 +489,7 @@ class TripletEngine:
         PredictorFailure on any failure (the caller re-localises)."""
         pred, dt = self._predict(frames, known)
         rec.predict_s += dt
+        rec.weak = pred.weak
         m = len(known)
         if m == 0:
             s, sinfo = 1.0, {"scale_method": "first_window"}
@@ -767,6 +775,8 @@ class TripletEngine:
     def _step(self, frame: Frame, n_win: int) -> None:
         known = self._known()
         rec, placed, exc = self._window(frame, known, n_win, "ok")
+        if placed is not None and rec.weak and self._bridge_weak(frame, n_win, rec):
+            return
         if placed is None:
             bridges: list[int] = []
             # frames in between cannot help frames that are too close already
@@ -797,6 +807,36 @@ class TripletEngine:
             rec.status = "relocalised"
             known = [placed.pop(0)]
         self._keep(rec, placed, known)
+
+    def _bridge_weak(self, frame: Frame, n_win: int, rec: WindowRecord) -> bool:
+        """``frame`` placed through the frame midway after its window came out weak (``geometry.bridge_weak``):
+        True when both were placed.  When the bridge fails nothing is stored and the caller keeps the weak
+        placement; when only ``frame`` fails after it, the caller too keeps the weak placement (its pose
+        does not depend on the bridge), and the bridge keyframe leaves the live window.  A note goes to
+        ``rec.weak``."""
+        if not self.conf.bridge_weak or self.fetch is None or frame.index - self.live[-1].frame.index < 2:
+            return False
+        mid = self.fetch((self.live[-1].frame.index + frame.index) // 2)
+        if mid is None:
+            return False
+        exc = self._place_new(mid, n_win, "bridge")
+        if exc is not None:
+            rec.weak += f"; bridge keyframe {mid.index} failed ({exc})"
+            return False
+        known = self._known()
+        sub, placed, exc = self._window(frame, known, n_win, "bridged")
+        if placed is None:
+            # the bridge stays in the map (and the global refinement) but leaves the live window: the next
+            # one would otherwise take its scale from the short baseline between two keyframes placed by
+            # different windows
+            self.live.remove(known[-1])
+            rec.weak += f"; after bridge keyframe {mid.index}: {exc}"
+            return False
+        sub.weak = f"{rec.weak}; placed after bridge keyframe {mid.index}" + (f"; still {sub.weak}" if sub.weak else "")
+        log.info("window %d: weak (%s): frame %s placed after bridge keyframe %d", n_win, rec.weak,
+                 frame.frame_id, mid.index)
+        self._keep(sub, placed, known)
+        return True
 
     def _relocalise(self, frame: Frame, rec: WindowRecord):
         """Try 2-frame windows ``[recent keyframe, frame]``, most recent first."""

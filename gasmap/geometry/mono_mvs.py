@@ -309,7 +309,17 @@ class MonoMVSPredictor(Predictor):
                         "features_and_matching": t_feat},
         })
         return WindowPrediction(cam_from_first=poses, K=np.repeat(K[None], n, 0), depth_m=depth, conf=conf,
-                                metric=False, info=info)
+                                metric=False, info=info, weak=self._weak(frames, info.get("pairs", {})))
+
+    def _weak(self, frames: Sequence[Frame], pair_stats: dict) -> str:
+        """Why the window's last frame is weakly tied to the one before it (``mono.weak_pair_matches``),
+        or an empty string."""
+        n, least = len(frames), self.mono.weak_pair_matches
+        got = pair_stats.get(f"{n - 2}-{n - 1}", {}).get("matches")
+        if least <= 0 or got is None or got >= least:
+            return ""
+        return (f"frame {frames[-1].frame_id}: {got} matches with {frames[-2].frame_id} "
+                f"(< geometry.mono.weak_pair_matches = {least})")
 
     # ------------------------------------------------------------------------------------------
     def refine_trajectory(self, frame_index, world_from_cam, K) -> TrajectoryRefinement | None:

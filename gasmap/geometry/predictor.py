@@ -33,6 +33,8 @@ class WindowPrediction:
     higher is better (the engine drops points below ``geometry.conf_percentile``).
     ``points``: optional n×H×W×3 point map in the first camera's frame (VGGT's world points head).
     ``info``: diagnostics for the metrics (inliers, residuals, ...), JSON-serialisable.
+    ``weak``: why the last frame is only weakly tied to the window's others (empty: it is not); the engine
+    then tries a bridge keyframe before it (``geometry.bridge_weak``).
     """
 
     cam_from_first: np.ndarray
@@ -42,6 +44,7 @@ class WindowPrediction:
     metric: bool
     points: np.ndarray | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    weak: str = ""
 
 
 @dataclass

@@ -335,6 +335,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
             "dropped": sum(1 for w in res.windows if w.status == "dropped"),
             "relocalised": sum(1 for w in res.windows if w.status == "relocalised"),
             "bridge_keyframes": sum(1 for w in res.windows if w.status == "bridge"),
+            "weak_windows": sum(1 for w in res.windows if w.weak),
             "icp_rejected": sum(1 for w in res.windows if w.icp_status == "rejected"),
             "segments": res.segments,
             **({"focal_check": focal_check} if focal_check else {}),

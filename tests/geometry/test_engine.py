@@ -400,6 +400,76 @@ def test_engine_bridges_a_failed_window_with_frames_between_keyframes(tmp_path):
     assert fetched == [] and {w.new_frame: w.status for w in res2.windows}[12] == "relocalised"
 
 
+class WeakFake(FakeMonoPredictor):
+    """Windows whose last two frames are a pair in ``weak`` are reported weak and place their last frame
+    at ``short`` times its true offset from the first; 3-frame windows holding a set in ``fail`` fail."""
+
+    def __init__(self, truth, K, weak, fail=(), short=0.7):
+        super().__init__(truth, K)
+        self.weak, self.failing, self.short = {tuple(p) for p in weak}, [set(p) for p in fail], short
+
+    def predict(self, frames, K):
+        idx = [f.index for f in frames]
+        if len(frames) == 3 and any(p <= set(idx) for p in self.failing):
+            raise PredictorFailure(f"bundle adjustment diverged in {idx}")
+        pred = super().predict(frames, K)
+        if tuple(idx[-2:]) in self.weak:
+            pred.cam_from_first[-1][:3, 3] *= self.short
+            pred.weak = f"frame {idx[-1]}: few matches with {idx[-2]}"
+        return pred
+
+
+def _centre_error(res, truth, frame_index):
+    """Distance of a keyframe's centre from the truth, the trajectory aligned on its first two keyframes."""
+    est = {k.frame_index: k.world_from_cam for k in res.keyframes}
+    a, b = sorted(est)[:2]
+    s = np.linalg.norm(truth[b][:3, 3] - truth[a][:3, 3]) / np.linalg.norm(est[b][:3, 3] - est[a][:3, 3])
+    g = invert(truth[a]) @ truth[frame_index]
+    return float(np.linalg.norm(s * est[frame_index][:3, 3] - g[:3, 3]))
+
+
+def test_engine_bridges_a_window_the_predictor_reports_weak(tmp_path):
+    """Keyframes every 4th frame; the window ending 8 -> 12 is weak (its frame 12 comes out 30 % short).
+    With the video, the frame midway (10) is placed first and 12 then in the window [8, 10, 12], exactly;
+    with geometry.bridge_weak off (or no video) the weak placement stands."""
+    video, truth, K = _frames(17)
+    keys = video[::4]
+    conf = GeometryConfig(conf_percentile=0.0, icp=False)
+    res = TripletEngine(WeakFake(truth, K, weak=[(8, 12)]), conf, tmp_path / "a", K,
+                        fetch=lambda i: video[i]).run(keys)
+    assert [k.frame_index for k in res.keyframes] == [0, 4, 8, 10, 12, 16]
+    status = {w.new_frame: w.status for w in res.windows}
+    assert status[10] == "bridge" and status[12] == "bridged" and status[16] == "ok"
+    w12 = next(w for w in res.windows if w.new_frame == 12)
+    assert w12.frames == "8-10-12" and "few matches with 8" in w12.weak and "bridge keyframe 10" in w12.weak
+    assert res.failures == 0
+    _exact_up_to_scale(res, truth)
+    for r in res.windows:       # the weak window's own (discarded) placement is not listed
+        assert r.frames != "4-8-12"
+    for fetch, on in ((lambda i: video[i], False), (None, True)):
+        res0 = TripletEngine(WeakFake(truth, K, weak=[(8, 12)]), GeometryConfig(conf_percentile=0.0, icp=False,
+                             bridge_weak=on), tmp_path / "b", K, fetch=fetch).run(keys)
+        assert [k.frame_index for k in res0.keyframes] == [0, 4, 8, 12, 16]
+        assert "few matches" in next(w for w in res0.windows if w.new_frame == 12).weak
+        assert _centre_error(res0, truth, 12) > 0.1 > _centre_error(res, truth, 12) + 0.09
+
+
+def test_a_weak_window_whose_frame_fails_after_its_bridge_keeps_its_placement(tmp_path):
+    """When the new frame fails after the bridge keyframe, the weak placement is kept; the bridge stays a
+    keyframe but leaves the live window, so the next window is [8, 12, 16], not [10, 12, 16] (here the
+    weak placement happens to be exact)."""
+    video, truth, K = _frames(17)
+    res = TripletEngine(WeakFake(truth, K, weak=[(8, 12)], fail=[(10, 12)], short=1.0),
+                        GeometryConfig(conf_percentile=0.0, icp=False), tmp_path, K,
+                        fetch=lambda i: video[i]).run(video[::4])
+    assert [k.frame_index for k in res.keyframes] == [0, 4, 8, 10, 12, 16]
+    by_frame = {w.new_frame: w for w in res.windows}
+    assert by_frame[10].status == "bridge" and by_frame[12].status == "ok" and by_frame[12].frames == "4-8-12"
+    assert "after bridge keyframe 10: bundle adjustment diverged" in by_frame[12].weak
+    assert by_frame[16].frames == "8-12-16" and by_frame[16].status == "ok"
+    _exact_up_to_scale(res, truth)
+
+
 class SlowStartFake(FakeMonoPredictor):
     """Windows holding a pair in ``close`` fail with TooLittleMotion (too little parallax); the rest are
     exact."""

@@ -258,6 +258,12 @@ def test_sun3d_pair_pose_and_depth(sun3d_fragment, features):
     assert out.conf[out.depth_m > 0].min() > 0 and np.all(out.conf[out.depth_m == 0] == 0)
     assert out.info["K_source"] == "given" and out.info["pairs"]["0-1"]["inliers"] >= 20
     assert out.info["features"] == features
+    # the pair's matches against mono.weak_pair_matches (the engine bridges a weak window's new frame)
+    n = out.info["pairs"]["0-1"]["matches"]
+    assert n >= 100 and out.weak == ""
+    weak = _predictor(features=features, weak_pair_matches=n + 1)._weak(frames, out.info["pairs"])
+    assert weak == f"frame f001: {n} matches with f000 (< geometry.mono.weak_pair_matches = {n + 1})"
+    assert _predictor(features=features, weak_pair_matches=0)._weak(frames, {"0-1": {"matches": 1}}) == ""
 
 
 @pytest.mark.slow

@@ -290,6 +290,13 @@ properties:
           min_inliers:
             type: integer
             description: fewer pose inliers -> PredictorFailure
+          weak_pair_matches:
+            type: integer
+            description: a window whose new frame has fewer matches than this with
+              the previous keyframe is reported weak (the engine then bridges it,
+              geometry.bridge_weak; 0 = never).  Consecutive keyframes matched 128-560
+              times on SUN3D and 205-560 on clean synthetic scenes, 73-88 across blurred
+              views of a close occluder
           init_parallax_px:
             type: number
             description: a window starts from the pair (0, j) with most E inliers
@@ -688,6 +695,15 @@ properties:
           join the outputs as keyframes (status bridge in windows.csv). Three keyframes
           that overlap only pairwise leave the window scale unobservable (synthetic
           seed 0, 130-140-150: the motion prior''s scale was 3.4 % off); 0 = off'
+      bridge_weak:
+        type: boolean
+        description: 'a window that succeeds but that the predictor reports weak (mono_mvs:
+          the new keyframe has fewer than mono.weak_pair_matches matches with the
+          previous one) is placed again through the frame midway (one bridge keyframe,
+          status bridge) when the stage can load it; the first placement is kept when
+          the bridge fails.  Handheld synthetic scenes (blur + a close occluder, 30
+          keyframes): the weak window put its new view 7 deg / 4.5x off and the global
+          BA could not pull it back'
       relocalise_keyframes:
         type: integer
         description: after a failed window, try to re-localise the new keyframe against
