@@ -750,17 +750,22 @@ class TripletEngine:
             self._keep(rec, placed, known)
         return exc
 
+    def _midway(self, frame: Frame) -> Frame | None:
+        """The video frame halfway between the last live keyframe and ``frame`` (a bridge keyframe), or
+        None: no frame loader, nothing live, no frame in between, or it cannot be loaded."""
+        if self.fetch is None or not self.live:
+            return None
+        a = self.live[-1].frame.index
+        if frame.index - a < 2:
+            return None
+        return self.fetch((a + frame.index) // 2)
+
     def _bridge(self, frame: Frame, n_win: int, depth: int, bridges: list[int], status: str = "bridged") -> bool:
         """Place ``frame`` through frames of the video between it and the last keyframe: their middle
         first (itself through its own middles when it fails too, ``depth`` levels in all), then ``frame``
         in a window with it.  Bridge keyframes that were placed stay, even when ``frame`` still fails.
         Returns whether ``frame`` was placed; ``bridges`` collects the frames inserted."""
-        if depth <= 0 or self.fetch is None or not self.live:
-            return False
-        a = self.live[-1].frame.index
-        if frame.index - a < 2:
-            return False
-        mid = self.fetch((a + frame.index) // 2)
+        mid = self._midway(frame) if depth > 0 else None
         if mid is None:
             return False
         exc = self._place_new(mid, n_win, "bridge")
@@ -814,9 +819,7 @@ class TripletEngine:
         placement; when only ``frame`` fails after it, the caller too keeps the weak placement (its pose
         does not depend on the bridge), and the bridge keyframe leaves the live window.  A note goes to
         ``rec.weak``."""
-        if not self.conf.bridge_weak or self.fetch is None or frame.index - self.live[-1].frame.index < 2:
-            return False
-        mid = self.fetch((self.live[-1].frame.index + frame.index) // 2)
+        mid = self._midway(frame) if self.conf.bridge_weak else None
         if mid is None:
             return False
         exc = self._place_new(mid, n_win, "bridge")
