@@ -28,7 +28,9 @@ the global BA's own SIFT keypoints at a higher contrast threshold (``mono.global
 ``global_ba_min_contrast``; with descriptors 0.5 MB per SUN3D keyframe, 2 MB per textured synthetic
 one): the segment's near pairs and loop candidates are matched on those under the chained poses, and
 they take the place of the windows' SIFT matches (not kept then), whose low-contrast keypoints (taken
-for low-texture windows) are localised worse.
+for low-texture windows) are localised worse.  Where few of the segment's near pairs match on them
+(motion blur; ``mono.global_ba_sparse_pairs``), they are detected again at a lower contrast from a grey
+copy of each keyframe kept until the segment's adjustment (:meth:`MonoMVSPredictor._sparse_redetect`).
 
 Degenerate windows (too few matches, textureless frames, pure rotation / zero baseline, failed PnP,
 diverged bundle adjustment) raise :class:`~gasmap.errors.PredictorFailure` with the reason.
@@ -54,8 +56,8 @@ from gasmap.core.camera import Intrinsics
 from gasmap.datasets.base import Frame
 from gasmap.errors import ConfigError, PredictorFailure, TooLittleMotion
 from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
-from gasmap.geometry.mono.global_ba import (EPIPOLAR_GATE_PX, MatchStore, epipolar_shift_px, global_bundle_adjust,
-                                            match_more_pairs, project_observations)
+from gasmap.geometry.mono.global_ba import (EPIPOLAR_GATE_PX, NEAR_GAP, MatchStore, epipolar_shift_px,
+                                            global_bundle_adjust, match_more_pairs, project_observations)
 from gasmap.geometry.mono.features import Features, get_matcher
 from gasmap.geometry.mono.relpose import (TooFewMatches, initial_pair, msac_cost, pnp_pose, pose_from_pair,
                                           relative_pose, rotation_cycle_outliers, sampson_px, triangulate)
@@ -116,11 +118,16 @@ class MonoMVSPredictor(Predictor):
             raise ConfigError(f"geometry.mono.ransac_seed must be >= 0, got {m.ransac_seed}")
         if m.cycle_recheck_runs < 1:
             raise ConfigError(f"geometry.mono.cycle_recheck_runs must be >= 1, got {m.cycle_recheck_runs}")
+        if not 0.0 <= m.global_ba_sparse_pairs <= 1.0 or m.global_ba_sparse_contrast <= 0:
+            raise ConfigError(f"geometry.mono.global_ba_sparse_pairs must be within 0..1 (got "
+                              f"{m.global_ba_sparse_pairs}) and global_ba_sparse_contrast > 0 (got "
+                              f"{m.global_ba_sparse_contrast})")
         if m.stereo_width < 32 or m.num_planes < 8:
             raise ConfigError("geometry.mono: stereo_width >= 32 and num_planes >= 8 required")
         self._matcher = None
         self._retry_matcher = None      # False once it failed to load
         self._ba_matcher = None         # the global BA's own SIFT detector
+        self._ba_sparse_matcher = None  # the same at mono.global_ba_sparse_contrast
         self._features: OrderedDict = OrderedDict()
         self._matches: OrderedDict = OrderedDict()
         self._pair_cache: OrderedDict = OrderedDict()   # relative_pose result (or failure) per pair
@@ -151,6 +158,16 @@ class MonoMVSPredictor(Predictor):
             self._ba_matcher = get_matcher("sift", m.global_ba_keypoints, m.feature_long_side, **{
                 **self._opencv_options(), "sift_contrast_threshold": m.global_ba_min_contrast})
         return self._ba_matcher
+
+    @property
+    def ba_sparse_matcher(self):
+        """The global BA's SIFT detector at ``mono.global_ba_sparse_contrast``, for the segments whose near
+        pairs matched too rarely on :attr:`ba_matcher`'s keypoints (``mono.global_ba_sparse_pairs``)."""
+        if self._ba_sparse_matcher is None:
+            m = self.mono
+            self._ba_sparse_matcher = get_matcher("sift", m.global_ba_keypoints, m.feature_long_side, **{
+                **self._opencv_options(), "sift_contrast_threshold": m.global_ba_sparse_contrast})
+        return self._ba_sparse_matcher
 
     def _opencv_options(self) -> dict:
         m = self.mono
@@ -283,6 +300,8 @@ class MonoMVSPredictor(Predictor):
                 if (BA_FEATURES, f.index) not in self.match_store.features:
                     t = time.perf_counter()
                     self.match_store.keep_features((BA_FEATURES, f.index), self.ba_matcher.extract(f.color))
+                    if m.global_ba_sparse_pairs > 0:
+                        self.match_store.images[f.index] = cv2.cvtColor(f.color, cv2.COLOR_RGB2GRAY)
                     self.seconds["features"] += time.perf_counter() - t
         del info["inlier_pairs"]
         if retried:
@@ -342,10 +361,13 @@ class MonoMVSPredictor(Predictor):
         # candidates they reveal, and the segment is adjusted again, until a round adds no pair (SUN3D
         # fragment-2 at stride 3, a chain 4.1 cm off: 13 pairs refused by the rotation check in the
         # first round, none in the third; Sim(3) ATE 2.17 -> 1.10 cm).
-        poses, scale, rounds = world_from_cam, np.ones(len(frame_index)), []
+        poses, scale, rounds, sparse = world_from_cam, np.ones(len(frame_index)), [], {}
         for _ in range(m.global_ba_rounds):
             more = match_more_pairs(K, poses, frame_index, self.match_store,
                                     ransac_px=m.ransac_px, min_inliers=m.min_inliers)
+            if not rounds and self._sparse_redetect(frame_index, sparse):
+                more = match_more_pairs(K, poses, frame_index, self.match_store,
+                                        ransac_px=m.ransac_px, min_inliers=m.min_inliers)
             if rounds and more["pairs_added"] == 0:
                 break
             # Cauchy scale 1.5x the RANSAC threshold: a track joins several pairs' inliers (each within
@@ -366,18 +388,59 @@ class MonoMVSPredictor(Predictor):
             poses, scale = res.world_from_cam, scale * res.depth_scale
             if moved_px <= EPIPOLAR_GATE_PX:    # matching again under these poses would find the same
                 break
-        self.seconds["global_ba"] += time.perf_counter() - t0
+        for f in frame_index:                   # only this segment's first matching needed them
+            self.match_store.images.pop(f, None)
+        self.seconds["global_ba"] += time.perf_counter() - t0 - sparse.get("seconds", 0.0)
         if not rounds:
             return None
         # the last accepted round's diagnostics (focal estimate included), and a line per round
         accepted = [r for r in rounds if r.get("accepted")]
-        stats = {**(accepted or rounds)[-1], "rounds": [
+        stats = {**(accepted or rounds)[-1], **({"sparse_keypoints": sparse} if sparse else {}), "rounds": [
             {"pairs_added": r["more_pairs"]["pairs_added"], "pairs_tried": r["more_pairs"]["pairs_tried"],
              "accepted": bool(r.get("accepted")), "final_inlier_rmse_px": r.get("final_inlier_rmse_px")}
             for r in rounds]}
         if not accepted:                        # the first round was rejected: keep the chain
             return TrajectoryRefinement(None, None, stats)
         return TrajectoryRefinement(poses, scale, stats)
+
+    def _sparse_redetect(self, frame_index: list, report: dict) -> bool:
+        """Where fewer than ``mono.global_ba_sparse_pairs`` of the segment's near keyframe pairs (at most
+        ``NEAR_GAP`` apart) matched on the global BA's keypoints, detect them again on every keyframe at
+        ``mono.global_ba_sparse_contrast`` (their pairs go with the old ones) and say so in ``report``;
+        True when it did, so the pairs are matched anew.
+
+        Motion blur lowers every keypoint's contrast: on blurred handheld synthetic frames 132-670 of
+        the keypoints pass 0.03 and 56-58 % of the near pairs match (clean synthetic 86-92 %, SUN3D
+        95-100 %), and the adjustment then has too few tracks to hold the chain's scale.  Not a per-frame
+        keypoint count: SUN3D's low-texture frames have as few as 289 and lose accuracy with low-contrast
+        keypoints (measured, see the config's help)."""
+        m, store = self.mono, self.match_store
+        if m.global_ba_keypoints <= 0 or m.global_ba_sparse_pairs <= 0:
+            return False
+        pos = {f: i for i, f in enumerate(frame_index)}
+        have = [f for f in frame_index if (BA_FEATURES, f) in store.features]
+        near = sum(1 for a in have for b in have if 0 < pos[b] - pos[a] <= NEAR_GAP)
+        matched = {frozenset((a[1], b[1])) for a, b in store.pairs if a[0] == BA_FEATURES and a[1] in pos
+                   and b[1] in pos and abs(pos[a[1]] - pos[b[1]]) <= NEAR_GAP}
+        if not near or len(matched) >= m.global_ba_sparse_pairs * near:
+            return False
+        if any(f not in store.images for f in have):
+            log.warning("global BA: %d of %d near pairs matched, but the keyframes' images are gone: not "
+                        "detected again", len(matched), near)
+            return False
+        t = time.perf_counter()
+        before = int(np.median([len(store.features[(BA_FEATURES, f)].xy) for f in have]))
+        for f in have:
+            store.replace_features((BA_FEATURES, f), self.ba_sparse_matcher.extract(store.images[f]))
+        after = int(np.median([len(store.features[(BA_FEATURES, f)].xy) for f in have]))
+        seconds = time.perf_counter() - t
+        self.seconds["features"] += seconds      # not the global BA's (refine_trajectory subtracts it)
+        report.update({"near_pairs": near, "near_pairs_matched": len(matched), "contrast": m.global_ba_sparse_contrast,
+                       "median_keypoints": [before, after], "seconds": seconds})
+        log.info("global BA: %d of %d near pairs matched on keypoints of contrast >= %g: detected again at %g "
+                 "(median %d -> %d keypoints per keyframe)", len(matched), near, m.global_ba_min_contrast,
+                 m.global_ba_sparse_contrast, before, after)
+        return True
 
     def _pair_geometry(self, frames, feats, pairs, K):
         """Essential-matrix inlier matches of every pair; consecutive pairs must pass the checks, except

@@ -260,3 +260,19 @@ def test_global_ba_keeps_each_views_longest_tracks():
         c = res.world_from_cam[:, :3, 3]
         s = np.linalg.norm(c[1]) / np.linalg.norm(wfc[1][:3, 3])
         assert np.abs(c / s - wfc[:, :3, 3]).max() < 0.01 < np.abs(chain[:, :3, 3] - wfc[:, :3, 3]).max()
+
+
+def test_replace_features_drops_the_pairs_that_index_the_old_ones():
+    store = MatchStore()
+    kp = {v: np.array([[10.0 * v, 0.0], [10.0 * v, 5.0]]) for v in range(3)}
+    store.add(("ba", 0), kp[0], ("ba", 1), kp[1], np.array([[0, 0]]))
+    store.add(("ba", 1), kp[1], ("ba", 2), kp[2], np.array([[1, 1]]))
+    store.add(("s", 0), kp[0], ("s", 1), kp[1], np.array([[0, 1]]), spare=True)
+    store.images[1] = np.zeros((4, 5), np.uint8)
+    assert store.nbytes() >= 20
+    new = Features(np.zeros((3, 2)), np.zeros((3, 8), np.float32), np.ones(3), (640, 480))
+    assert store.replace_features(("ba", 1), new) == 2      # both pairs of ("ba", 1); the spare "s" pair stays
+    assert store.pairs == {} and list(store.spare) == [(("s", 0), ("s", 1))]
+    assert store.features[("ba", 1)] is new and ("ba", 1) not in store.keypoints
+    store.forget_before(2)
+    assert store.images == {} and store.spare == {}

@@ -539,6 +539,59 @@ def test_global_ba_matches_its_own_keypoints_instead_of_the_windows_sift(shared_
         assert err.max() < 0.025     # measured 1.2 cm (own keypoints), 1.4 cm (the windows' matches)
 
 
+def test_global_ba_detects_its_keypoints_again_where_few_near_pairs_match(shared_data, monkeypatch):
+    """mono.global_ba_sparse_pairs: SUN3D fragment-2 frames 3160..3200 (5 keyframes) match all 10 near pairs
+    on the global BA's keypoints, so nothing is detected again.  When only the 4 consecutive pairs of them
+    have matched (what motion blur does), every keyframe's keypoints are detected again at
+    global_ba_sparse_contrast from the grey copy kept for it, all pairs are matched anew on those and
+    the adjustment still lands near the dataset's poses; the grey copies go after the segment."""
+    fragment = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-2-rgbd-frames"
+    if not fragment.is_dir():
+        pytest.skip(f"{fragment} not found")
+    import gasmap.geometry.mono_mvs as mono_mvs
+    from gasmap.core.transforms import umeyama
+    from gasmap.geometry.mono_mvs import BA_FEATURES
+    frames, poses, _, K = _sun3d(fragment, [3160, 3170, 3180, 3190, 3200], size=(640, 480))
+    world_from_cam = np.stack([invert(poses[0]) @ p for p in poses])
+    real = mono_mvs.match_more_pairs
+    calls = []
+
+    def blurred(K_, wfc, frame_index, store, **kw):
+        out = real(K_, wfc, frame_index, store, **kw)
+        calls.append({(a[1], b[1]) for a, b in store.pairs if a[0] == BA_FEATURES})
+        if len(calls) == 1 and thin:       # the first matching: only consecutive keyframes matched
+            for a, b in [p for p in store.pairs if p[0][0] == BA_FEATURES and abs(p[0][1] - p[1][1]) > 1]:
+                del store.pairs[(a, b)]
+        return out
+
+    monkeypatch.setattr(mono_mvs, "match_more_pairs", blurred)
+    all_pairs = {(i, j) for i in range(5) for j in range(i + 1, 5)}
+    for thin in (False, True):
+        calls.clear()
+        pred = _predictor(stereo_width=160)
+        for k in range(3):
+            pred.predict(frames[k:k + 3], K)
+        store = pred.match_store
+        assert sorted(store.images) == list(range(5)) and store.images[0].shape == (480, 640)
+        n_before = [len(store.features[(BA_FEATURES, i)].xy) for i in range(5)]
+        ref = pred.refine_trajectory(list(range(5)), world_from_cam, K)
+        assert ref is not None and ref.world_from_cam is not None and store.images == {}
+        n_after = [len(store.features[(BA_FEATURES, i)].xy) for i in range(5)]
+        assert calls[0] == all_pairs
+        if not thin:
+            assert "sparse_keypoints" not in ref.stats and n_after == n_before
+            continue
+        sp = ref.stats["sparse_keypoints"]
+        assert sp["near_pairs"] == 10 and sp["near_pairs_matched"] == 4 and sp["contrast"] == 0.015
+        assert all(a > 1.5 * b for a, b in zip(n_after, n_before))   # measured 2.0-2.8x
+        assert calls[1] == all_pairs        # matched anew on the new keypoints
+        a, b = ref.world_from_cam[:, :3, 3], world_from_cam[:, :3, 3]
+        s, R, t = umeyama(a, b)
+        assert np.linalg.norm(s * a @ R.T + t - b, axis=1).max() < 0.025
+    with pytest.raises(ConfigError, match="global_ba_sparse_pairs"):
+        _predictor(global_ba_sparse_pairs=1.5)
+
+
 def test_refine_trajectory_matches_again_under_each_rounds_poses(monkeypatch):
     """mono.global_ba_rounds: an accepted adjustment that moved the epipolar lines by more than the
     guided-matching gate gives the next round's matching poses; the depth factors multiply; a round that

@@ -401,6 +401,20 @@ properties:
             description: contrast threshold of the global BA's SIFT keypoints (OpenCV's
               contrastThreshold); 640x480 SUN3D frames have about 470-1100 keypoints
               at 0.02-0.04, the synthetic ones 3400-5100 at 0.03
+          global_ba_sparse_pairs:
+            type: number
+            description: 'when fewer than this fraction of a segment''s near keyframe
+              pairs (within 4) match on the global BA''s keypoints, the segment''s
+              keyframes get them again at global_ba_sparse_contrast and all its pairs
+              are matched anew on those before the adjustment (motion blur: handheld
+              synthetic scenes, 56-58 % of the near pairs matched at 0.03, Sim(3)
+              ATE seeds 0/1/2 1.74/2.27/3.78 -> 1.23/1.45/1.56 cm; SUN3D 95-100 %,
+              clean synthetic 86-92 %, unchanged). Keeps a grey copy of each keyframe
+              (0.3 MB at 640x480) until the adjustment. 0 = never'
+          global_ba_sparse_contrast:
+            type: number
+            description: contrast threshold of the global BA's SIFT keypoints in a
+              segment whose near pairs matched too rarely (global_ba_sparse_pairs)
           global_ba_points_per_view:
             type: integer
             description: 'each keyframe keeps its this many longest tracks for the

@@ -111,7 +111,8 @@ class OpenCVMatcher(FeatureMatcher):
             self.norm = cv2.NORM_HAMMING
 
     def extract(self, rgb: np.ndarray) -> Features:
-        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        """Features of an RGB image (or of its grey version, H×W)."""
+        gray = rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         small, sx, sy = _resize_long_side(gray, self.long_side)
         kps, desc = self.detector.detectAndCompute(small, None)
         if desc is None or not kps:

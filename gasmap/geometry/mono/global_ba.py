@@ -64,14 +64,29 @@ class MatchStore:
     #: the global BA has SIFT keypoints of its own); :func:`match_more_pairs` uses them only to join two
     #: consecutive keyframes that no other pair joins
     spare: dict = field(default_factory=dict)
+    #: ``images[frame_index]``: a grey copy of the keyframe, kept only where the global BA may have to
+    #: detect its keypoints again (``mono.global_ba_sparse_pairs``)
+    images: dict = field(default_factory=dict)
 
     def keep_features(self, key, feats) -> None:
         self.features.setdefault(key, feats)
 
+    def replace_features(self, key, feats) -> int:
+        """New features for ``key``: its old ones go, and with them every pair (spare ones too) that
+        indexes them.  Returns how many pairs went."""
+        self.features[key] = feats
+        self.keypoints.pop(key, None)
+        gone = 0
+        for store in (self.pairs, self.spare):
+            for pair in [p for p in store if key in p]:
+                del store[pair]
+                gone += 1
+        return gone
+
     def nbytes(self) -> int:
         """Bytes of the arrays held (keypoints, pair indices, the kept features)."""
         feats = sum(f.xy.nbytes + f.desc.nbytes + f.scores.nbytes for f in self.features.values())
-        return feats + sum(a.nbytes for d in (self.keypoints, self.pairs, self.spare) for a in d.values())
+        return feats + sum(a.nbytes for d in (self.keypoints, self.pairs, self.spare, self.images) for a in d.values())
 
     def add(self, key_a, xy_a: np.ndarray, key_b, xy_b: np.ndarray, idx: np.ndarray, spare: bool = False
             ) -> None:
@@ -138,6 +153,7 @@ class MatchStore:
         self.pairs = {k: v for k, v in self.pairs.items() if k[0][1] >= frame_index and k[1][1] >= frame_index}
         self.spare = {k: v for k, v in self.spare.items() if k[0][1] >= frame_index and k[1][1] >= frame_index}
         self.keypoints = {k: v for k, v in self.keypoints.items() if k[1] >= frame_index}
+        self.images = {k: v for k, v in self.images.items() if k >= frame_index}
         self.features = {k: v for k, v in self.features.items() if k[1] >= frame_index}
 
 
