@@ -126,8 +126,7 @@ class MonoMVSPredictor(Predictor):
             raise ConfigError("geometry.mono: stereo_width >= 32 and num_planes >= 8 required")
         self._matcher = None
         self._retry_matcher = None      # False once it failed to load
-        self._ba_matcher = None         # the global BA's own SIFT detector
-        self._ba_sparse_matcher = None  # the same at mono.global_ba_sparse_contrast
+        self._ba_matchers: dict = {}    # the global BA's own SIFT detectors, by contrast threshold
         self._features: OrderedDict = OrderedDict()
         self._matches: OrderedDict = OrderedDict()
         self._pair_cache: OrderedDict = OrderedDict()   # relative_pose result (or failure) per pair
@@ -150,24 +149,15 @@ class MonoMVSPredictor(Predictor):
                                         m.fallback, **self._opencv_options())
         return self._matcher
 
-    @property
-    def ba_matcher(self):
-        """The global BA's SIFT detector (``mono.global_ba_keypoints``, ``global_ba_min_contrast``)."""
-        if self._ba_matcher is None:
+    def ba_matcher(self, contrast: float):
+        """The global BA's SIFT detector (``mono.global_ba_keypoints``) at contrast threshold ``contrast``:
+        ``global_ba_min_contrast``, or ``global_ba_sparse_contrast`` for a segment whose near pairs matched
+        too rarely (``global_ba_sparse_pairs``)."""
+        if contrast not in self._ba_matchers:
             m = self.mono
-            self._ba_matcher = get_matcher("sift", m.global_ba_keypoints, m.feature_long_side, **{
-                **self._opencv_options(), "sift_contrast_threshold": m.global_ba_min_contrast})
-        return self._ba_matcher
-
-    @property
-    def ba_sparse_matcher(self):
-        """The global BA's SIFT detector at ``mono.global_ba_sparse_contrast``, for the segments whose near
-        pairs matched too rarely on :attr:`ba_matcher`'s keypoints (``mono.global_ba_sparse_pairs``)."""
-        if self._ba_sparse_matcher is None:
-            m = self.mono
-            self._ba_sparse_matcher = get_matcher("sift", m.global_ba_keypoints, m.feature_long_side, **{
-                **self._opencv_options(), "sift_contrast_threshold": m.global_ba_sparse_contrast})
-        return self._ba_sparse_matcher
+            self._ba_matchers[contrast] = get_matcher("sift", m.global_ba_keypoints, m.feature_long_side, **{
+                **self._opencv_options(), "sift_contrast_threshold": contrast})
+        return self._ba_matchers[contrast]
 
     def _opencv_options(self) -> dict:
         m = self.mono
@@ -299,9 +289,11 @@ class MonoMVSPredictor(Predictor):
             for f in frames:
                 if (BA_FEATURES, f.index) not in self.match_store.features:
                     t = time.perf_counter()
-                    self.match_store.keep_features((BA_FEATURES, f.index), self.ba_matcher.extract(f.color))
+                    grey = cv2.cvtColor(f.color, cv2.COLOR_RGB2GRAY)
+                    self.match_store.keep_features((BA_FEATURES, f.index),
+                                                   self.ba_matcher(m.global_ba_min_contrast).extract(grey))
                     if m.global_ba_sparse_pairs > 0:
-                        self.match_store.images[f.index] = cv2.cvtColor(f.color, cv2.COLOR_RGB2GRAY)
+                        self.match_store.images[f.index] = grey
                     self.seconds["features"] += time.perf_counter() - t
         del info["inlier_pairs"]
         if retried:
@@ -430,8 +422,8 @@ class MonoMVSPredictor(Predictor):
             return False
         t = time.perf_counter()
         before = int(np.median([len(store.features[(BA_FEATURES, f)].xy) for f in have]))
-        for f in have:
-            store.replace_features((BA_FEATURES, f), self.ba_sparse_matcher.extract(store.images[f]))
+        detector = self.ba_matcher(m.global_ba_sparse_contrast)
+        store.replace_features({(BA_FEATURES, f): detector.extract(store.images[f]) for f in have})
         after = int(np.median([len(store.features[(BA_FEATURES, f)].xy) for f in have]))
         seconds = time.perf_counter() - t
         self.seconds["features"] += seconds      # not the global BA's (refine_trajectory subtracts it)

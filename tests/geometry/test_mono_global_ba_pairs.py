@@ -271,7 +271,7 @@ def test_replace_features_drops_the_pairs_that_index_the_old_ones():
     store.images[1] = np.zeros((4, 5), np.uint8)
     assert store.nbytes() >= 20
     new = Features(np.zeros((3, 2)), np.zeros((3, 8), np.float32), np.ones(3), (640, 480))
-    assert store.replace_features(("ba", 1), new) == 2      # both pairs of ("ba", 1); the spare "s" pair stays
+    assert store.replace_features({("ba", 1): new}) == 2    # both pairs of ("ba", 1); the spare "s" pair stays
     assert store.pairs == {} and list(store.spare) == [(("s", 0), ("s", 1))]
     assert store.features[("ba", 1)] is new and ("ba", 1) not in store.keypoints
     store.forget_before(2)

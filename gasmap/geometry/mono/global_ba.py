@@ -71,14 +71,15 @@ class MatchStore:
     def keep_features(self, key, feats) -> None:
         self.features.setdefault(key, feats)
 
-    def replace_features(self, key, feats) -> int:
-        """New features for ``key``: its old ones go, and with them every pair (spare ones too) that
-        indexes them.  Returns how many pairs went."""
-        self.features[key] = feats
-        self.keypoints.pop(key, None)
+    def replace_features(self, new: dict) -> int:
+        """New features ``new[key]`` for each of its keys: the old ones go, and with them every pair (spare
+        ones too) that indexes them.  Returns how many pairs went."""
+        self.features.update(new)
+        for key in new:
+            self.keypoints.pop(key, None)
         gone = 0
         for store in (self.pairs, self.spare):
-            for pair in [p for p in store if key in p]:
+            for pair in [p for p in store if p[0] in new or p[1] in new]:
                 del store[pair]
                 gone += 1
         return gone
