@@ -159,6 +159,12 @@ class MonoConfig:
     global_ba_min_contrast: float = field(default=0.03, metadata={
         "help": "contrast threshold of the global BA's SIFT keypoints (OpenCV's contrastThreshold); 640x480 "
                 "SUN3D frames have about 470-1100 keypoints at 0.02-0.04, the synthetic ones 3400-5100 at 0.03"})
+    one_sift_detection: bool = field(default=True, metadata={
+        "help": "with SIFT windows, one uncapped SIFT detection per keyframe gives both the windows' keypoints (the "
+                "max_keypoints strongest, in the order OpenCV's capped detector leaves them, so RANSAC sees the same "
+                "matches in the same order) and the global BA's (those of contrast >= global_ba_min_contrast): one "
+                "scale space instead of two. Checked against OpenCV's capped detector on the first keyframe the cap "
+                "applies to, and off where they differ"})
     global_ba_sparse_pairs: float = field(default=0.75, metadata={
         "help": "when fewer than this fraction of a segment's near keyframe pairs (within 4) match on the global "
                 "BA's keypoints, the segment's keyframes get them again at global_ba_sparse_contrast and all its "

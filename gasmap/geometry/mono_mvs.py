@@ -26,11 +26,13 @@ pair), with each keyframe's features for the pairs that never share a window, so
 span many windows (``mono.global_ba``; :mod:`gasmap.geometry.mono.global_ba`).  Each keyframe also gets
 the global BA's own SIFT keypoints at a higher contrast threshold (``mono.global_ba_keypoints``,
 ``global_ba_min_contrast``; with descriptors 0.5 MB per SUN3D keyframe, 2 MB per textured synthetic
-one): the segment's near pairs and loop candidates are matched on those under the chained poses, and
-they take the place of the windows' SIFT matches (not kept then), whose low-contrast keypoints (taken
-for low-texture windows) are localised worse.  Where few of the segment's near pairs match on them
-(motion blur; ``mono.global_ba_sparse_pairs``), they are detected again at a lower contrast from a grey
-copy of each keyframe kept until the segment's adjustment (:meth:`MonoMVSPredictor._sparse_redetect`).
+one; with SIFT windows taken, like the windows' own, from one uncapped detection per keyframe,
+``mono.one_sift_detection``): the segment's near pairs and loop candidates are matched on those under
+the chained poses, and they take the place of the windows' SIFT matches (not kept then), whose
+low-contrast keypoints (taken for low-texture windows) are localised worse.  Where few of the segment's
+near pairs match on them (motion blur; ``mono.global_ba_sparse_pairs``), they are detected again at a
+lower contrast from a grey copy of each keyframe kept until the segment's adjustment
+(:meth:`MonoMVSPredictor._sparse_redetect`).
 
 Degenerate windows (too few matches, textureless frames, pure rotation / zero baseline, failed PnP,
 diverged bundle adjustment) raise :class:`~gasmap.errors.PredictorFailure` with the reason.
@@ -58,7 +60,7 @@ from gasmap.errors import ConfigError, PredictorFailure, TooLittleMotion
 from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
 from gasmap.geometry.mono.global_ba import (EPIPOLAR_GATE_PX, NEAR_GAP, MatchStore, epipolar_shift_px,
                                             global_bundle_adjust, match_more_pairs, project_observations)
-from gasmap.geometry.mono.features import Features, get_matcher
+from gasmap.geometry.mono.features import Features, HeapSelectNeeded, OpenCVMatcher, get_matcher, strongest
 from gasmap.geometry.mono.relpose import (TooFewMatches, initial_pair, msac_cost, pnp_pose, pose_from_pair,
                                           relative_pose, rotation_cycle_outliers, sampson_px, triangulate)
 from gasmap.geometry.mono.stereo import consistency_count, plane_sweep
@@ -128,6 +130,10 @@ class MonoMVSPredictor(Predictor):
         self._retry_matcher = None      # False once it failed to load
         self._ba_matchers: dict = {}    # the global BA's own SIFT detectors, by contrast threshold
         self._features: OrderedDict = OrderedDict()
+        self._every: OrderedDict = OrderedDict()        # each frame's one uncapped SIFT detection (_every_sift)
+        self._every_matcher = None
+        #: whether retain_best() reproduced the windows' capped SIFT detector (None: no capped frame yet)
+        self._one_sift: bool | None = None
         self._matches: OrderedDict = OrderedDict()
         self._pair_cache: OrderedDict = OrderedDict()   # relative_pose result (or failure) per pair
         self._K_est: np.ndarray | None = None
@@ -185,11 +191,67 @@ class MonoMVSPredictor(Predictor):
     def _key(frame: Frame, matcher) -> tuple:
         return (matcher.name, frame.index, frame.frame_id, frame.color.shape)
 
+    def _shares_detection(self, matcher) -> bool:
+        """Whether ``matcher``'s features come from the keyframe's one SIFT detection
+        (``mono.one_sift_detection``): the windows' OpenCV SIFT, unless the check against its own
+        capped detector failed or the global BA's threshold is below the windows'."""
+        return (self.mono.one_sift_detection and self._one_sift is not False and matcher is self.matcher
+                and isinstance(matcher, OpenCVMatcher) and matcher.name == "sift"
+                and self.mono.global_ba_min_contrast >= matcher.contrast_threshold)
+
+    def _every_sift(self, frame: Frame) -> Features:
+        """One uncapped SIFT detection of ``frame`` at the windows' contrast threshold, from which
+        :func:`~gasmap.geometry.mono.features.strongest` takes what the windows' capped detector and the
+        global BA's find: one scale space per keyframe instead of two (SUN3D 640x480: 0.28 -> 0.15 s)."""
+        key = self._key(frame, self.matcher)
+        if key not in self._every:
+            if self._every_matcher is None:
+                mt = self.matcher
+                self._every_matcher = OpenCVMatcher("sift", 0, mt.long_side, mt.ratio, mt.contrast_threshold,
+                                                    mt.root_sift)
+            self._every[key] = self._every_matcher.extract(frame.color)
+            while len(self._every) > _CACHE:
+                self._every.popitem(last=False)
+        return self._every[key]
+
+    def _window_sift(self, frame: Frame) -> Features:
+        """The windows' SIFT features of ``frame``, taken from its one detection: the keypoints their capped
+        detector keeps, in the order it leaves them (RANSAC samples the matches in that order).  The
+        first time the cap applies, OpenCV's own capped detector checks the result; where they differ
+        (another standard library than the one :func:`~gasmap.geometry.mono.features.retain_best`
+        follows) the windows keep their own detector."""
+        mt, every = self.matcher, self._every_sift(frame)
+        try:
+            ft = strongest(every, mt.max_keypoints, mt.contrast_threshold)
+        except HeapSelectNeeded:
+            return mt.extract(frame.color)
+        if self._one_sift is None and 0 < mt.max_keypoints < len(every.xy):
+            own = mt.extract(frame.color)
+            self._one_sift = all(np.array_equal(getattr(ft, a), getattr(own, a)) for a in ("xy", "desc", "scores"))
+            if not self._one_sift:
+                log.warning("mono_mvs: the windows' SIFT keypoints taken from one detection differ from OpenCV's "
+                            "capped detector here (%d vs %d keypoints): detecting separately for the windows and "
+                            "the global BA", len(ft.xy), len(own.xy))
+                return own
+        return ft
+
+    def _ba_features(self, frame: Frame, grey: np.ndarray) -> Features:
+        """The global BA's own SIFT keypoints of ``frame`` (``mono.global_ba_keypoints`` of contrast >=
+        ``global_ba_min_contrast``): from the keyframe's one detection where the windows share it."""
+        m = self.mono
+        if self._shares_detection(self.matcher):
+            try:
+                return strongest(self._every_sift(frame), m.global_ba_keypoints, m.global_ba_min_contrast)
+            except HeapSelectNeeded:
+                pass
+        return self.ba_matcher(m.global_ba_min_contrast).extract(grey)
+
     def _feat(self, frame: Frame, matcher) -> Features:
         key = self._key(frame, matcher)
         if key not in self._features:
             t = time.perf_counter()
-            self._features[key] = matcher.extract(frame.color)
+            self._features[key] = (self._window_sift(frame) if self._shares_detection(matcher)
+                                   else matcher.extract(frame.color))
             self.seconds["features"] += time.perf_counter() - t
             while len(self._features) > 2 * _CACHE:
                 self._features.popitem(last=False)
@@ -290,8 +352,7 @@ class MonoMVSPredictor(Predictor):
                 if (BA_FEATURES, f.index) not in self.match_store.features:
                     t = time.perf_counter()
                     grey = cv2.cvtColor(f.color, cv2.COLOR_RGB2GRAY)
-                    self.match_store.keep_features((BA_FEATURES, f.index),
-                                                   self.ba_matcher(m.global_ba_min_contrast).extract(grey))
+                    self.match_store.keep_features((BA_FEATURES, f.index), self._ba_features(f, grey))
                     if m.global_ba_sparse_pairs > 0:
                         self.match_store.images[f.index] = grey
                     self.seconds["features"] += time.perf_counter() - t

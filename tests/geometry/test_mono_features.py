@@ -15,7 +15,9 @@ from gasmap.errors import ConfigError
 from gasmap.core.transforms import invert, make_T, rotation_angle_deg
 from gasmap.datasets import open_sequence
 from gasmap.geometry.config import GeometryConfig
-from gasmap.geometry.mono.features import OpenCVMatcher, mutual_ratio_match
+from gasmap.datasets.base import Frame, FrameInfo
+from gasmap.geometry.mono.features import (OpenCVMatcher, SIFT_OCTAVE_LAYERS, mutual_ratio_match, retain_best,
+                                          strongest)
 from gasmap.geometry.mono.relpose import TooFewMatches, TwoViewResult, initial_pair, pose_from_pair
 from gasmap.geometry.predictor import get_predictor
 
@@ -63,6 +65,87 @@ def test_root_sift_descriptors_and_low_contrast_keypoints(sun3d_fragment):
     assert len(root.xy) >= len(plain.xy)
     assert len(root.xy) <= 2048 + 16    # OpenCV keeps ties of the last response
 
+
+
+def _textured(seed=0, size=(480, 640), contrast=1.0) -> np.ndarray:
+    """Grey-level texture with blobs of every size (SIFT keypoints of every contrast), as RGB; ``contrast``
+    < 1 squeezes it about mid-grey (fewer keypoints pass a contrast threshold)."""
+    rng = np.random.default_rng(seed)
+    img = sum(cv2.resize(cv2.GaussianBlur(rng.random((size[0] // s, size[1] // s)).astype(np.float32), (0, 0), 1.0),
+                         size[::-1], interpolation=cv2.INTER_CUBIC) for s in (2, 4, 8, 16))
+    img = 127.5 + contrast * ((img - img.min()) / np.ptp(img) * 255 - 127.5)
+    return np.repeat(np.clip(img, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+
+
+def test_retain_best_keeps_the_n_strongest_and_their_ties():
+    r = np.array([5.0, 4.0, 1.0, 2.0, 0.0, 3.0, 3.0, 3.0, 3.0], np.float32)   # a 4-way tie for the 3rd
+    got = retain_best(r, 3)
+    assert sorted(got.tolist()) == [0, 1, 5, 6, 7, 8]
+    assert r[got[2]] == 3.0 and set(got[:2].tolist()) <= {0, 1, 5, 6, 7, 8}  # nth_element: the 3rd strongest 3rd
+    assert retain_best(r, 9).tolist() == list(range(9)) and retain_best(r, 20).tolist() == list(range(9))
+    assert retain_best(r, 0).tolist() == []
+    big = np.random.default_rng(0).random(5000).astype(np.float32)
+    got = retain_best(big, 700)
+    assert len(got) == 700 and set(got.tolist()) == set(np.argsort(-big)[:700].tolist())
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_one_uncapped_sift_detection_gives_the_capped_detectors_keypoints_in_their_order(seed):
+    """strongest() of a detection at 0.01 is, array for array and in order, what OpenCV's SIFT capped
+    at 2048 keypoints finds at 0.01 (RANSAC sees the matches in that order); at a higher threshold it
+    holds that detector's keypoints in its order, plus at most a rare one it pre-screens away."""
+    rgb = _textured(seed)
+    every = OpenCVMatcher("sift", 0, 640, contrast_threshold=0.01, root_sift=True).extract(rgb)
+    for n, contrast in ((2048, 0.01), (500, 0.01), (800, 0.03), (0, 0.03), (4096, 0.03)):
+        own = OpenCVMatcher("sift", n, 640, contrast_threshold=contrast, root_sift=True).extract(rgb)
+        got = strongest(every, n, contrast)
+        assert len(every.xy) > max(n, 2500) and 0 < len(own.xy) < len(every.xy)
+        if contrast == 0.01:
+            assert np.array_equal(got.xy, own.xy) and np.array_equal(got.desc, own.desc)
+            assert np.array_equal(got.scores, own.scores)
+        else:
+            key = {tuple(p) for p in got.xy}
+            assert all(tuple(p) in key for p in own.xy) and len(got.xy) - len(own.xy) <= 0.005 * len(own.xy)
+            assert (np.float32(got.scores) * np.float32(SIFT_OCTAVE_LAYERS) >= np.float32(contrast)).all()
+
+
+def _sift_predictor(**mono):
+    return get_predictor("mono_mvs", from_dict(GeometryConfig, {"mono": {"features": "sift", **mono}}, "geometry"))
+
+
+def test_the_windows_and_the_global_ba_share_one_sift_detection():
+    """With SIFT windows the predictor detects once per keyframe: the windows' features are exactly what
+    their capped detector finds (checked once against it), the global BA's those of contrast >= 0.03."""
+    m = GeometryConfig().mono
+    frame = Frame(FrameInfo(3, "f003", 0.0, None), _textured(2, contrast=0.4))
+    grey = cv2.cvtColor(frame.color, cv2.COLOR_RGB2GRAY)
+    pred = _sift_predictor()
+    window, ba = pred._feat(frame, pred.matcher), pred._ba_features(frame, grey)
+    own_window = pred.matcher.extract(frame.color)
+    own_ba = pred.ba_matcher(m.global_ba_min_contrast).extract(grey)
+    assert len(own_window.xy) == m.max_keypoints and 100 < len(own_ba.xy) < len(own_window.xy)
+    assert np.array_equal(window.xy, own_window.xy) and np.array_equal(window.desc, own_window.desc)
+    assert np.array_equal(ba.xy, own_ba.xy) and np.array_equal(ba.desc, own_ba.desc)
+    assert pred._one_sift is True and len(pred._every) == 1
+
+    off = _sift_predictor(one_sift_detection=False)
+    assert np.array_equal(off._feat(frame, off.matcher).xy, own_window.xy) and not off._every
+
+
+def test_windows_detect_on_their_own_where_one_detection_disagrees_with_opencv(monkeypatch, caplog):
+    """Another standard library orders OpenCV's capped keypoints otherwise: the first capped keyframe's
+    check sees it, and from then on the windows and the global BA use their own detectors."""
+    import gasmap.geometry.mono_mvs as mono_mvs
+
+    monkeypatch.setattr(mono_mvs, "strongest", lambda f, n, c: strongest(f, n, c) if not n else
+                        (lambda s: type(s)(s.xy[::-1], s.desc[::-1], s.scores[::-1], s.image_size))(strongest(f, n, c)))
+    frame = Frame(FrameInfo(0, "f000", 0.0, None), _textured(1))
+    pred = _sift_predictor()
+    with caplog.at_level("WARNING"):
+        window = pred._feat(frame, pred.matcher)
+    assert pred._one_sift is False and "differ from OpenCV's capped detector" in caplog.text
+    assert np.array_equal(window.xy, pred.matcher.extract(frame.color).xy)
+    assert not pred._shares_detection(pred.matcher)
 
 def _scene(seed=0):
     rng = np.random.default_rng(seed)

@@ -401,6 +401,15 @@ properties:
             description: contrast threshold of the global BA's SIFT keypoints (OpenCV's
               contrastThreshold); 640x480 SUN3D frames have about 470-1100 keypoints
               at 0.02-0.04, the synthetic ones 3400-5100 at 0.03
+          one_sift_detection:
+            type: boolean
+            description: 'with SIFT windows, one uncapped SIFT detection per keyframe
+              gives both the windows'' keypoints (the max_keypoints strongest, in
+              the order OpenCV''s capped detector leaves them, so RANSAC sees the
+              same matches in the same order) and the global BA''s (those of contrast
+              >= global_ba_min_contrast): one scale space instead of two. Checked
+              against OpenCV''s capped detector on the first keyframe the cap applies
+              to, and off where they differ'
           global_ba_sparse_pairs:
             type: number
             description: 'when fewer than this fraction of a segment''s near keyframe
