@@ -75,7 +75,7 @@ geometry:
     root_sift: true  # RootSIFT descriptors (L1-normalised, square-rooted) for sift: more essential-matrix inliers
     match_ratio: 0.8  # Lowe ratio test of the OpenCV matchers
     ransac_px: 1.0  # essential-matrix RANSAC threshold (px, full res)
-    ransac_seed: 0  # order in which the windows' essential-matrix RANSAC sees each pair's matches: 0 = as matched, other values a seeded permutation.  For measuring how much a trajectory owes to RANSAC's sampling (bench/bench_mono.py --engine-seeds). SUN3D, 5 seeds: the median Sim(3) ATE within -8..+22 % of seed 0's, and 2 of 14 fragment/stride configurations have a seed at 2.5-2.8 cm
+    ransac_seed: 0  # order in which the windows' essential-matrix RANSAC sees each pair's matches: 0 = as matched, other values a seeded permutation.  For measuring how much a trajectory owes to RANSAC's sampling (bench/bench_mono.py --engine-seeds). SUN3D, 5 seeds on 14 fragment/stride configurations: the median Sim(3) ATE within -8..+10 % of seed 0's, all 70 runs within 0.56-1.73 cm
     min_matches: 60  # fewer matches in a pair -> PredictorFailure
     min_inliers: 40  # fewer pose inliers -> PredictorFailure
     weak_pair_matches: 100  # a window whose new frame has fewer matches than this with the previous keyframe is reported weak (the engine then bridges it, geometry.bridge_weak; 0 = never).  Consecutive keyframes matched 128-560 times on SUN3D and 205-560 on clean synthetic scenes, 73-88 across blurred views of a close occluder

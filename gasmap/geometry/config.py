@@ -96,8 +96,8 @@ class MonoConfig:
     ransac_seed: int = field(default=0, metadata={
         "help": "order in which the windows' essential-matrix RANSAC sees each pair's matches: 0 = as matched, "
                 "other values a seeded permutation.  For measuring how much a trajectory owes to RANSAC's "
-                "sampling (bench/bench_mono.py --engine-seeds). SUN3D, 5 seeds: the median Sim(3) ATE within "
-                "-8..+22 % of seed 0's, and 2 of 14 fragment/stride configurations have a seed at 2.5-2.8 cm"})
+                "sampling (bench/bench_mono.py --engine-seeds). SUN3D, 5 seeds on 14 fragment/stride configurations: "
+                "the median Sim(3) ATE within -8..+10 % of seed 0's, all 70 runs within 0.56-1.73 cm"})
     min_matches: int = field(default=60, metadata={"help": "fewer matches in a pair -> PredictorFailure"})
     min_inliers: int = field(default=40, metadata={"help": "fewer pose inliers -> PredictorFailure"})
     weak_pair_matches: int = field(default=100, metadata={
