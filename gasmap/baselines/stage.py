@@ -44,8 +44,14 @@ RECON_KEYS = ("recon_accuracy_m", "recon_completion_m", "recon_completion_ratio_
 
 
 def write_points_ply(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | None = None) -> Path:
-    """Write an N×3 point cloud (optional N×3 uint8 colour) as binary PLY through Open3D."""
+    """Write an N×3 point cloud (optional N×3 uint8 colour) as binary PLY through Open3D; with no points, a
+    PLY of 0 vertices (Open3D refuses to write one; a baseline that tracked nothing has no points)."""
     import open3d as o3d
+    if len(np.asarray(xyz).reshape(-1, 3)) == 0:
+        with atomic_path(path) as tmp:
+            Path(tmp).write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 0\nproperty double x\n"
+                                  b"property double y\nproperty double z\nend_header\n")
+        return Path(path)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, dtype=np.float64).reshape(-1, 3)))
     if rgb is not None and len(rgb):
         pcd.colors = o3d.utility.Vector3dVector(np.asarray(rgb, dtype=np.float64).reshape(-1, 3) / 255.0)

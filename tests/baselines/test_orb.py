@@ -135,6 +135,24 @@ def test_mono_stage_initialises_and_tracks_or_reports(sun3d_fragment, tmp_path):
     assert len(read_tum(out / "trajectory.tum")[0]) == m["tracked_keyframes"]
 
 
+
+def test_a_baseline_that_tracks_nothing_writes_an_empty_map(sun3d_fragment, tmp_path):
+    """One keyframe (or two without overlap: TUM fr3 at the default stride) cannot initialise a monocular
+    map: the stage still writes its outputs, a PLY of 0 vertices included, and says why in its metrics."""
+    import open3d as o3d
+    from gasmap.baselines.stage import run
+    from gasmap.subsample import run as subsample
+    from gasmap.subsample_config import SubsampleConfig
+
+    spec = SceneSpec("sun3d_f2_mono", str(sun3d_fragment), "sun3d", "mono")
+    frames = subsample(spec.open(), tmp_path / "frames.csv", SubsampleConfig(stride=60))
+    out = run(spec, frames, tmp_path / "baseline", BaselineConfig())
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["tracked_keyframes"] == 0 and m["ate_rmse_m"] is None and m["na_reasons"]
+    assert len(o3d.io.read_point_cloud(str(out / "sparse_map.ply")).points) == 0
+    assert (out / "sparse_map.ply").read_bytes().startswith(b"ply\nformat binary_little_endian 1.0\nelement vertex 0\n")
+    assert read_tum(out / "trajectory.tum")[0].size == 0
+
 def test_stage_refuses_bad_inputs(sun3d_fragment, tmp_path):
     from gasmap.baselines.stage import run
     from gasmap.errors import InputError
