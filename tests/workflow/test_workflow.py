@@ -72,3 +72,28 @@ def test_profiles_parse():
     slurm = yaml.safe_load((REPO / "profiles/slurm/config.yaml").read_text())
     assert slurm["executor"] == "slurm"
     assert "geometry" in slurm["set-resources"]
+
+
+def test_jobs_run_with_the_interpreter_that_runs_snakemake(tmp_path):
+    """`.venv/bin/snakemake ...` without an activated venv (the README's command): the jobs' `python` is the
+    venv's, not whatever python comes first on PATH (here: a system python without gasmap's dependencies,
+    or none)."""
+    import cv2
+    import numpy as np
+    images = tmp_path / "images"
+    images.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        cv2.imwrite(str(images / f"{i:03d}.png"), (rng.random((48, 64, 3)) * 255).astype(np.uint8))
+    cfg = write_config(tmp_path, [f"tiny\t{images}\timages\tmono\t50,50,31.5,23.5,64,48"], subsample__stride=1)
+    env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
+    venv_bin = Path(sys.executable).parent.resolve()
+    env["PATH"] = os.pathsep.join(d for d in os.environ.get("PATH", "").split(os.pathsep)
+                                  if d and Path(d).resolve() != venv_bin)
+    proc = subprocess.run([sys.executable, "-m", "snakemake", "--snakefile", str(REPO / "Snakefile"),
+                           "--directory", str(tmp_path), "--configfile", str(cfg), "--cores", "1",
+                           str(tmp_path / "results/tiny/frames.csv")], capture_output=True, text=True, env=env,
+                          timeout=300)
+    log = tmp_path / "results/tiny/logs/subsample.log"
+    assert proc.returncode == 0, proc.stderr[-3000:] + (log.read_text() if log.is_file() else "")
+    assert len((tmp_path / "results/tiny/frames.csv").read_text().splitlines()) == 4   # header + 3 frames
