@@ -66,6 +66,17 @@ def prepare(path: Path, out: Path, modality: str, layout: str, intrinsics: str |
     return work
 
 
+
+def interpreter_first(env=None) -> None:
+    """Put the folder of the running interpreter first on ``env``'s PATH (``os.environ`` by default), so
+    that the workflow's ``python -m gasmap.<stage>`` jobs run with it: ``.venv/bin/snakemake`` from an
+    unactivated venv would otherwise hand them the system python, which imports gasmap from the working
+    directory without its dependencies.  ``--use-conda`` jobs put their environment in front of it."""
+    env = os.environ if env is None else env
+    first = str(Path(sys.executable).parent)
+    if env.get("PATH", "").split(os.pathsep)[0] != first:
+        env["PATH"] = first + os.pathsep + env.get("PATH", "")
+
 def main(argv: Seq[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="gasmap run", description="Run the whole workflow on one sequence.")
     parser.add_argument("path", type=Path, help="sequence folder or video file")
@@ -91,7 +102,7 @@ def main(argv: Seq[str] | None = None) -> int:
         cmd.append("--dry-run")
     cmd += args.snakemake_args.split()
     env = dict(os.environ)
-    env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
+    interpreter_first(env)
     env.setdefault("EGL_PLATFORM", "surfaceless")
     env.setdefault("MPLBACKEND", "Agg")
     log.info("running: %s", " ".join(cmd))

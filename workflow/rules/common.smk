@@ -2,7 +2,6 @@
 
 import json
 import os
-import sys
 from pathlib import Path
 
 import pandas as pd
@@ -10,15 +9,12 @@ from snakemake.utils import validate
 
 from gasmap import config as gasmap_config
 from gasmap.errors import GasmapError
+from gasmap.runner import interpreter_first
 from gasmap.scenes import SceneSpec, read_scenes
 
 # Rules run `python -m gasmap.<stage>`: the interpreter that runs Snakemake (.venv/bin/snakemake -> the
-# venv's) comes first on the jobs' PATH, so an unactivated venv does not hand the jobs the system python
-# (which imports gasmap from the working directory and lacks its dependencies).  --use-conda jobs put
-# their environment in front of it; cluster jobs inherit it.
-_BIN = str(Path(sys.executable).parent)
-if os.environ.get("PATH", "").split(os.pathsep)[0] != _BIN:
-    os.environ["PATH"] = _BIN + os.pathsep + os.environ.get("PATH", "")
+# venv's) comes first on the jobs' PATH (--use-conda jobs put their environment in front of it).
+interpreter_first()
 
 validate(config, "../schemas/config.schema.yaml")
 try:
