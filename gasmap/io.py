@@ -106,6 +106,33 @@ def read_json(path: str | Path):
 
 
 # ----------------------------------------------------------------------------------------------
+# Point clouds
+
+def write_ply(path: str | Path, points: np.ndarray, colors_u8: np.ndarray) -> Path:
+    """Binary little-endian PLY of N×3 float32 points with N×3 uint8 colours, written atomically.
+
+    Written with numpy rather than Open3D because Open3D refuses to write an empty cloud, and a scene
+    without objects still gets a valid (empty) ``instances.ply``, a baseline that tracked nothing a valid
+    ``sparse_map.ply``; Open3D and trimesh read the result.
+    """
+    pts = np.asarray(points, np.float32).reshape(-1, 3)
+    col = np.asarray(colors_u8, np.uint8).reshape(-1, 3)
+    rec = np.empty(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                    ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+    rec["red"], rec["green"], rec["blue"] = col[:, 0], col[:, 1], col[:, 2]
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {len(pts)}\n"
+              "property float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(header.encode("ascii"))
+            fh.write(rec.tobytes())
+    return Path(path)
+
+
+# ----------------------------------------------------------------------------------------------
 # TUM trajectories: "timestamp tx ty tz qx qy qz qw", world_from_cam
 
 def write_tum(path: str | Path, timestamps, world_from_cam) -> Path:

@@ -66,7 +66,6 @@ def prepare(path: Path, out: Path, modality: str, layout: str, intrinsics: str |
     return work
 
 
-
 def interpreter_first(env=None) -> None:
     """Put the folder of the running interpreter first on ``env``'s PATH (``os.environ`` by default), so
     that the workflow's ``python -m gasmap.<stage>`` jobs run with it: ``.venv/bin/snakemake`` from an
@@ -76,6 +75,7 @@ def interpreter_first(env=None) -> None:
     first = str(Path(sys.executable).parent)
     if env.get("PATH", "").split(os.pathsep)[0] != first:
         env["PATH"] = first + os.pathsep + env.get("PATH", "")
+
 
 def main(argv: Seq[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="gasmap run", description="Run the whole workflow on one sequence.")

@@ -32,7 +32,7 @@ from gasmap.baselines.orb import Tracker
 from gasmap.cli import stage_args
 from gasmap.core.transforms import invert, transform_points
 from gasmap.errors import InputError
-from gasmap.io import atomic_path, staged_dir, write_json, write_tum
+from gasmap.io import atomic_path, staged_dir, write_json, write_ply, write_tum
 from gasmap.progress import progress
 from gasmap.report.config import BaselineConfig
 from gasmap.scenes import SceneSpec
@@ -45,13 +45,11 @@ RECON_KEYS = ("recon_accuracy_m", "recon_completion_m", "recon_completion_ratio_
 
 def write_points_ply(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | None = None) -> Path:
     """Write an N×3 point cloud (optional N×3 uint8 colour) as binary PLY through Open3D; with no points, a
-    PLY of 0 vertices (Open3D refuses to write one; a baseline that tracked nothing has no points)."""
+    PLY of 0 vertices (:func:`gasmap.io.write_ply`: Open3D refuses to write one, and a baseline that tracked
+    nothing has no points)."""
     import open3d as o3d
     if len(np.asarray(xyz).reshape(-1, 3)) == 0:
-        with atomic_path(path) as tmp:
-            Path(tmp).write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 0\nproperty double x\n"
-                                  b"property double y\nproperty double z\nend_header\n")
-        return Path(path)
+        return write_ply(path, np.zeros((0, 3)), np.zeros((0, 3)))
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, dtype=np.float64).reshape(-1, 3)))
     if rgb is not None and len(rgb):
         pcd.colors = o3d.utility.Vector3dVector(np.asarray(rgb, dtype=np.float64).reshape(-1, 3) / 255.0)

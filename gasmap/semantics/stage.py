@@ -33,7 +33,7 @@ import numpy as np
 
 from gasmap.core.transforms import invert_sim3
 from gasmap.errors import ConfigError, InputError
-from gasmap.io import atomic_path, list_keyframes, read_json, read_keyframe, staged_dir, write_json
+from gasmap.io import atomic_path, list_keyframes, read_json, read_keyframe, staged_dir, write_json, write_ply
 from gasmap.progress import progress
 from gasmap.scenes import SceneSpec
 from gasmap.semantics.boxes import estimate_up, extend_to_floor, gravity_box, plane_basis
@@ -134,29 +134,6 @@ def sensor_depth(sequence, kf, max_rel_diff: float = 0.01) -> tuple[np.ndarray |
     if rel > max_rel_diff:
         return None, f"sensor depth differs from the keyframe depth by {100 * rel:.1f}% (median)"
     return np.where(np.isfinite(d), d, 0.0).astype(np.float32), ""
-
-
-def write_ply(path: Path, points: np.ndarray, colors_u8: np.ndarray) -> Path:
-    """Binary little-endian PLY of N×3 float32 points with N×3 uint8 colours, written atomically.
-
-    Written with numpy rather than Open3D because Open3D refuses to write an empty cloud, and a scene
-    without objects still gets a valid (empty) ``instances.ply``; Open3D and trimesh read the result.
-    """
-    pts = np.asarray(points, np.float32).reshape(-1, 3)
-    col = np.asarray(colors_u8, np.uint8).reshape(-1, 3)
-    rec = np.empty(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                                    ("red", "u1"), ("green", "u1"), ("blue", "u1")])
-    rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
-    rec["red"], rec["green"], rec["blue"] = col[:, 0], col[:, 1], col[:, 2]
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {len(pts)}\n"
-              "property float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(header.encode("ascii"))
-            fh.write(rec.tobytes())
-    return path
 
 
 def run(scene: SceneSpec | None, geometry_dir: str | Path, out: str | Path,

@@ -11,6 +11,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from gasmap.runner import interpreter_first
+
 REPO = Path(__file__).resolve().parents[2]
 
 TINY = {
@@ -21,7 +23,7 @@ TINY = {
 
 def _env():
     env = dict(os.environ)
-    env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
+    interpreter_first(env)
     env.setdefault("EGL_PLATFORM", "surfaceless")
     env.setdefault("MPLBACKEND", "Agg")
     return env

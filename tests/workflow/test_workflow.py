@@ -7,12 +7,14 @@ from pathlib import Path
 
 import yaml
 
+from gasmap.runner import interpreter_first
+
 REPO = Path(__file__).resolve().parents[2]
 
 
 def snakemake(args, cwd):
     env = dict(os.environ)
-    env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
+    interpreter_first(env)
     return subprocess.run([sys.executable, "-m", "snakemake", "--snakefile", str(REPO / "Snakefile"),
                            "--directory", str(cwd), *args], capture_output=True, text=True, env=env, timeout=300)
 

@@ -244,7 +244,7 @@ def retain_best(scores: np.ndarray, n: int) -> np.ndarray:
     insertion sort of the last <= 3, and the bidirectional partition.  Where the introselect would fall
     back to its heap select (a recursion deeper than 2 log2 N) it raises :class:`HeapSelectNeeded`.
     The predictor checks the result against OpenCV's own capped detector before relying on it
-    (:meth:`gasmap.geometry.mono_mvs.MonoMVSPredictor._every_sift`)."""
+    (:meth:`gasmap.geometry.mono_mvs.MonoMVSPredictor._window_sift`)."""
     r = np.asarray(scores, np.float32).tolist()
     total = len(r)
     if n < 0 or total <= n:
