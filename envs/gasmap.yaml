@@ -1,4 +1,6 @@
 # Conda environment for cluster users (`snakemake --use-conda`); mirrors requirements.txt.
+# The --no-deps packages of requirements-nodeps.txt come from gasmap.post-deploy.sh, which Snakemake
+# runs once after creating the environment.
 # torch comes from the CPU wheel index; GPU users install their CUDA build and VGGT on top (docs/VGGT.md).
 name: gasmap
 channels:
@@ -28,6 +30,7 @@ dependencies:
       - pyyaml
       - jsonschema
       - tqdm
+      - threadpoolctl
       - natsort
       - einops
       - safetensors

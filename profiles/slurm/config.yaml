@@ -6,7 +6,7 @@ latency-wait: 60
 keep-going: true
 rerun-incomplete: true
 printshellcmds: true
-use-conda: false   # set true to build envs/gasmap.yaml per node; false = the active environment
+use-conda: false   # true: build envs/gasmap.yaml (+ its post-deploy script) per node; false: the active environment
 default-resources:
   slurm_partition: "cpu"
   slurm_account: ""
