@@ -80,7 +80,8 @@ class MonoConfig:
     max_keypoints: int = field(default=2048, metadata={"help": "keypoints per image"})
     retry_features: Literal["disk_lightglue", "aliked_lightglue", "sift", "orb", "none"] = field(
         default="disk_lightglue", metadata={"help": "second matcher tried on a window where `features` finds too few "
-                                                    "matches/inliers (none = fail the window)"})
+                                                    "matches/inliers (none = fail the window); not tried again where "
+                                                    "the pair that failed already failed it in an earlier window"})
     retry_max_keypoints: int = field(default=1024, metadata={"help": "keypoints per image of the retry matcher"})
     retry_long_side: int = field(default=480, metadata={"help": "long image side (px) of the retry matcher"})
     feature_long_side: int = field(default=640, metadata={"help": "long image side (px) the detector runs at "

@@ -136,6 +136,9 @@ class MonoMVSPredictor(Predictor):
         self._one_sift: bool | None = None
         self._matches: OrderedDict = OrderedDict()
         self._pair_cache: OrderedDict = OrderedDict()   # relative_pose result (or failure) per pair
+        #: (matcher name, frame index a, frame index b) -> why: consecutive pairs whose too few matches
+        #: failed a window with that matcher (see predict)
+        self._failed_pairs: dict[tuple[str, int, int], str] = {}
         self._K_est: np.ndarray | None = None
         #: every window's inlier matches (frame keys ``(matcher, frame index)``), for refine_trajectory
         self.match_store = MatchStore()
@@ -297,7 +300,16 @@ class MonoMVSPredictor(Predictor):
         t_feat = t_pose_total = 0.0
         retried = []
         first_result = None     # a solution the known poses disagree with, if no other matcher does better
+        failed_pair = None      # the consecutive pair whose too few matches failed the previous matcher
         for matcher in self.matchers():
+            earlier = self._failed_pairs.get((matcher.name, *failed_pair)) if failed_pair else None
+            if earlier is not None:
+                # this matcher already failed a window on the same pair: after SUN3D fragment-1 at stride 3
+                # failed on 956->959 with both matchers, the engine's next two windows held that pair and
+                # the retry (one new image, two new pairs: ~2.4 s on this CPU) failed on it again
+                retried.append(f"{matcher.name}: not tried ({earlier}, in an earlier window)")
+                log.info("mono_mvs: %s", retried[-1])
+                continue
             ta = time.perf_counter()
             feats = [self._feat(f, matcher) for f in frames]
             pairs = {(i, j): self._match(frames[i], frames[j], matcher) for i in range(n) for j in range(i + 1, n)}
@@ -316,6 +328,9 @@ class MonoMVSPredictor(Predictor):
             except TooFewMatches as exc:
                 retried.append(f"{matcher.name}: {exc}")
                 log.info("mono_mvs: %s; trying the next matcher", exc)
+                failed_pair = getattr(exc, "pair", None)    # set by _pair_geometry
+                if failed_pair is not None:
+                    self._failed_pairs[(matcher.name, *failed_pair)] = str(exc)
                 continue
             finally:
                 t_pose_total += time.perf_counter() - tb
@@ -524,6 +539,7 @@ class MonoMVSPredictor(Predictor):
                 try:
                     self._pair_cache[key] = self._pair_pose(frames, feats, i, j, idx, K, m.ransac_seed)
                 except PredictorFailure as exc:
+                    exc.pair = (frames[i].index, frames[j].index)
                     self._pair_cache[key] = exc
                 while len(self._pair_cache) > 2 * _CACHE:
                     self._pair_cache.popitem(last=False)

@@ -293,6 +293,27 @@ def test_too_few_matches_retries_with_the_second_matcher(sun3d_fragment):
         none.predict(frames, K)
 
 
+def test_the_retry_matcher_is_not_tried_again_on_a_pair_it_failed(shared_data):
+    """A consecutive pair that failed a window with both matchers fails the next window that holds it
+    with the first matcher: the retry matcher is not run on it again (no features for the new view).
+    View 1 is from the other fragment, so no matcher can join it to views 0 and 2."""
+    root = shared_data / "sun3d_3dmatch_fusion_demo"
+    if not (root / "fragment-1-rgbd-frames").is_dir():
+        pytest.skip(f"{root / 'fragment-1-rgbd-frames'} not found")
+    f1, _, _, K = _sun3d(root / "fragment-1-rgbd-frames", [956, 962], size=(640, 480))
+    f2, _, _, _ = _sun3d(root / "fragment-2-rgbd-frames", [3160], size=(640, 480))
+    frames = [_frame(0, f1[0].color), _frame(1, f2[0].color), _frame(2, f1[1].color)]
+    pred = _predictor(retry_features="orb", retry_max_keypoints=2048, retry_long_side=640, stereo_width=160,
+                      global_ba=False)
+    with pytest.raises(PredictorFailure, match=r"sift: frames f000->f001: too few matches.*; "
+                                               r"orb: frames f000->f001: too few matches"):
+        pred.predict(frames[:2], K)
+    with pytest.raises(PredictorFailure, match=r"sift: frames f000->f001: too few matches.*; "
+                                               r"orb: not tried \(frames f000->f001: too few matches.*earlier window"):
+        pred.predict(frames, K)
+    assert ("orb", 2) not in {key[:2] for key in pred._features} and ("sift", 2) in {key[:2] for key in pred._features}
+
+
 def test_recover_pose_and_batched_dlt_match_opencv():
     from gasmap.geometry.mono.relpose import recover_pose, triangulate_dlt
     rng = np.random.default_rng(3)

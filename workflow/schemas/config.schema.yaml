@@ -248,7 +248,8 @@ properties:
             - orb
             - none
             description: second matcher tried on a window where `features` finds too
-              few matches/inliers (none = fail the window)
+              few matches/inliers (none = fail the window); not tried again where
+              the pair that failed already failed it in an earlier window
           retry_max_keypoints:
             type: integer
             description: keypoints per image of the retry matcher
