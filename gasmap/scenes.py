@@ -145,3 +145,22 @@ def read_scenes(path: str | Path, base: str | Path | None = None) -> list[SceneS
 def check_scene_path(spec: SceneSpec) -> None:
     if not Path(spec.path).exists():
         raise InputError("scene path not found", spec.path, fix=f"fix the path of scene {spec.scene!r}")
+
+
+def may_lack_intrinsics(spec: SceneSpec) -> bool:
+    """Whether the scene's intrinsics may have to come from the geometry stage's estimate: none in the
+    sheet, and a layout (image folder, video) that has them only where a calibration file lies beside
+    the images.  Decided without opening the sequence, so the workflow can plan the jobs quickly; the
+    baseline then waits for the geometry stage even where such a file turns out to exist."""
+    from gasmap.datasets import ALIASES, detect_layout
+    from gasmap.errors import GasmapError
+
+    if spec.intrinsics is not None:
+        return False
+    layout = spec.layout
+    if layout in ("", "auto"):
+        try:
+            layout = detect_layout(spec.path)
+        except (GasmapError, OSError):
+            return False     # the stage reports it
+    return ALIASES.get(layout, layout) in ("images", "video")

@@ -1,6 +1,7 @@
 """Stage ``baseline``: the ORB-style sparse baseline on the same keyframes as gasmap.
 
-``python -m gasmap.baselines --scene SCENE_JSON --frames frames.csv -o OUT [--conf JSON]`` writes
+``python -m gasmap.baselines --scene SCENE_JSON --frames frames.csv -o OUT [--conf JSON]
+[--geometry geometry/metrics.json]`` writes
 
 * ``OUT/trajectory.tum`` — ``world_from_cam`` of every tracked keyframe (lost keyframes are absent);
 * ``OUT/cam_from_world.npz`` — ``cam_from_world`` K×4×4, ``timestamps``, ``frame_index`` (tracked ones);
@@ -12,6 +13,11 @@
   fusing and culling, see :mod:`gasmap.baselines.orb`), ``points_culled``, ``points_fused``,
   ``points_pending_cull`` and per-part seconds.
   A metric that cannot be computed is ``null`` and ``na_reasons[metric]`` says why.
+
+Intrinsics: the sequence's (dataset, calibration file or scene sheet); a sequence without them (a plain
+image folder or video) takes the camera the geometry stage built the map with (``--geometry``: its
+``metrics.json``, ``intrinsics``: pycolmap's self-calibration on the first keyframes), so both methods
+work with the same camera.  ``metrics.json`` records which (``intrinsics_source``).
 
 Trajectory metrics use the tracked keyframes only (``tracked_ratio`` says how many those are).  The sparse
 map is scored against the reference of :mod:`gasmap.report.reference` after the pose-aware alignment of
@@ -30,6 +36,7 @@ import numpy as np
 
 from gasmap.baselines.orb import Tracker
 from gasmap.cli import stage_args
+from gasmap.core.camera import Intrinsics
 from gasmap.core.transforms import invert, transform_points
 from gasmap.errors import InputError
 from gasmap.io import atomic_path, staged_dir, write_json, write_ply, write_tum
@@ -59,19 +66,34 @@ def write_points_ply(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | None =
     return Path(path)
 
 
-def _camera_K(frame, seq) -> np.ndarray:
+def _camera_K(frame, seq, geometry_metrics: Path | None) -> tuple[np.ndarray, str]:
+    """The keyframes' 3×3 K and where it came from: the sequence's, else the geometry stage's."""
     intr = frame.intrinsics or seq.intrinsics
-    if intr is None:
+    if intr is not None:
+        source = seq.describe_intrinsics()
+    elif geometry_metrics is not None:
+        from gasmap.io import read_json
+        rec = read_json(geometry_metrics).get("intrinsics") or {}
+        if "fx" not in rec:
+            raise InputError(f"no camera intrinsics for this sequence, and the geometry stage reports none "
+                             f"({rec.get('source', 'no intrinsics record')})", geometry_metrics,
+                             fix="give 'fx,fy,cx,cy,width,height' in the intrinsics column of the scene sheet")
+        intr = Intrinsics(rec["fx"], rec["fy"], rec["cx"], rec["cy"], int(rec["width"]), int(rec["height"]))
+        source = f"geometry stage: {rec['source']}"
+    else:
         raise InputError("no camera intrinsics for this sequence", seq.root,
-                         fix="give 'fx,fy,cx,cy,width,height' in the intrinsics column of the scene sheet")
+                         fix="give 'fx,fy,cx,cy,width,height' in the intrinsics column of the scene sheet, "
+                             "or pass --geometry with the geometry stage's metrics.json")
     H, W = frame.color.shape[:2]
     if (intr.width, intr.height) != (W, H):
         intr = intr.scaled(W, H)
-    return intr.K
+    return intr.K, source
 
 
-def run(spec: SceneSpec, frames_csv: str | Path, out: str | Path, conf: BaselineConfig) -> Path:
-    """Track the keyframes of ``frames_csv`` with the ORB baseline and write ``out`` (see the module doc)."""
+def run(spec: SceneSpec, frames_csv: str | Path, out: str | Path, conf: BaselineConfig,
+        geometry_metrics: str | Path | None = None) -> Path:
+    """Track the keyframes of ``frames_csv`` with the ORB baseline and write ``out`` (see the module doc);
+    ``geometry_metrics``: the geometry stage's metrics.json, for a sequence without intrinsics."""
     from gasmap.subsample import read_frames_csv
 
     t_start = time.perf_counter()
@@ -97,7 +119,8 @@ def run(spec: SceneSpec, frames_csv: str | Path, out: str | Path, conf: Baseline
         frame = seq[idx]
         t_load += time.perf_counter() - t0
         if tracker is None:
-            tracker = Tracker(_camera_K(frame, seq), mode, conf)
+            K, K_source = _camera_K(frame, seq, Path(geometry_metrics) if geometry_metrics else None)
+            tracker = Tracker(K, mode, conf)
         tracker.track(pos, frame.color, frame.depth_m if mode == "rgbd" else None)
     t_loop = time.perf_counter() - t_loop
 
@@ -116,7 +139,10 @@ def run(spec: SceneSpec, frames_csv: str | Path, out: str | Path, conf: Baseline
                      "points_culled": st.culled_points, "points_fused": st.fused_points,
                      "points_pending_cull": tracker.points_pending_cull,
                      "median_inliers": float(np.median(st.inliers)) if st.inliers else None,
-                     "keyframes_per_s": len(indices) / t_loop if t_loop > 0 else None}
+                     "keyframes_per_s": len(indices) / t_loop if t_loop > 0 else None,
+                     "intrinsics": {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]),
+                                    "cy": float(K[1, 2])},
+                     "intrinsics_source": K_source}
     na: dict[str, str] = {}
     t_eval = time.perf_counter()
     gt_from_world = _trajectory_eval(seq, indices, tracked, world_from_cam, timestamps, mode, metrics, na)
@@ -194,6 +220,9 @@ def _recon_eval(seq, indices, xyz, gt_from_world, metrics, na) -> None:
 
 def main(argv: Seq[str] | None = None) -> int:
     args, conf = stage_args(argv, "gasmap baseline", __doc__, "baseline",
-                            {"--frames": "frames.csv of the subsample stage"}, output_help="output folder (baseline/)")
-    run(SceneSpec.from_json(args.scene), args.frames, args.output, conf)
+                            {"--frames": "frames.csv of the subsample stage",
+                             "--geometry": "the geometry stage's metrics.json: its intrinsics serve a sequence "
+                                           "without any (optional)"},
+                            output_help="output folder (baseline/)")
+    run(SceneSpec.from_json(args.scene), args.frames, args.output, conf, args.geometry)
     return 0

@@ -107,6 +107,7 @@ class MonoMVSPredictor(Predictor):
     metric = False
     needs_depth = False
     uses_known_poses = True
+    wants_intrinsics = True
 
     def __init__(self, conf):
         self.conf = conf

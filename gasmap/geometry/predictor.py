@@ -74,6 +74,9 @@ class Predictor(abc.ABC):
     #: True when ``predict`` takes ``known=``: the engine's stored poses of the window's already placed
     #: frames (cam_from_first, world scale)
     uses_known_poses: bool = False
+    #: True when the predictor needs intrinsics it cannot predict (multi-view geometry from matches): for
+    #: a sequence without any, the geometry stage self-calibrates its first keyframes with pycolmap
+    wants_intrinsics: bool = False
 
     @abc.abstractmethod
     def predict(self, frames: Sequence[Frame], K: np.ndarray | None) -> WindowPrediction:

@@ -14,6 +14,11 @@ model), ``windows.csv`` (per-window diagnostics), ``alignment.json`` (with GT: `
 and Sim(3)), ``metrics.json``, ``config.json`` (the resolved geometry config), and for diagnosis
 ``trajectory_before_loop.tum`` and ``loops.json`` (verified loop edges).
 
+Intrinsics: the sequence's (dataset, calibration file, scene sheet); for ``mono_mvs`` on a sequence
+without any, pycolmap's self-calibration on the first ``colmap.self_calibration_images`` keyframes
+(:func:`self_calibrate_keyframes`), and where that fails the predictor's own estimate on its first window.
+``metrics.json`` reports the camera used and where it came from (``intrinsics``).
+
 Sequence rate: the RGB-D front end handles the GAS default ``subsample.stride: 10`` (SUN3D 10-30 cm and up
 to ~12 deg between keyframes) through its SIFT + PnP candidate pose (:mod:`gasmap.geometry.rgbd`); a
 pair it cannot place is reported as a dropped frame or a new segment, never silently wrong.
@@ -231,6 +236,9 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
     # colour-only predictors take the colour camera's intrinsics (7-Scenes: 525 px, not the depth camera's 585)
     intr = seq.intrinsics if getattr(predictor, "needs_depth", False) else seq.color_intrinsics()
     K = intr.K if intr is not None else None
+    K_source = seq.describe_intrinsics() if K is not None else ""
+    if K is None and getattr(predictor, "wants_intrinsics", False):
+        K, K_source = self_calibrate_keyframes(seq, infos, conf.colmap)
     log.info("geometry: %s, %d keyframes, predictor %s", scene.scene, len(infos), name)
     seconds: dict[str, float] = {}
     cpu: dict[str, float] = {}   # process CPU seconds (all threads): comparable on a shared machine
@@ -279,6 +287,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
                 res = engine.run((seq.load(i) for i in infos), total=len(infos))
             K = K_refit
             focal_check["refit_focal_px"] = float(K[0, 0])
+            K_source += "; focal length refit by the global refinement"
         rss = {"frontend": _peak_rss_mb()}
         seconds.update({f"frontend_{k}": v for k, v in res.seconds.items()})
         before = np.stack([k.world_from_cam for k in res.keyframes])
@@ -338,6 +347,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
             "weak_windows": sum(1 for w in res.windows if w.weak),
             "icp_rejected": sum(1 for w in res.windows if w.icp_status == "rejected"),
             "segments": res.segments,
+            "intrinsics": intrinsics_record(K, K_source, fused, predictor),
             **({"focal_check": focal_check} if focal_check else {}),
             **({"global_refinement": res.refinement} if res.refinement else {}),
             "map_points": fused.map_points, "mesh_vertices": fused.mesh_vertices,
@@ -357,6 +367,62 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
     log.info("geometry: %d keyframes, %.2f keyframes/s%s", n_kf, metrics["keyframes_per_s"],
              f", ATE {metrics['ate_rmse_m'] * 100:.2f} cm" if "ate_rmse_m" in metrics else "")
     return out
+
+
+def self_calibrate_keyframes(seq, infos, colmap_conf) -> tuple[np.ndarray | None, str]:
+    """Intrinsics of an uncalibrated sequence for an up-to-scale predictor: pycolmap self-calibration
+    (:func:`gasmap.geometry.colmap.self_calibrate`) on the first ``colmap.self_calibration_images``
+    keyframes (video frames are written to a scratch folder first).  ``(None, "")`` where it fails or
+    the images differ in size: the predictor then estimates them on its first window, from 3 views
+    (the 17 TUM fr3 keyframes of ../shared/data: 530.6 px here, 704 px from mono_mvs's first window;
+    true 535.4/539.2)."""
+    import tempfile
+
+    import cv2
+
+    from gasmap.errors import DependencyError
+    from gasmap.geometry import colmap
+
+    first = list(infos[: colmap_conf.self_calibration_images])
+    with tempfile.TemporaryDirectory(prefix="gasmap_calib_") as tmp:
+        paths, sizes = [], set()
+        for info in first:
+            if info.color_path is not None:
+                paths.append(info.color_path)
+                continue
+            frame = seq.load(info)
+            path = Path(tmp) / f"{len(paths):06d}.png"
+            cv2.imwrite(str(path), frame.color[:, :, ::-1])
+            paths.append(path)
+        for p in paths:
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            sizes.add(None if img is None else img.shape[:2])
+        if len(sizes) != 1 or None in sizes:
+            log.warning("geometry: no intrinsics, and the first %d keyframes differ in size (%s): the predictor "
+                        "estimates them", len(paths), sorted(str(s) for s in sizes))
+            return None, ""
+        try:
+            K = colmap.self_calibrate(paths, Path(tmp) / "sfm", colmap_conf)
+        except (InputError, DependencyError) as exc:
+            log.warning("geometry: no intrinsics, and self-calibration on the first keyframes failed (%s): "
+                        "the predictor estimates them", exc)
+            return None, ""
+    return np.asarray(K, np.float64), f"self-calibrated by pycolmap on the first {len(paths)} keyframes"
+
+
+def intrinsics_record(K, source: str, fused, predictor) -> dict:
+    """metrics.json's ``intrinsics``: the pinhole camera the map was built with and where it came from
+    (the dataset, the scene sheet, pycolmap's self-calibration, or the predictor's own estimate, the
+    median over the keyframes)."""
+    if K is None:
+        Ks = [np.asarray(k) for k in fused.keyframe_K]
+        if not Ks:
+            return {"source": "none"}
+        K = np.median(np.stack(Ks), axis=0)
+        source = f"estimated by the {predictor.name} predictor"
+    W, H = fused.image_size
+    return {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
+            "width": int(W), "height": int(H), "source": source}
 
 
 def _write_colmap(folder: Path, seq, infos, keyframes, cam_from_world, fused, K) -> str:

@@ -410,6 +410,11 @@ def run(spec: SceneSpec, results: str | Path, out: str | Path, conf: ReportConfi
                 else:
                     na[name][k] = na[name].get(k) if name != "colmap" and na[name].get(k) else reason
 
+    intr = (methods["gasmap"].metrics or {}).get("intrinsics") or {}
+    if "fx" in intr:   # where the camera came from: a self-calibrated one is an estimate, not a given
+        notes.append(f"Camera: fx {intr['fx']:.1f}, fy {intr['fy']:.1f}, cx {intr['cx']:.1f}, cy {intr['cy']:.1f} px "
+                     f"({intr['width']}×{intr['height']}), {intr['source']}.")
+
     # --- semantics / floorplan ---------------------------------------------------------------
     sem, sem_reason = _try_json(results / "semantics" / "metrics.json")
     objs, objs_reason = _try_json(results / "semantics" / "objects.json")

@@ -42,6 +42,10 @@ def test_outputs_exist_and_parse(result):
                 "recon_accuracy_m", "recon_completion_m", "recon_completion_ratio_5cm", "keyframes_per_s"):
         assert np.isfinite(m[key]), key
     assert m["recon_reference"] == "gt_depth_fused_with_gt_poses"
+    intr = m["intrinsics"]
+    assert intr.pop("source").endswith("camera-intrinsics.txt")       # where the dataset's camera came from
+    assert intr == {"fx": seq.intrinsics.fx, "fy": seq.intrinsics.fy, "cx": seq.intrinsics.cx,
+                    "cy": seq.intrinsics.cy, "width": 640, "height": 480}
     assert m["recon_accuracy_m"] < 0.05 and m["recon_completion_ratio_5cm"] > 0.7
     ts, world_from_cam = read_tum(out / "trajectory.tum")
     with np.load(out / "cam_from_world.npz") as z:

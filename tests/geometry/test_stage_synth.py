@@ -52,4 +52,6 @@ def test_mono_with_a_wrong_focal_length_refits_it(tmp_path):
     fc = m["focal_check"]
     assert fc["focal_in_use_px"] == pytest.approx(1.04 * K.fx)
     assert fc["refit_focal_px"] == pytest.approx(K.fx, rel=0.005)
+    assert m["intrinsics"]["fx"] == fc["refit_focal_px"]
+    assert m["intrinsics"]["source"].endswith("; focal length refit by the global refinement")
     assert m["segments"] == 1 and np.isfinite(m["ate_sim3_rmse_m"]) and m["ate_sim3_rmse_m"] < 0.02

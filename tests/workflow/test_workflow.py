@@ -53,6 +53,23 @@ def test_dry_run_plans_every_stage(tmp_path):
     assert out.count("rule synth:") == 2 and out.count("rule summary:") == 1
 
 
+def test_the_baseline_of_an_uncalibrated_image_folder_waits_for_the_geometry_stages_camera(tmp_path):
+    images = tmp_path / "imgs"
+    images.mkdir()
+    for i in range(3):
+        (images / f"{i:03d}.png").write_bytes(b"")
+    cfg = write_config(tmp_path, [f"plain\t{images}\t\tmono\t",
+                                  f"calibrated\t{images}\timages\tmono\t500,500,320,240,640,480"])
+    proc = snakemake(["--configfile", str(cfg), "-n", "-p"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    baseline = [line for line in (proc.stdout + proc.stderr).splitlines() if "python -m gasmap.baselines" in line]
+    assert len(baseline) == 2
+    plain = next(line for line in baseline if '"scene": "plain"' in line)
+    calibrated = next(line for line in baseline if '"scene": "calibrated"' in line)
+    assert "--geometry" in plain and "plain/geometry/metrics.json" in plain
+    assert "--geometry" not in calibrated
+
+
 def test_unknown_config_key_stops_before_any_job(tmp_path):
     cfg = write_config(tmp_path, ["demo\tresources/synth/seed0\treplica\trgbd\t"], geometry__windw=3)
     proc = snakemake(["--configfile", str(cfg), "-n"], tmp_path)

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shlex
 from pathlib import Path
 
 import pandas as pd
@@ -10,7 +11,7 @@ from snakemake.utils import validate
 from gasmap import config as gasmap_config
 from gasmap.errors import GasmapError
 from gasmap.runner import interpreter_first
-from gasmap.scenes import SceneSpec, read_scenes
+from gasmap.scenes import SceneSpec, may_lack_intrinsics, read_scenes
 
 # Rules run `python -m gasmap.<stage>`: the interpreter that runs Snakemake (.venv/bin/snakemake -> the
 # venv's) comes first on the jobs' PATH (--use-conda jobs put their environment in front of it).
@@ -62,6 +63,13 @@ def scene_input(wildcards):
 def geometry_gpu():
     """GPU rules: the geometry stage with the VGGT predictor."""
     return 1 if SECTION_CONF["geometry"].predictor == "vggt" else 0
+
+
+def baseline_intrinsics_input(wildcards):
+    """The geometry stage's metrics (its camera) for a scene that may have no intrinsics of its own."""
+    if may_lack_intrinsics(SCENE_SPECS[wildcards.scene]):
+        return {"geometry": f"{RESULTS}/{wildcards.scene}/geometry/metrics.json"}
+    return {}
 
 
 def report_inputs(wildcards):

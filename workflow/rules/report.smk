@@ -1,7 +1,9 @@
 rule baseline:
-    """ORB-style sparse baseline on the same keyframes."""
+    """ORB-style sparse baseline on the same keyframes (with the geometry stage's camera where the
+    sequence has no intrinsics)."""
     input:
         scene_input,
+        unpack(baseline_intrinsics_input),
         frames=f"{RESULTS}/{{scene}}/frames.csv",
     output:
         trajectory=f"{RESULTS}/{{scene}}/baseline/trajectory.tum",
@@ -12,6 +14,9 @@ rule baseline:
         scene=scene_json,
         conf=section_json("baseline"),
         out=lambda wildcards, output: os.path.dirname(output.metrics),
+        geometry=lambda wildcards, input: (
+            f"--geometry {shlex.quote(input.geometry)}" if "geometry" in input.keys() else ""
+        ),
     threads: 1
     resources:
         mem_mb=4000,
@@ -20,7 +25,7 @@ rule baseline:
         "../../envs/gasmap.yaml"
     shell:
         "python -m gasmap.baselines --scene {params.scene:q} --frames {input.frames:q} "
-        "--conf {params.conf:q} -o {params.out:q} > {log:q} 2>&1"
+        "--conf {params.conf:q} {params.geometry} -o {params.out:q} > {log:q} 2>&1"
 
 
 rule report:
