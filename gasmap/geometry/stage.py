@@ -237,11 +237,12 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
     intr = seq.intrinsics if getattr(predictor, "needs_depth", False) else seq.color_intrinsics()
     K = intr.K if intr is not None else None
     K_source = seq.describe_intrinsics() if K is not None else ""
-    if K is None and getattr(predictor, "wants_intrinsics", False):
-        K, K_source = self_calibrate_keyframes(seq, infos, conf.colmap)
-    log.info("geometry: %s, %d keyframes, predictor %s", scene.scene, len(infos), name)
     seconds: dict[str, float] = {}
     cpu: dict[str, float] = {}   # process CPU seconds (all threads): comparable on a shared machine
+    if K is None and getattr(predictor, "wants_intrinsics", False):
+        with timed("self_calibration", seconds, cpu):
+            K, K_source = self_calibrate_keyframes(seq, infos, conf.colmap)
+    log.info("geometry: %s, %d keyframes, predictor %s", scene.scene, len(infos), name)
 
     with staged_dir(out) as tmp:
         work = tmp / "_work"

@@ -99,3 +99,23 @@ def test_the_baseline_takes_the_geometry_stages_camera_where_the_sequence_has_no
     assert m["intrinsics_source"] == "geometry stage: self-calibrated by pycolmap"
     assert m["intrinsics"]["fx"] == pytest.approx(265.3)      # scaled from 1280×960 to the 640×480 frames
     assert m["num_keyframes"] == 6
+
+
+def test_the_geometry_stage_maps_an_uncalibrated_folder_with_the_self_calibrated_camera(tum_rgb, tmp_path):
+    from gasmap.geometry.config import GeometryConfig
+    from gasmap.geometry.stage import run
+    from gasmap.io import list_keyframes, read_json, read_keyframe
+    from gasmap.subsample import write_frames_csv
+
+    spec = SceneSpec("tum", str(tum_rgb), "images", "mono")
+    seq = spec.open()
+    frames = write_frames_csv(tmp_path / "frames.csv", seq.infos[:12])
+    out = run(spec, frames, tmp_path / "geometry", GeometryConfig(loop_closure=False))
+    m = read_json(out / "metrics.json")
+    intr = m["intrinsics"]
+    assert intr["source"] == "self-calibrated by pycolmap on the first 12 keyframes"
+    assert abs(intr["fx"] - TUM_FX) / TUM_FX < 0.03 and (intr["width"], intr["height"]) == (640, 480)
+    assert m["seconds"]["self_calibration"] > 0
+    kf = read_keyframe(list_keyframes(out / "keyframes")[0])
+    assert kf.K[0, 0] == pytest.approx(intr["fx"])       # the map was built with that camera
+    assert m["keyframes"] >= 10 and m["segments"] == 1
