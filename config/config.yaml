@@ -110,6 +110,7 @@ geometry:
     global_ba_max_reproj_px: 4.0  # tracks whose chained-pose triangulation reprojects worse than this (px) are left out of the global BA
     focal_check_keyframes: 20  # segments of at least this many keyframes also estimate the focal length in the global BA (one extra pass on the tracks seen 3+ times, focal free; synthetic 30 keyframes: within 0.07 % of the truth from the right K, 0.35 % from an 11 % wrong one); 0 = off. Shorter segments constrain it poorly (SUN3D, 5-10 keyframes: 542-580 px around the given 570)
     refit_focal_rel: 0.015  # when the focal estimate differs from the focal length in use by more than this fraction, the geometry stage runs the sequence once more with it (monocular geometry is very sensitive to it: synthetic 30 keyframes, 0.35 cm Sim(3) ATE with the right focal, 5.4 cm 3 % off, 37 cm 11 % off); 0 = only report it
+    refit_focal_rel_self_calibrated: 0.005  # refit_focal_rel where the focal length in use is pycolmap's self-calibration on the first keyframes (an estimate, not a calibration): synthetic handheld seed 5 as an uncalibrated folder, 452.2 px self-calibrated, 457.0 estimated, 457.0 true: 3.76 cm Sim(3) ATE without the refit
   rgbd:
     odometry_scale: 0.5  # run odometry on images resized by this factor (0.5: 640x480 -> 320x240; as accurate, ~6x faster)
     iterations: [10, 5, 3]  # Gauss-Newton iterations per pyramid level, coarse to fine (the level count is its length)

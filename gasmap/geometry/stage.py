@@ -239,9 +239,12 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
     K_source = seq.describe_intrinsics() if K is not None else ""
     seconds: dict[str, float] = {}
     cpu: dict[str, float] = {}   # process CPU seconds (all threads): comparable on a shared machine
+    refit_rel = conf.mono.refit_focal_rel
     if K is None and getattr(predictor, "wants_intrinsics", False):
         with timed("self_calibration", seconds, cpu):
             K, K_source = self_calibrate_keyframes(seq, infos, conf.colmap)
+        if K is not None and conf.mono.refit_focal_rel > 0:   # an estimate: trust the global BA's sooner
+            refit_rel = conf.mono.refit_focal_rel_self_calibrated
     log.info("geometry: %s, %d keyframes, predictor %s", scene.scene, len(infos), name)
 
     with staged_dir(out) as tmp:
@@ -273,7 +276,7 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
         # up-to-scale predictors estimate the focal length in their global refinement (mono_mvs on long
         # enough segments); one far from K's means K is off (e.g. nominal defaults): run again with it
         focal_check = res.focal_check()
-        K_refit = res.refit_K(K, conf.mono.refit_focal_rel) if (worker is None and not res.metric) else None
+        K_refit = res.refit_K(K, refit_rel) if (worker is None and not res.metric) else None
         if K_refit is not None:
             log.warning("geometry: the global refinement puts the focal length at %.1f px, not %.1f (%+.1f %%); "
                         "running the sequence again with it (pass calibrated intrinsics to avoid this)",

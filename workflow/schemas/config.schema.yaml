@@ -462,6 +462,12 @@ properties:
               once more with it (monocular geometry is very sensitive to it: synthetic
               30 keyframes, 0.35 cm Sim(3) ATE with the right focal, 5.4 cm 3 % off,
               37 cm 11 % off); 0 = only report it'
+          refit_focal_rel_self_calibrated:
+            type: number
+            description: 'refit_focal_rel where the focal length in use is pycolmap''s
+              self-calibration on the first keyframes (an estimate, not a calibration):
+              synthetic handheld seed 5 as an uncalibrated folder, 452.2 px self-calibrated,
+              457.0 estimated, 457.0 true: 3.76 cm Sim(3) ATE without the refit'
         description: 'The monocular CPU predictor mono_mvs: features + relative pose
           + window BA + plane-sweep stereo.'
       rgbd:
