@@ -541,12 +541,16 @@ def self_calibrate(image_paths: Sequence[str | Path], workdir: str | Path | None
     images or gives a non-square pixel aspect (fx/fy outside 0.9..1.1): a focal length the images do
     not constrain is refused rather than returned.  Measured: 17 TUM fr3 frames give f = 530.6 px
     (true 535.4/539.2); 10 SUN3D frames 542 px (true 570.3); 3 TUM frames 970 px (hence the minimum).
+    It runs on one thread whatever ``conf.num_threads`` says, so the same images give the same camera:
+    with all threads pycolmap's mapper gave 524-569 px run to run on the same 17 SUN3D fragment-1
+    keyframes (526.0 px three times on one thread, 6 -> 8 s).
     """
+    import dataclasses
     import tempfile
 
     from gasmap.geometry.config import ColmapConfig
 
-    conf = conf or ColmapConfig()
+    conf = dataclasses.replace(conf or ColmapConfig(), num_threads=1)
     if camera_model not in ("SIMPLE_RADIAL", "PINHOLE"):
         raise InputError(f"self_calibrate: camera_model must be SIMPLE_RADIAL or PINHOLE, got {camera_model!r}")
     paths = [Path(p) for p in image_paths][: conf.self_calibration_images]

@@ -119,3 +119,11 @@ def test_the_geometry_stage_maps_an_uncalibrated_folder_with_the_self_calibrated
     kf = read_keyframe(list_keyframes(out / "keyframes")[0])
     assert kf.K[0, 0] == pytest.approx(intr["fx"])       # the map was built with that camera
     assert m["keyframes"] >= 10 and m["segments"] == 1
+
+
+def test_self_calibration_gives_the_same_camera_every_run(tum_rgb):
+    """pycolmap's multi-threaded mapper does not: 524-569 px on the same SUN3D keyframes."""
+    from gasmap.geometry import colmap
+    paths = sorted(tum_rgb.glob("*.png"))[::2]
+    first = colmap.self_calibrate(paths, conf=ColmapConfig(num_threads=-1))
+    assert np.array_equal(colmap.self_calibrate(paths, conf=ColmapConfig(num_threads=-1)), first)
