@@ -534,7 +534,7 @@ def self_calibrate(image_paths: Sequence[str | Path], workdir: str | Path | None
 
     Runs :func:`run_sfm` without K on the first ``conf.self_calibration_images`` images with one shared
     ``camera_model`` camera (SIMPLE_RADIAL: one focal length plus radial distortion, the COLMAP default;
-    PINHOLE: fx and fy) refined by bundle adjustment; the principal point stays at the image centre
+    SIMPLE_PINHOLE: one focal length; PINHOLE: fx and fy) refined by bundle adjustment; the principal point stays at the image centre
     (refining it from a short sequence is ill-conditioned).  Returns the pinhole part of the camera;
     a SIMPLE_RADIAL distortion term is logged but not returned (the rest of gasmap is pinhole).
     Raises :class:`InputError` when SfM registers fewer than ``conf.self_calibration_min_images``
@@ -551,8 +551,9 @@ def self_calibrate(image_paths: Sequence[str | Path], workdir: str | Path | None
     from gasmap.geometry.config import ColmapConfig
 
     conf = dataclasses.replace(conf or ColmapConfig(), num_threads=1)
-    if camera_model not in ("SIMPLE_RADIAL", "PINHOLE"):
-        raise InputError(f"self_calibrate: camera_model must be SIMPLE_RADIAL or PINHOLE, got {camera_model!r}")
+    if camera_model not in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE", "PINHOLE"):
+        raise InputError(f"self_calibrate: camera_model must be SIMPLE_RADIAL, SIMPLE_PINHOLE or PINHOLE, "
+                         f"got {camera_model!r}")
     paths = [Path(p) for p in image_paths][: conf.self_calibration_images]
     with tempfile.TemporaryDirectory(prefix="gasmap_selfcalib_") as tmp:
         result = run_sfm(paths, None, workdir if workdir is not None else tmp, conf, camera_model=camera_model)

@@ -376,10 +376,13 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
 def self_calibrate_keyframes(seq, infos, colmap_conf) -> tuple[np.ndarray | None, str]:
     """Intrinsics of an uncalibrated sequence for an up-to-scale predictor: pycolmap self-calibration
     (:func:`gasmap.geometry.colmap.self_calibrate`) on the first ``colmap.self_calibration_images``
-    keyframes (video frames are written to a scratch folder first).  ``(None, "")`` where it fails or
-    the images differ in size: the predictor then estimates them on its first window, from 3 views
-    (the 17 TUM fr3 keyframes of ../shared/data: 530.6 px here, 704 px from mono_mvs's first window;
-    true 535.4/539.2)."""
+    keyframes (video frames are written to a scratch folder first), one SIMPLE_PINHOLE camera: the
+    pinhole model gasmap uses.  COLMAP's default SIMPLE_RADIAL lets its distortion term absorb part of
+    the focal length: on the first 17-20 keyframes, SIMPLE_PINHOLE / SIMPLE_RADIAL were off by -0.5 /
+    -7.8 % (SUN3D fragment 1), -1.9 / -5.3 % (fragment 2), -1.0 / -0.9 % (TUM fr3, of fx), -0.0 / -1.0 %
+    and -0.3 / -0.4 % (synthetic handheld seeds 5, 7).  ``(None, "")`` where it fails or the images
+    differ in size: the predictor then estimates them on its first window, from 3 views (704 px on TUM
+    fr3, true 535.4/539.2)."""
     import tempfile
 
     import cv2
@@ -406,7 +409,7 @@ def self_calibrate_keyframes(seq, infos, colmap_conf) -> tuple[np.ndarray | None
                         "estimates them", len(paths), sorted(str(s) for s in sizes))
             return None, ""
         try:
-            K = colmap.self_calibrate(paths, Path(tmp) / "sfm", colmap_conf)
+            K = colmap.self_calibrate(paths, Path(tmp) / "sfm", colmap_conf, camera_model="SIMPLE_PINHOLE")
         except (InputError, DependencyError) as exc:
             log.warning("geometry: no intrinsics, and self-calibration on the first keyframes failed (%s): "
                         "the predictor estimates them", exc)

@@ -2,9 +2,9 @@
 first keyframes and reports the camera; the baseline takes that camera.
 
 Measured on the 17 TUM fr3 frames of ../shared/data as a plain image folder (true fx 535.4, fy 539.2):
-pycolmap's self-calibration on the 17 keyframes gives 530.6 px; mono_mvs's own estimate on its first
-window gave 704 px, and the trajectory then differed from the one with the true camera by 5.8 % of its
-extent (0.30 % with the self-calibrated camera).
+pycolmap's self-calibration (SIMPLE_PINHOLE) on the 17 keyframes gives 530.2 px; mono_mvs's own estimate
+on its first window gave 704 px, and the trajectory then differed from the one with the true camera by
+5.8 % of its extent (0.26 % with the self-calibrated camera).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def test_an_uncalibrated_image_folder_is_self_calibrated_on_its_keyframes(tum_rg
     seq = open_sequence(tum_rgb, "images")
     assert seq.intrinsics is None
     K, source = self_calibrate_keyframes(seq, seq.infos, CONF)
-    assert abs(K[0, 0] - TUM_FX) / TUM_FX < 0.03 and K[0, 0] == K[1, 1]    # measured 530.6 px
+    assert abs(K[0, 0] - TUM_FX) / TUM_FX < 0.03 and K[0, 0] == K[1, 1]    # measured 530.2 px
     assert "pycolmap" in source and "17 keyframes" in source
 
 

@@ -466,8 +466,9 @@ properties:
             type: number
             description: 'refit_focal_rel where the focal length in use is pycolmap''s
               self-calibration on the first keyframes (an estimate, not a calibration):
-              synthetic handheld seed 5 as an uncalibrated folder, 452.2 px self-calibrated,
-              457.0 estimated, 457.0 true: 3.76 cm Sim(3) ATE without the refit'
+              synthetic handheld seed 5 as an uncalibrated folder, a SIMPLE_RADIAL
+              self-calibration of 452.2 px, 457.0 estimated, 457.0 true: 3.76 cm Sim(3)
+              ATE without the refit, 1.30 cm with it'
         description: 'The monocular CPU predictor mono_mvs: features + relative pose
           + window BA + plane-sweep stereo.'
       rgbd:
