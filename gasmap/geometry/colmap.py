@@ -534,9 +534,10 @@ def self_calibrate(image_paths: Sequence[str | Path], workdir: str | Path | None
 
     Runs :func:`run_sfm` without K on the first ``conf.self_calibration_images`` images with one shared
     ``camera_model`` camera (SIMPLE_RADIAL: one focal length plus radial distortion, the COLMAP default;
-    SIMPLE_PINHOLE: one focal length; PINHOLE: fx and fy) refined by bundle adjustment; the principal point stays at the image centre
-    (refining it from a short sequence is ill-conditioned).  Returns the pinhole part of the camera;
-    a SIMPLE_RADIAL distortion term is logged but not returned (the rest of gasmap is pinhole).
+    SIMPLE_PINHOLE: one focal length; PINHOLE: fx and fy) refined by bundle adjustment; the principal
+    point stays at the image centre (refining it from a short sequence is ill-conditioned).  Returns the
+    pinhole part of the camera; a SIMPLE_RADIAL distortion term is logged but not returned (the rest of
+    gasmap is pinhole).
     Raises :class:`InputError` when SfM registers fewer than ``conf.self_calibration_min_images``
     images or gives a non-square pixel aspect (fx/fy outside 0.9..1.1): a focal length the images do
     not constrain is refused rather than returned.  Measured: 17 TUM fr3 frames give f = 530.6 px

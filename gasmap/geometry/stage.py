@@ -376,9 +376,10 @@ def run(scene: SceneSpec, frames_csv: str | Path, out: str | Path, conf) -> Path
 def self_calibrate_keyframes(seq, infos, colmap_conf) -> tuple[np.ndarray | None, str]:
     """Intrinsics of an uncalibrated sequence for an up-to-scale predictor: pycolmap self-calibration
     (:func:`gasmap.geometry.colmap.self_calibrate`) on the first ``colmap.self_calibration_images``
-    keyframes (video frames are written to a scratch folder first), one SIMPLE_PINHOLE camera: the
-    pinhole model gasmap uses.  COLMAP's default SIMPLE_RADIAL lets its distortion term absorb part of
-    the focal length: on the first 17-20 keyframes, SIMPLE_PINHOLE / SIMPLE_RADIAL were off by -0.5 /
+    keyframes, one SIMPLE_PINHOLE camera: the pinhole model gasmap uses.  pycolmap gets the keyframes as
+    the adapter decodes them (video frames, EXIF orientation applied), written to a scratch folder.
+    COLMAP's default SIMPLE_RADIAL lets its distortion term absorb part of the focal length: on the
+    first 17-20 keyframes, SIMPLE_PINHOLE / SIMPLE_RADIAL were off by -0.5 /
     -7.8 % (SUN3D fragment 1), -1.9 / -5.3 % (fragment 2), -1.0 / -0.9 % (TUM fr3, of fx), -0.0 / -1.0 %
     and -0.3 / -0.4 % (synthetic handheld seeds 5, 7).  ``(None, "")`` where it fails or the images
     differ in size: the predictor then estimates them on its first window, from 3 views (704 px on TUM
@@ -390,21 +391,14 @@ def self_calibrate_keyframes(seq, infos, colmap_conf) -> tuple[np.ndarray | None
     from gasmap.errors import DependencyError
     from gasmap.geometry import colmap
 
-    first = list(infos[: colmap_conf.self_calibration_images])
     with tempfile.TemporaryDirectory(prefix="gasmap_calib_") as tmp:
         paths, sizes = [], set()
-        for info in first:
-            if info.color_path is not None:
-                paths.append(info.color_path)
-                continue
-            frame = seq.load(info)
-            path = Path(tmp) / f"{len(paths):06d}.png"
-            cv2.imwrite(str(path), frame.color[:, :, ::-1])
-            paths.append(path)
-        for p in paths:
-            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-            sizes.add(None if img is None else img.shape[:2])
-        if len(sizes) != 1 or None in sizes:
+        for info in infos[: colmap_conf.self_calibration_images]:
+            color = seq.load(info).color
+            sizes.add(color.shape[:2])
+            paths.append(Path(tmp) / f"{len(paths):06d}.png")
+            cv2.imwrite(str(paths[-1]), color[:, :, ::-1])
+        if len(sizes) != 1:
             log.warning("geometry: no intrinsics, and the first %d keyframes differ in size (%s): the predictor "
                         "estimates them", len(paths), sorted(str(s) for s in sizes))
             return None, ""
