@@ -399,6 +399,14 @@ class GeometryConfig:
     scale_max_rel_mad: float = field(default=0.15, metadata={
         "help": "non-metric predictors: a depth-ratio scale whose per-pixel ratios spread more than this (relative "
                 "MAD) is unreliable (the shared depth maps overlap only where one of them is wrong)"})
+    scale_min_overlap: float = field(default=0.1, metadata={
+        "help": "non-metric predictors: a depth-ratio scale needs the pixels valid in both the stored and the "
+                "predicted depth of the shared frames to make at least this fraction of the smaller of their valid "
+                "areas.  Depth maps valid on different parts of the frame meet only at the edges, where either may "
+                "be wrong: handheld synthetic seed 7 (RANSAC order 4), a re-localisation 140->150 shared 2 % and "
+                "took a scale 70 % too small with a relative MAD of 0.11, Sim(3) ATE 38 cm; 327 other window scales "
+                "(SUN3D fragments at strides 3, 5 and 8; handheld seeds 5 and 7 in five RANSAC orders) shared "
+                "32-96 %, their depth ratios within 12 % of the ground truth's"})
     scale_motion_prior: bool = field(default=True, metadata={
         "help": "non-metric predictors: a 2-frame (re-localisation) window whose scale the shared depth cannot fix "
                 "takes the segment's speed (per frame; the median of its last three steps) instead of failing"})

@@ -30,7 +30,10 @@ What we do (and where we differ)
   windows have only the depth ratio, which is refused when the per-pixel ratios spread wider than
   ``scale_max_rel_mad`` (measured on the synthetic scene: a re-localisation whose two depth maps overlapped
   on 3% of the pixels, only at the edge of one's valid part, gave a ratio 4.4x off with a relative MAD of
-  0.29, where good windows stay under 0.06); such a window then takes the **motion prior**
+  0.29, where good windows stay under 0.06), or when fewer than ``scale_min_overlap`` of the smaller of the
+  two valid depth areas is valid in both (handheld seed 7: a re-localisation sharing 2 % of it took a scale
+  70 % off with a relative MAD of only 0.11; good windows shared 32-96 %); such a window then takes the
+  **motion prior**
   (``scale_motion_prior``: the new step as long per frame as the shared keyframe's previous step,
   ``scale_method = motion_prior``).  ``S(E)`` scales ``E``'s translation, the depth is multiplied by ``s``.
   We use Sim(3) because our predictors return calibrated-camera geometry (known or self-calibrated K), where
@@ -165,7 +168,8 @@ def estimate_scale(ref_depths: list[np.ndarray], pred_depths: list[np.ndarray],
                    ref_poses: list[np.ndarray] | None = None, pred_cam_from_first: list[np.ndarray] | None = None,
                    min_pixels: int = 500, pred_confs: list[np.ndarray] | None = None, conf_percentile: float = 0.0,
                    source: str = "depth_ratio", min_baseline_m: float = 1e-6,
-                   max_disagreement: float = float("inf"), max_rel_mad: float = float("inf")) -> tuple[float, dict]:
+                   max_disagreement: float = float("inf"), max_rel_mad: float = float("inf"),
+                   min_overlap: float = 0.0) -> tuple[float, dict]:
     """Scale ``s`` that maps a window's up-to-scale prediction onto the world: ``depth_world ≈ s · depth_pred``.
 
     ``ref_depths``: stored (world-scale, already confidence-filtered) depth of the shared frames;
@@ -174,7 +178,10 @@ def estimate_scale(ref_depths: list[np.ndarray], pred_depths: list[np.ndarray],
 
     * depth ratio: the median of the per-pixel ratios over pixels valid (and confident) in both, with its
       relative MAD; needs ``min_pixels`` pixels and a relative MAD of at most ``max_rel_mad`` (a wide spread
-      means the two depth maps overlap only where one of them is wrong, e.g. at the edge of its valid part).
+      means the two depth maps overlap only where one of them is wrong, e.g. at the edge of its valid part),
+      and pixels valid in both making at least ``min_overlap`` of the smaller of the two valid areas
+      (``scale_overlap``: two depth maps valid on different parts of the frame meet only at the edges,
+      where either may be wrong, and their ratios can agree with each other there).
     * translation ratio: the median ratio of relative translations between pairs of shared frames
       (``ref_poses``: world_from_cam; ``pred_cam_from_first``) whose world baseline is ``>= min_baseline_m``.
 
@@ -183,22 +190,26 @@ def estimate_scale(ref_depths: list[np.ndarray], pred_depths: list[np.ndarray],
     a relative disagreement above ``max_disagreement`` raises PredictorFailure — an inconsistent window).
     Raises PredictorFailure when neither estimate exists.
     """
-    ratios = []
+    ratios, shared, smaller = [], 0, 0
     for k, (ref, pred) in enumerate(zip(ref_depths, pred_depths)):
-        ok = (ref > 0) & (pred > 0) & np.isfinite(ref) & np.isfinite(pred)
+        ok_ref, ok_pred = (ref > 0) & np.isfinite(ref), (pred > 0) & np.isfinite(pred)
+        ok = ok_ref & ok_pred
+        shared += int(ok.sum())
+        smaller += int(min(ok_ref.sum(), ok_pred.sum()))
         if pred_confs is not None and conf_percentile > 0 and ok.any():
             ok &= pred_confs[k] >= np.percentile(pred_confs[k][ok], conf_percentile)
         if ok.any():
             ratios.append((ref[ok] / pred[ok]).astype(np.float64))
     r = np.concatenate(ratios) if ratios else np.zeros(0)
     info: dict = {"scale_pixels": int(len(r)), "scale_rel_mad": float("nan"),
+                  "scale_overlap": shared / smaller if smaller else 0.0,
                   "scale_depth": float("nan"), "scale_translation": float("nan")}
     s_d = None
     if len(r) >= min_pixels:
         s_d = float(np.median(r))
         info["scale_depth"] = s_d
         info["scale_rel_mad"] = float(np.median(np.abs(r - s_d))) / max(s_d, 1e-12)
-        if info["scale_rel_mad"] > max_rel_mad:
+        if info["scale_rel_mad"] > max_rel_mad or info["scale_overlap"] < min_overlap:
             s_d = None
     s_t = None
     if ref_poses is not None and pred_cam_from_first is not None and len(ref_poses) >= 2:
@@ -209,8 +220,9 @@ def estimate_scale(ref_depths: list[np.ndarray], pred_depths: list[np.ndarray],
     if s_d is None and s_t is None:
         raise PredictorFailure(f"cannot estimate the window scale: {len(r)} shared depth pixels "
                                f"(geometry.scale_min_pixels = {min_pixels}), relative MAD of their ratios "
-                               f"{info['scale_rel_mad']:.3g} (geometry.scale_max_rel_mad = {max_rel_mad}) "
-                               f"and no usable shared baseline")
+                               f"{info['scale_rel_mad']:.3g} (geometry.scale_max_rel_mad = {max_rel_mad}), "
+                               f"{info['scale_overlap']:.0%} of the smaller valid depth area shared "
+                               f"(geometry.scale_min_overlap = {min_overlap:.0%}) and no usable shared baseline")
     if source == "auto" and s_d is not None and s_t is not None:
         dis = abs(s_t / s_d - 1.0)
         info["scale_disagreement"] = dis
@@ -346,6 +358,7 @@ class WindowRecord:
     scale_depth: float = float("nan")          # non-metric: shared depth ratio (world / predicted)
     scale_translation: float = float("nan")    # non-metric: shared relative-translation ratio
     scale_rel_mad: float = float("nan")        # relative MAD of the per-pixel depth ratios
+    scale_overlap: float = float("nan")        # shared valid depth / the smaller valid area (scale_min_overlap)
     shared_rot_err_deg: float = float("nan")   # non-metric: predicted vs stored rotation between shared frames
     failure: str = ""
     weak: str = ""                  # why the predictor found the new frame weakly tied (see bridge_weak)
@@ -507,18 +520,20 @@ class TripletEngine:
                                               source=self.conf.scale_source,
                                               min_baseline_m=self.conf.scale_min_baseline_m,
                                               max_disagreement=self.conf.scale_max_disagreement,
-                                              max_rel_mad=self.conf.scale_max_rel_mad)
+                                              max_rel_mad=self.conf.scale_max_rel_mad,
+                                              min_overlap=self.conf.scale_min_overlap)
                 except PredictorFailure as exc:
                     prior = self._motion_prior_scale(frames, known, pred) if m == 1 else None
                     if prior is None:
                         raise
                     s, sinfo = prior, {"scale_method": "motion_prior", "scale_depth": float("nan"),
-                                       "scale_translation": float("nan"), "scale_rel_mad": float("nan")}
+                                       "scale_translation": float("nan"), "scale_rel_mad": float("nan"),
+                                       "scale_overlap": float("nan")}
                     rec.failure = (rec.failure + "; " if rec.failure else "") + f"scale from the motion prior ({exc})"
                 if not (np.isfinite(s) and s > 0):
                     raise PredictorFailure(f"invalid window scale {s}")
                 rec.scale_depth, rec.scale_translation = sinfo["scale_depth"], sinfo["scale_translation"]
-                rec.scale_rel_mad = sinfo["scale_rel_mad"]
+                rec.scale_rel_mad, rec.scale_overlap = sinfo["scale_rel_mad"], sinfo["scale_overlap"]
                 if m >= 2:   # the window must reproduce the stored relative rotation of the shared frames
                     worst = known_rotation_error_deg(self._known_poses(known), pred.cam_from_first)
                     rec.shared_rot_err_deg = worst
@@ -852,9 +867,12 @@ class TripletEngine:
                 rec.predict_s += sub.predict_s
                 continue
             rec.frames = sub.frames
+            if sub.failure:     # e.g. why the scale came from the motion prior
+                rec.failure += f"; relocalised vs {lv.frame.frame_id}: {sub.failure}"
             rec.scale, rec.scale_method = sub.scale, sub.scale_method
             rec.scale_depth, rec.scale_translation = sub.scale_depth, sub.scale_translation
             rec.scale_rel_mad, rec.shared_rot_err_deg = sub.scale_rel_mad, sub.shared_rot_err_deg
+            rec.scale_overlap = sub.scale_overlap
             rec.icp_status, rec.icp_fitness, rec.icp_rmse_m = sub.icp_status, sub.icp_fitness, sub.icp_rmse_m
             rec.icp_correction_m, rec.icp_reason = sub.icp_correction_m, sub.icp_reason
             rec.predict_s += sub.predict_s

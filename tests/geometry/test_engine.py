@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -578,6 +580,48 @@ def test_engine_scales_an_unobservable_relocalisation_by_the_motion_prior(tmp_pa
     res = TripletEngine(NoisyRelocFake(truth, K, fail_frames={4}), conf, tmp_path / "b", K).run(frames)
     w4 = next(w for w in res.windows if w.new_frame == 4)
     assert w4.status == "dropped" and "scale_max_rel_mad" in w4.failure
+
+
+class EdgeRelocFake(FakeMonoPredictor):
+    """The new frame of a 3-frame window has depth on the left 35 % of the image only; a 2-frame window has
+    its shared frame's depth on columns 32-70 %, and a third of the true depth where the two meet (32-35 %):
+    they share an edge strip where the new depth is wrong, and agree with each other there."""
+
+    def predict(self, frames, K):
+        out = super().predict(frames, K)
+        W = out.depth_m.shape[2]
+        if len(frames) == 3:
+            out.depth_m[-1][:, int(0.35 * W):] = 0
+        else:
+            d = out.depth_m[0]
+            d[:, :int(0.32 * W)] = 0
+            d[:, int(0.70 * W):] = 0
+            d[:, int(0.32 * W):int(0.35 * W)] /= 3
+        return out
+
+
+def test_a_relocalisation_whose_depth_meets_the_stored_depth_only_at_an_edge_takes_the_motion_prior(tmp_path):
+    """Handheld synthetic seed 7 in RANSAC order 4: the re-localisation 140->150 shared 2 % of the smaller
+    valid depth area with the stored depth of 140, and its depth ratio (relative MAD 0.11) made the rest of
+    the trajectory 70 % too small.  Here the shared strip is 9 % of it and the ratios there agree exactly."""
+    frames, truth, K = _frames(8, W=200, H=150)       # constant steps: the motion prior is exact
+    conf = GeometryConfig(conf_percentile=0.0, icp=False)
+    gt_rel = np.stack([invert(truth[0]) @ T for T in truth])
+
+    def run(folder, **kw):
+        res = TripletEngine(EdgeRelocFake(truth, K, fail_frames={4}), dataclasses.replace(conf, **kw),
+                            tmp_path / folder, K).run(frames)
+        w4 = next(w for w in res.windows if w.new_frame == 4)
+        est = np.stack([k.world_from_cam for k in res.keyframes])
+        s0 = np.linalg.norm(est[1][:3, 3]) / np.linalg.norm(gt_rel[1][:3, 3])
+        return w4, np.abs(est[:, :3, 3] - s0 * gt_rel[:, :3, 3]).max() / np.linalg.norm(s0 * gt_rel[1][:3, 3])
+
+    w4, err = run("a")
+    assert w4.status == "relocalised" and w4.scale_method == "motion_prior"
+    assert "scale_min_overlap" in w4.failure and err < 1e-4
+    w4, err = run("b", scale_min_overlap=0.0)          # the depth ratio of the edge strip is taken
+    assert w4.scale_method == "depth_ratio" and w4.scale_rel_mad < 1e-6 and 0.05 < w4.scale_overlap < 0.1
+    assert err > 0.5                                    # the steps after frame 3 a third as long
 
 
 class ShortStepFake(NoisyRelocFake):
