@@ -302,6 +302,7 @@ class MonoMVSPredictor(Predictor):
         retried = []
         first_result = None     # a solution the known poses disagree with, if no other matcher does better
         failed_pair = None      # the consecutive pair whose too few matches failed the previous matcher
+        disagrees = False       # returning first_result: the engine will refuse the window
         for matcher in self.matchers():
             earlier = self._failed_pairs.get((matcher.name, *failed_pair)) if failed_pair else None
             if earlier is not None:
@@ -350,11 +351,15 @@ class MonoMVSPredictor(Predictor):
             if first_result is None:
                 raise PredictorFailure("; ".join(retried))
             matcher, feats, poses, points, obs, info = first_result     # the engine's own check decides
+            disagrees = True
         info["features"] = matcher.name
         own_sift = m.global_ba_keypoints > 0
         # the window's inlier matches, for the global adjustment after chaining; SIFT's not where the
-        # global BA has SIFT keypoints of its own (see refine_trajectory)
-        if m.global_ba:
+        # global BA has SIFT keypoints of its own (see refine_trajectory).  Not those of a solution that
+        # turns the known poses away (the engine refuses it): handheld seed 7 in RANSAC order 4, window
+        # 128-140-150, where both matchers did, its DISK matches went into the global BA all the same
+        # (Sim(3) ATE 6.5 -> 5.8 cm without them)
+        if m.global_ba and not disagrees:
             # spare where the global BA has its own SIFT: they only join keyframes its keypoints cannot
             spare = own_sift and matcher.name == "sift"
             for (i, j), idx in info["inlier_pairs"].items():

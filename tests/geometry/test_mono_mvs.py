@@ -484,32 +484,43 @@ def test_window_disagreeing_with_the_known_poses_is_redone_with_the_next_matcher
     keeps its own solution when it agrees with them; when it turns them more than
     geometry.shared_max_rotation_deg away (here the known pose is turned 10 degrees) it is redone with the
     retry matcher, and with no better answer from that one the first solution comes back (the engine's
-    own check then refuses it)."""
+    own check then refuses it).  Its matches stay out of the global BA's match store; the agreeing
+    window's go in."""
     fragment = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-2-rgbd-frames"
     if not fragment.is_dir():
         pytest.skip(f"{fragment} not found")
     from scipy.spatial.transform import Rotation
     frames, poses, _, K = _sun3d(fragment, [3160, 3170, 3180], size=(640, 480))
     gt = np.stack([invert(poses[k]) @ poses[0] for k in range(2)])
-    pred = _predictor()
     tried = []
-    real = pred.matchers
 
-    def matchers():
-        for mt in real():
-            tried.append(mt.name)
-            yield mt
+    def watched():
+        pred = _predictor()
+        real = pred.matchers
 
-    monkeypatch.setattr(pred, "matchers", matchers)
+        def matchers():
+            for mt in real():
+                tried.append(mt.name)
+                yield mt
+
+        monkeypatch.setattr(pred, "matchers", matchers)
+        return pred
+
+    def stored(pred):
+        return len(pred.match_store.pairs) + len(pred.match_store.spare)
+
+    pred = watched()
     out = pred.predict(frames, K, known=gt)
-    assert tried == ["sift"] and "retried" not in out.info
+    assert tried == ["sift"] and "retried" not in out.info and stored(pred) == 3
     turned = gt.copy()
     turned[1] = make_T(Rotation.from_euler("y", 10.0, degrees=True).as_matrix(), [0, 0, 0]) @ turned[1]
     tried.clear()
+    pred = watched()
     again = pred.predict(frames, K, known=turned)
     assert tried[0] == "sift" and len(tried) == 2
     assert all("deg off the engine's poses" in r for r in again.info["retried"])
     assert again.info["features"] == "sift" and np.allclose(again.cam_from_first, out.cam_from_first)
+    assert stored(pred) == 0
 
 
 def test_global_ba_matches_its_own_keypoints_instead_of_the_windows_sift(shared_data, monkeypatch):
