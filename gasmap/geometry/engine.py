@@ -449,6 +449,8 @@ class TripletEngine:
                  fetch=None):
         if conf.window < 2:
             raise InputError(f"geometry.window must be >= 2, got {conf.window}")
+        if not 0.0 <= conf.scale_min_overlap <= 1.0:
+            raise InputError(f"geometry.scale_min_overlap must be within 0..1, got {conf.scale_min_overlap}")
         self.predictor = predictor
         self.conf = conf
         self.store = Path(store)

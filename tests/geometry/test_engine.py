@@ -622,6 +622,8 @@ def test_a_relocalisation_whose_depth_meets_the_stored_depth_only_at_an_edge_tak
     w4, err = run("b", scale_min_overlap=0.0)          # the depth ratio of the edge strip is taken
     assert w4.scale_method == "depth_ratio" and w4.scale_rel_mad < 1e-6 and 0.05 < w4.scale_overlap < 0.1
     assert err > 0.5                                    # the steps after frame 3 a third as long
+    with pytest.raises(InputError, match="scale_min_overlap must be within 0..1"):
+        TripletEngine(EdgeRelocFake(truth, K), dataclasses.replace(conf, scale_min_overlap=10.0), tmp_path / "c", K)
 
 
 class ShortStepFake(NoisyRelocFake):
