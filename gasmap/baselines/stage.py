@@ -39,7 +39,7 @@ from gasmap.cli import stage_args
 from gasmap.core.camera import Intrinsics
 from gasmap.core.transforms import invert, transform_points
 from gasmap.errors import InputError
-from gasmap.io import atomic_path, staged_dir, write_json, write_ply, write_tum
+from gasmap.io import atomic_path, read_json, staged_dir, write_json, write_ply, write_tum
 from gasmap.progress import progress
 from gasmap.report.config import BaselineConfig
 from gasmap.scenes import SceneSpec
@@ -72,7 +72,6 @@ def _camera_K(frame, seq, geometry_metrics: Path | None) -> tuple[np.ndarray, st
     if intr is not None:
         source = seq.describe_intrinsics()
     elif geometry_metrics is not None:
-        from gasmap.io import read_json
         rec = read_json(geometry_metrics).get("intrinsics") or {}
         if "fx" not in rec:
             raise InputError(f"no camera intrinsics for this sequence, and the geometry stage reports none "
