@@ -347,17 +347,21 @@ class IndexedSequence(Sequence):
             others = ", ".join(f"{n} at {w}x{h} (e.g. {first_of[(w, h)].name})"
                                for (w, h), n in sizes.items() if (w, h) != main_size)
             warnings.append(f"mixed image sizes: {n_main} frames at {main_size[0]}x{main_size[1]}, {others}; "
-                            "images are not resized, intrinsics apply only to frames of their size")
+                            + self.mixed_sizes_note())
         self._sizes = sizes
         K = self.intrinsics
         if K is None:
             warnings.append("no intrinsics known (pass --intrinsics fx,fy,cx,cy,width,height or add an "
                             "intrinsics file); predictors will have to estimate them")
-        elif sizes and (K.width, K.height) not in sizes and self.output_size() is None:
+        elif sizes and (K.width, K.height) not in sizes and (K.width, K.height) != self.output_size():
             warnings.append(f"intrinsics are for {K.width}x{K.height} but no image has that size: no frame "
                             "gets intrinsics")
         warnings.extend(self.extra_checks())
         return warnings
+
+    def mixed_sizes_note(self) -> str:
+        """What :meth:`load` does with frames of several sizes (for :meth:`validate`'s warning)."""
+        return "images are not resized, intrinsics apply only to frames of their size"
 
     def expected_depth_size(self, color_w: int, color_h: int) -> tuple[int, int] | None:
         """Size the raw depth files must have given a colour size (None: any, but consistent)."""

@@ -8,12 +8,18 @@ images (in the image folder, else in ROOT):
 - ``intrinsics.json``: ``{"fx", "fy", "cx", "cy"}`` (optionally ``"width"``, ``"height"``) or ``{"K": 3×3}``.
 
 They apply to images of their size (``width``/``height`` in the JSON, else the first image's size).
-Mixed image sizes are allowed and reported by :meth:`validate`; images are never resized, and frames of
-another size get ``intrinsics = None``.
+
+Mixed image sizes are allowed and reported by :meth:`validate`.  Option ``resize`` says what happens to
+them: ``aspect`` (default) resamples every image of the aspect ratio of the folder's most common size to
+that size (a thumbnail or a downscaled export of the same camera; intrinsics of that aspect ratio are
+rescaled with it), so one camera of one size sees them all; ``none`` keeps every image's size.  Images of
+another aspect ratio (portrait among landscape) keep their size either way, and get ``intrinsics = None``
+unless the intrinsics are for their size (the geometry stage then leaves them out).
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 
 from natsort import natsorted
@@ -31,16 +37,32 @@ def list_images(folder: Path) -> list[Path]:
                       and not p.name.startswith(".")), key=lambda p: p.name)
 
 
+#: two sizes "have one aspect ratio" when their width/height ratios differ by less than this (relative):
+#: 1280x960 and 512x384 do, 1920x1080 and 1280x720 do, 640x480 and 640x360 do not
+ASPECT_TOLERANCE = 0.01
+
+
+def same_aspect(a: tuple[int, int], b: tuple[int, int]) -> bool:
+    """Whether sizes ``a`` and ``b`` (width, height) have one aspect ratio (:data:`ASPECT_TOLERANCE`)."""
+    ra, rb = a[0] / a[1], b[0] / b[1]
+    return abs(ra - rb) <= ASPECT_TOLERANCE * rb
+
+
 class ImageFolderSequence(IndexedSequence):
-    """Image folder.  Options: ``fps`` (default 30)."""
+    """Image folder.  Options: ``fps`` (default 30), ``resize`` (``aspect`` or ``none``, see the module)."""
 
     layout = "images"
     allow_mixed_sizes = True
 
-    def __init__(self, root: Path, intrinsics: Intrinsics | None = None, fps: float = 30.0):
+    def __init__(self, root: Path, intrinsics: Intrinsics | None = None, fps: float = 30.0,
+                 resize: str = "aspect"):
         super().__init__(root, intrinsics)
         if fps <= 0:
             raise InputError(f"fps must be positive, got {fps}", self.root)
+        if resize not in ("aspect", "none"):
+            raise InputError(f"resize must be 'aspect' or 'none', got {resize!r}", self.root)
+        self.resize = resize
+        self._common_size: tuple[int, int] | None = None
         if not self.root.is_dir():
             raise InputError("not a folder", self.root, fix="pass the folder that holds the images")
         folder = self.root
@@ -78,6 +100,40 @@ class ImageFolderSequence(IndexedSequence):
     def has_depth(self) -> bool:
         return False
 
+    def output_size(self) -> tuple[int, int] | None:
+        """With ``resize="aspect"``: the most common image size (ties: the first image's), from every
+        image's header, read once on first use; None with ``resize="none"``."""
+        if self.resize == "none":
+            return None
+        if self._common_size is None:
+            sizes = Counter({self._first_size: 0})      # first in the count order: wins a tie
+            for info in self.infos:
+                hdr = read_header(info.color_path)
+                sizes[(hdr.width, hdr.height)] += 1
+            self._common_size = sizes.most_common(1)[0][0]
+        return self._common_size
+
+    def _at_output_size(self, K: Intrinsics | None) -> Intrinsics | None:
+        """Intrinsics rescaled to the output size only when they have its aspect ratio: others apply
+        to images of their own size only."""
+        size = self.output_size()
+        if K is None or size is None or not same_aspect((K.width, K.height), size):
+            return K
+        return super()._at_output_size(K)
+
+    def mixed_sizes_note(self) -> str:
+        if self.resize == "none":
+            return super().mixed_sizes_note()
+        W, H = self.output_size()
+        return (f"images of the aspect ratio of {W}x{H} are resampled to it (option resize=none keeps "
+                "their sizes); images of another aspect ratio keep theirs, and intrinsics apply only to "
+                "frames of their size")
+
     def load(self, info: FrameInfo) -> Frame:
         color = read_color(info.color_path)
+        size, own = self.output_size(), (color.shape[1], color.shape[0])
+        if size is not None and own != size and same_aspect(own, size):
+            import cv2
+            shrink = own[0] > size[0]
+            color = cv2.resize(color, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
         return Frame(info=info, color=color, intrinsics=self.frame_intrinsics(color.shape[1], color.shape[0]))

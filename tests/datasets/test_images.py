@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from gasmap.core.camera import Intrinsics
 from gasmap.datasets import detect_layout, open_sequence
 from gasmap.datasets._common import read_header
 from gasmap.datasets.images import ImageFolderSequence
@@ -59,6 +60,31 @@ def test_mixed_sizes_are_reported_not_resized(tmp_path):
     assert seq[0].intrinsics is not None
 
 
+def test_images_of_one_aspect_ratio_are_resampled_to_the_most_common_size(tmp_path):
+    """A thumbnail (4x3) among 8x6 images of one camera: resampled to 8x6, and the intrinsics, given for
+    the first image's size (the thumbnail's), rescaled to it; a portrait image (6x8) keeps its size and
+    gets no intrinsics."""
+    root = tmp_path / "t"
+    write_color(root / "a1.png", color_image(1, w=4, h=3))
+    for k in (2, 3):
+        write_color(root / f"a{k}.png", color_image(k))
+    write_color(root / "a4.png", color_image(4, w=6, h=8))
+    (root / "intrinsics.txt").write_text("4 4 1.5 1\n")       # for 4x3
+    seq = ImageFolderSequence(root)
+    assert seq.output_size() == (8, 6) and seq.image_size() == (8, 6)
+    frame = seq[0]
+    assert frame.color.shape == (6, 8, 3)
+    assert frame.intrinsics == seq[1].intrinsics == Intrinsics(8, 8, 3.5, 2.5, 8, 6)   # pixel-centre aware
+    assert seq[3].color.shape == (8, 6, 3) and seq[3].intrinsics is None
+    warnings = seq.validate()
+    assert any("2 frames at 8x6" in w and "resampled to it" in w for w in warnings)
+    kept = ImageFolderSequence(root, resize="none")
+    assert kept[0].color.shape == (3, 4, 3) and kept[0].intrinsics == Intrinsics(4, 4, 1.5, 1, 4, 3)
+    assert kept[1].intrinsics is None
+    with pytest.raises(InputError, match="resize must be 'aspect' or 'none'"):
+        ImageFolderSequence(root, resize="yes")
+
+
 def test_exif_orientation_header_matches_decode(tmp_path):
     path = tmp_path / "r" / "rot.jpg"
     path.parent.mkdir()
@@ -100,7 +126,10 @@ def test_vggt_room_real(shared_data):
     warnings = seq.validate()
     assert any("mixed image sizes: 7 frames at 1280x960, 1 at 512x384 (e.g. no_overlap_1.png)" in w
                for w in warnings)
-    assert seq[0].color.shape == (384, 512, 3) and seq[1].color.shape == (960, 1280, 3)
+    # the thumbnail has the others' aspect ratio: resampled to their size, unless resize=none
+    assert seq[0].color.shape == (960, 1280, 3) and seq[1].color.shape == (960, 1280, 3)
+    assert any("resampled to it" in w for w in warnings)
+    assert open_sequence(root, resize="none")[0].color.shape == (384, 512, 3)
 
 
 @pytest.mark.parametrize("ext", ["png", "webp"])
@@ -115,7 +144,6 @@ def test_exif_orientation_png_webp(tmp_path, ext):
 
 
 def test_override_for_another_size_is_reported(tmp_path):
-    from gasmap.core.camera import Intrinsics
     root = make_folder(tmp_path / "o")
     seq = ImageFolderSequence(root, intrinsics=Intrinsics(10, 10, 5, 5, 20, 12))
     assert any("intrinsics are for 20x12 but no image has that size" in w for w in seq.validate())
