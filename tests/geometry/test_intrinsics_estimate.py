@@ -57,7 +57,8 @@ def test_video_frames_are_self_calibrated_from_their_decoded_images(tum_rgb, tmp
 
 def test_keyframes_of_different_sizes_are_left_to_the_predictor(tmp_path, caplog):
     rng = np.random.default_rng(0)
-    for i, size in enumerate([(240, 320)] * 3 + [(480, 640)] * 3):
+    # landscape and portrait (the image folder resamples only images of one aspect ratio to one size)
+    for i, size in enumerate([(240, 320)] * 3 + [(320, 240)] * 3):
         cv2.imwrite(str(tmp_path / f"{i:03d}.png"), (rng.random((*size, 3)) * 255).astype(np.uint8))
     seq = open_sequence(tmp_path, "images")
     assert self_calibrate_keyframes(seq, seq.infos, CONF) == (None, "")
