@@ -209,6 +209,52 @@ def test_match_more_pairs_finds_loops_on_features_no_window_matched():
         assert np.all(ids[a[1] // 10][idx[:, 0]] == ids[b[1] // 10][idx[:, 1]])
 
 
+def _pair_with_points_behind(n_front, n_behind, seed=8):
+    """Two views 0.3 m apart and the features of a pair whose matches all fit the epipolar geometry
+    exactly: ``n_front`` true matches and ``n_behind`` whose point lies behind both cameras (as matches
+    sliding along the epipolar lines between frames that do not overlap triangulate).  Returns
+    (world_from_cam, features a, b, which rows of a are in front)."""
+    rng = np.random.default_rng(seed)
+    wfc = np.stack([np.eye(4), make_T(Rotation.from_euler("y", 2.0, degrees=True).as_matrix(), [0.3, 0.02, 0.0])])
+    b_from_a = invert(wfc[1])
+    xa, xb = [], []
+    while len(xa) < n_front + n_behind:
+        front = len(xa) < n_front
+        uv = rng.uniform([0, 0], [640, 480])
+        X = (3.0 + 3.0 * rng.random()) * (1.0 if front else -1.0) * (np.linalg.inv(K) @ np.r_[uv, 1.0])
+        Xb = b_from_a[:3, :3] @ X + b_from_a[:3, 3]
+        ub = (K @ Xb)[:2] / Xb[2]
+        if 0 <= ub[0] < 640 and 0 <= ub[1] < 480:
+            xa.append(uv)
+            xb.append(ub)
+    n = len(xa)
+    desc = rng.normal(size=(n, 32)).astype(np.float32)
+    perm = rng.permutation(n)                    # b's keypoints in another order
+    fa = Features(np.array(xa) + rng.normal(0, 0.1, (n, 2)), desc, np.ones(n), (640, 480))
+    fb = Features(np.array(xb)[perm] + rng.normal(0, 0.1, (n, 2)), desc[perm], np.ones(n), (640, 480))
+    return wfc, fa, fb, np.arange(n) < n_front
+
+
+@pytest.mark.parametrize("n_front, n_behind", [(60, 140), (160, 40)])
+def test_match_more_pairs_refuses_a_pair_whose_matches_land_behind_the_cameras(n_front, n_behind):
+    """Guided matching only finds matches on the chain's epipolar lines, so the essential matrix cannot
+    tell a wrong pair (frames that do not overlap; handheld synthetic seed 7: 41-60 such matches per
+    pair, all hundreds of pixels off) from a right one.  Their triangulation under the chain can: a pair
+    mostly behind the cameras is refused; a pair mostly in front is kept whole."""
+    wfc, fa, fb, front = _pair_with_points_behind(n_front, n_behind)
+    store = MatchStore()
+    store.keep_features(("s", 0), fa)
+    store.keep_features(("s", 10), fb)
+    stats = match_more_pairs(K, wfc, [0, 10], store, max_gap=1, loop_pairs=0, min_inliers=20)
+    assert stats["pairs_tried"] == 1
+    if n_front < n_behind:
+        assert stats["rejected_behind"] == 1 and stats["pairs_added"] == 0 and not store.pairs
+        return
+    assert stats["pairs_added"] == 1 and stats["rejected_behind"] == 0
+    (idx,) = store.pairs.values()
+    assert len(idx) > 0.9 * (n_front + n_behind) and front[idx[:, 0]].sum() > 0.9 * n_front
+
+
 def test_spare_matches_join_only_the_keyframes_no_pair_joins():
     """Views 3 and 4 have no point in common in the BA's own keypoints (3 keeps the even points, 4 the odd
     ones; as on motion-blurred frames, where guided matching finds too few): the windows' matches kept

@@ -43,7 +43,7 @@ import numpy as np
 from gasmap.core.camera import project
 from gasmap.core.graph import components
 from gasmap.core.transforms import rotation_angle_deg
-from gasmap.geometry.mono.relpose import fundamental_matrix, triangulate_views
+from gasmap.geometry.mono.relpose import fundamental_matrix, triangulate_dlt, triangulate_views
 
 log = logging.getLogger(__name__)
 
@@ -187,6 +187,17 @@ def triangulate_tracks(K: np.ndarray, cam_from_world: np.ndarray, track: np.ndar
         rows = order[start[tids][:, None] + np.arange(L)[None]]  # T×L observation rows
         X[tids] = triangulate_views(Pm[view[rows]], xy[rows])   # T×L×3×4 projections, T×L×2 pixels
     return X
+
+
+def in_front(K: np.ndarray, cam_b_from_a: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    """Which matches (N×2 pixels in a and b) triangulate (DLT) in front of both cameras under
+    ``cam_b_from_a``."""
+    Pa = K @ np.eye(3, 4)
+    Pb = K @ cam_b_from_a[:3, :]
+    X = triangulate_dlt(Pa, Pb, xa, xb)
+    za = X[:, 2]
+    zb = X @ cam_b_from_a[2, :3] + cam_b_from_a[2, 3]
+    return np.isfinite(za) & (za > 0) & (zb > 0)
 
 
 def project_observations(K: np.ndarray, cam_from_world: np.ndarray, X: np.ndarray, view: np.ndarray,
@@ -349,7 +360,7 @@ def epipolar_shift_px(K: np.ndarray, before: np.ndarray, after: np.ndarray, max_
 def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: list[int], matches: MatchStore, *,
                      max_gap: int = NEAR_GAP, loop_pairs: int = 2, min_covisible: float = 0.5, ransac_px: float = 1.0,
                      epipolar_gate_px: float = EPIPOLAR_GATE_PX, ratio: float = 0.8, max_rotation_diff_deg: float = 3.0,
-                     min_inliers: int = 40) -> dict:
+                     min_inliers: int = 40, min_front: float = 0.5) -> dict:
     """Match keyframes of a segment that never shared a window, so the global adjustment sees longer tracks.
 
     Pairs: every two keyframes at most ``max_gap`` apart in the segment's order, matched first; then, for
@@ -361,7 +372,10 @@ def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: lis
     for a loop candidate, whose chain may have drifted); the matches are kept when an essential matrix
     on them (USAC, ``ransac_px``) agrees with the chained relative rotation within
     ``max_rotation_diff_deg`` (so a wrong loop candidate adds nothing), as its inliers, if there are
-    at least ``min_inliers``.  Only the images and the chain decide; no ground truth.
+    at least ``min_inliers``, and when at least ``min_front`` of them triangulate in front of both cameras
+    under the chained poses (a pair of frames that do not overlap matches along the epipolar lines all the
+    same, and most of those matches land behind a camera).
+    Only the images and the chain decide; no ground truth.
     Returns counts (pairs tried, added, rejected by reason) and CPU seconds."""
     import time
 
@@ -375,7 +389,8 @@ def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: lis
         stats = _match_more_pairs(K, world_from_cam, frame_index, matches, max_gap=max_gap, loop_pairs=loop_pairs,
                                   min_covisible=min_covisible, ransac_px=ransac_px,
                                   epipolar_gate_px=epipolar_gate_px, ratio=ratio,
-                                  max_rotation_diff_deg=max_rotation_diff_deg, min_inliers=min_inliers)
+                                  max_rotation_diff_deg=max_rotation_diff_deg, min_inliers=min_inliers,
+                                  min_front=min_front)
     finally:
         if limits is not None:
             limits.restore_original_limits()
@@ -386,7 +401,7 @@ def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: lis
 
 
 def _match_more_pairs(K, world_from_cam, frame_index, matches, *, max_gap, loop_pairs, min_covisible, ransac_px,
-                      epipolar_gate_px, ratio, max_rotation_diff_deg, min_inliers) -> dict:
+                      epipolar_gate_px, ratio, max_rotation_diff_deg, min_inliers, min_front) -> dict:
     N = len(frame_index)
     pos = {int(f): i for i, f in enumerate(frame_index)}
     by_frame: dict[int, dict] = {}
@@ -395,11 +410,12 @@ def _match_more_pairs(K, world_from_cam, frame_index, matches, *, max_gap, loop_
             by_frame.setdefault(pos[key[1]], {})[key[0]] = key
     cfw = np.stack([np.linalg.inv(T) for T in world_from_cam])
     stats = {"pairs_tried": 0, "pairs_added": 0, "loop_candidates": 0, "rejected_few_matches": 0,
-             "rejected_rotation": 0, "rejected_few_inliers": 0}
+             "rejected_rotation": 0, "rejected_few_inliers": 0, "rejected_behind": 0}
     near = [(p, q) for p in range(N) for q in range(p + 1, min(N, p + max_gap + 1))]
     for p, q in near:
         _match_pair(p, q, K, cfw, world_from_cam, by_frame, matches, stats, gate_px=epipolar_gate_px, ratio=ratio,
-                    ransac_px=ransac_px, max_rotation_diff_deg=max_rotation_diff_deg, min_inliers=min_inliers)
+                    ransac_px=ransac_px, max_rotation_diff_deg=max_rotation_diff_deg, min_inliers=min_inliers,
+                    min_front=min_front)
     # two consecutive keyframes no pair joins (too few keypoints for guided matching, e.g. motion blur)
     # would split the adjustment in two, the second part free to move: their window's matches join them
     stats["spare_pairs"] = matches.join_gaps([int(f) for f in frame_index])
@@ -423,12 +439,12 @@ def _match_more_pairs(K, world_from_cam, frame_index, matches, *, max_gap, loop_
     for p, q in sorted(loops):
         _match_pair(p, q, K, cfw, world_from_cam, by_frame, matches, stats, gate_px=4.0 * epipolar_gate_px,
                     ratio=ratio, ransac_px=ransac_px, max_rotation_diff_deg=max_rotation_diff_deg,
-                    min_inliers=min_inliers)
+                    min_inliers=min_inliers, min_front=min_front)
     return stats
 
 
 def _match_pair(p, q, K, cfw, world_from_cam, by_frame, matches, stats, *, gate_px, ratio, ransac_px,
-                max_rotation_diff_deg, min_inliers) -> None:
+                max_rotation_diff_deg, min_inliers, min_front) -> None:
     """Keyframes p and q (positions in the segment) on every feature set both have, unless matched."""
     import cv2
 
@@ -459,6 +475,14 @@ def _match_pair(p, q, K, cfw, world_from_cam, by_frame, matches, stats, *, gate_
         inl = mask.ravel().astype(bool)
         if int(inl.sum()) < min_inliers:
             stats["rejected_few_inliers"] += 1
+            continue
+        # guided matches lie on the chain's epipolar lines by construction, so the E check cannot tell a
+        # pair of frames that do not overlap (its matches slide along the lines: repeated texture) from
+        # one that does; their triangulation under the chain can: most of such matches land behind a
+        # camera.  The pair goes as a whole: dropping only the matches behind (and keeping the wrong ones
+        # that happen to land in front) changed handheld seed 5 from 1.45 to 1.91 cm
+        if in_front(K, chain_b_from_a, xa[inl], xb[inl]).mean() < min_front:
+            stats["rejected_behind"] += 1
             continue
         matches.add(ka, fa.xy, kb, fb.xy, idx[inl])
         stats["pairs_added"] += 1
