@@ -24,7 +24,6 @@ import json
 import logging
 import sys
 import tempfile
-from collections import Counter
 from itertools import combinations
 from pathlib import Path
 
@@ -32,6 +31,7 @@ import numpy as np
 
 from gasmap.core.transforms import invert, rotation_angle_deg, umeyama
 from gasmap.datasets import open_sequence
+from gasmap.datasets.images import same_aspect
 from gasmap.errors import InputError
 from gasmap.geometry import colmap
 from gasmap.io import read_json
@@ -40,16 +40,16 @@ log = logging.getLogger("bench_unposed")
 
 
 def stage_frames(seq, index: list[int], folder: Path, size: tuple[int, int] | None) -> tuple[list[Path], tuple]:
-    """The frames ``index`` of ``seq`` as PNGs in ``folder``, all at ``size`` (default: the most common)."""
+    """The frames ``index`` of ``seq`` as PNGs in ``folder``, decoded one at a time, all at ``size``
+    (default: the size the sequence returns its frames at; for an image folder its most common one)."""
     import cv2
 
-    colors = [seq[i].color for i in index]
-    sizes = Counter((c.shape[1], c.shape[0]) for c in colors)
-    W, H = size or sizes.most_common(1)[0][0]
+    W, H = size or seq.image_size()
     paths = []
-    for i, c in zip(index, colors):
+    for i in index:
+        c = seq[i].color
         h, w = c.shape[:2]
-        if abs(w / h - W / H) > 0.01 * W / H:
+        if not same_aspect((w, h), (W, H)):
             raise InputError(f"frame {i} is {w}x{h}, not of the aspect ratio of {W}x{H}",
                              fix="pass frames of one camera")
         if (w, h) != (W, H):
