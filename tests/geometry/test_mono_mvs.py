@@ -349,14 +349,64 @@ def _window_bridging_pair_0_1(shared_data, ids, max_rot_deg):
     return out, frames, K
 
 
-def test_consecutive_pair_with_too_few_inliers_is_bridged_by_the_window(shared_data):
-    """SUN3D fragment-1 frames 935/940/945: the pair 935->940 (1.3 cm baseline at ~2 m) leaves too few
-    essential-matrix inliers in front of the cameras, the pairs 935->945 and 940->945 are good: the
-    window places 940 by PnP on SIFT alone (no retry matcher configured), close to the ground truth."""
+def test_consecutive_pair_with_too_few_inliers_is_bridged_by_the_window(shared_data, monkeypatch):
+    """SUN3D fragment-1 frames 935/940/945 with the pair 935->940 failing as too few essential-matrix
+    inliers (forced here; a far scene failed that way before the cheirality test counted points up to
+    1000 baselines, see the test below): the pairs 935->945 and 940->945 are good, and the window places
+    940 by PnP on SIFT alone (no retry matcher configured), close to the ground truth."""
+    import gasmap.geometry.mono_mvs as mm
+    from gasmap.geometry.mono.relpose import TooFewMatches
+    real = mm.relative_pose
+
+    def first_pair_fails(xa, xb, K, **kw):
+        if kw["what"].endswith("f000->f001"):
+            raise TooFewMatches(f"{kw['what']}: too few essential-matrix inliers (forced)")
+        return real(xa, xb, K, **kw)
+    monkeypatch.setattr(mm, "relative_pose", first_pair_fails)
     out, frames, K = _window_bridging_pair_0_1(shared_data, [935, 940, 945], 1.5)   # measured 1.0, 1.2 deg
     assert "too few essential-matrix inliers" in out.info["skipped_pairs"]["0-1"]
     with pytest.raises(PredictorFailure, match="too few essential-matrix inliers"):
         _predictor(retry_features="none", stereo_width=160).predict(frames[:2], K)  # the pair alone cannot
+
+
+def test_relative_pose_counts_the_inliers_of_a_far_scene():
+    """Exact matches of points 52-1000 baselines away (a 6 cm step, depths 3.1-60 m, uniform in inverse
+    depth): the usual cheirality cap of 50 baselines (OpenCV's recoverPose) keeps none of them, which
+    failed the pair as too few inliers; counted up to 1000 baselines (COLMAP's cap) the pose is exact."""
+    from gasmap.geometry.mono.relpose import recover_pose
+    rng = np.random.default_rng(4)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    z = 1.0 / rng.uniform(1 / 60, 1 / 3.1, 300)
+    X = np.c_[rng.uniform(-0.5, 0.5, 300) * z, rng.uniform(-0.4, 0.4, 300) * z, z]
+    T = make_T(cv2.Rodrigues(np.array([0.0, 0.02, 0.0]))[0], [-0.06, 0.0, 0.005])
+    xs = []
+    for M in (np.eye(4), T):
+        pc = X @ M[:3, :3].T + M[:3, 3]
+        xs.append(pc[:, :2] / pc[:, 2:] * 500 + [320, 240])
+    E, mask = cv2.findEssentialMat(xs[0], xs[1], K, method=cv2.RANSAC, prob=0.9999, threshold=1.0)
+    assert recover_pose(E, xs[0], xs[1], K, mask.ravel() > 0)[2].sum() < 40       # the old count: failure
+    r = relative_pose(xs[0], xs[1], K, min_matches=60, min_inliers=40)
+    assert r.inliers.mean() > 0.95 and r.parallax_px > 3.0
+    assert rotation_angle_deg(r.cam_b_from_a[:3, :3].T @ T[:3, :3]) < 0.01
+    t_gt = T[:3, 3] / np.linalg.norm(T[:3, 3])
+    assert np.degrees(np.arccos(np.clip(r.cam_b_from_a[:3, 3] @ t_gt, -1, 1))) < 0.5
+
+
+def test_window_of_a_far_scene_is_solved_without_the_retry_matcher(shared_data):
+    """SUN3D fragment-1 (median depth 3.4 m) at stride 4: 939->943 is 4.4 cm apart and left 15 of 413
+    SIFT matches in front closer than 50 baselines, so the window 935-939-943 failed and cost a DISK +
+    LightGlue retry (~5 s).  With inliers counted up to 1000 baselines SIFT alone solves it with all
+    three pairs, its rotations close to the dataset's (measured 0.51 / 0.51 deg)."""
+    fragment = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-1-rgbd-frames"
+    if not fragment.is_dir():
+        pytest.skip(f"{fragment} not found")
+    frames, poses, _, K = _sun3d(fragment, [935, 939, 943], size=(640, 480))
+    out = _predictor(retry_features="none", stereo_width=160).predict(frames, K)
+    assert out.info["features"] == "sift" and "retried" not in out.info
+    assert {"0-1", "0-2", "1-2"} <= set(out.info["pairs"]) and out.info["pairs"]["1-2"]["inliers"] > 300
+    for j in (1, 2):
+        gt = invert(poses[j]) @ poses[0]
+        assert rotation_angle_deg(gt[:3, :3].T @ out.cam_from_first[j][:3, :3]) < 1.0
 
 
 def test_consecutive_pair_with_too_little_parallax_is_bridged_by_the_window(shared_data):

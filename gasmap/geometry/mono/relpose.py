@@ -48,6 +48,11 @@ def rotation_compensated_flow(xa: np.ndarray, xb: np.ndarray, K_a: np.ndarray, K
     return np.where(np.isfinite(d), d, np.inf)
 
 
+#: cheirality depth caps, in baselines: OpenCV's recoverPose default, and COLMAP's (far scenes, see relative_pose)
+NEAR_DEPTH = 50.0
+FAR_DEPTH = 1000.0
+
+
 def _check_rotation_only(xa, xb, K, ransac_px: float, min_parallax_px: float, what: str) -> None:
     """Raise when a homography of the form ``K R K⁻¹`` (a rotation about the camera centre) explains
     the matches with less than ``min_parallax_px`` median residual flow.  Tested before the essential
@@ -90,7 +95,7 @@ def triangulate_dlt(Pa: np.ndarray, Pb: np.ndarray, xa: np.ndarray, xb: np.ndarr
 
 
 def recover_pose(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, K: np.ndarray, mask: np.ndarray,
-                 max_depth: float = 50.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 max_depth: float = NEAR_DEPTH) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The (R, t) of the four decompositions of ``E`` that puts most ``mask`` inliers in front of both
     cameras, closer than ``max_depth`` baselines; returns ``(R, t (3,), inliers)``.
 
@@ -137,8 +142,10 @@ def msac_cost(R, t, xa, xb, K, ransac_px: float) -> float:
 
 def _essential_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, ransac_px: float, what: str,
                     attempts: int = 4, min_front_ratio: float = 0.9,
-                    planar_ratio: float = 0.8, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """RANSAC essential matrix, decomposed by :func:`recover_pose`; ``(R, t, inliers)``.
+                    planar_ratio: float = 0.8, seed: int = 0, max_depth: float = NEAR_DEPTH
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """RANSAC essential matrix, decomposed by :func:`recover_pose` (points in front closer than ``max_depth``
+    baselines); ``(R, t, inliers)``.
 
     RANSAC scores an E by its epipolar inliers only.  Under a strong rotation with a short baseline a
     wrong E can fit as many matches as the true one and put about half of them behind a camera
@@ -168,7 +175,7 @@ def _essential_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, ransac_px: fl
             break
         m = np.zeros(len(xa), bool)
         m[order] = mask.ravel().astype(bool)
-        R, t, inl = recover_pose(E, xa, xb, K, m)
+        R, t, inl = recover_pose(E, xa, xb, K, m, max_depth)
         if best is None or inl.sum() > best[2].sum():
             best, best_epipolar = (R, t, inl), m
         if inl.sum() >= min_front_ratio * m.sum():
@@ -188,7 +195,7 @@ def _essential_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, ransac_px: fl
         if mask.sum() < 8:
             continue
         tx = np.array([[0.0, -th[2], th[1]], [th[2], 0.0, -th[0]], [-th[1], th[0], 0.0]])
-        R, t, inl = recover_pose(tx @ Rh, xa, xb, K, mask)
+        R, t, inl = recover_pose(tx @ Rh, xa, xb, K, mask, max_depth)
         if inl.sum() < min_front_ratio * mask.sum():
             continue
         c = msac_cost(R, t, xa, xb, K, ransac_px)
@@ -238,7 +245,16 @@ def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: f
     _check_rotation_only(xa, xb, K, ransac_px, min_parallax_px, what)
     R, t, inl = _essential_pose(xa, xb, K, ransac_px, what, seed=seed)
     if int(inl.sum()) < min_inliers:
-        raise TooFewMatches(f"{what}: too few essential-matrix inliers ({int(inl.sum())} of {n} < {min_inliers})")
+        # a far scene: SUN3D fragment-1 (median depth 3.4 m) at stride 4, frames 939->943, 4.4 cm apart:
+        # 351 of 413 matches in front but only 15 closer than 50 baselines, so the window (and the DISK retry,
+        # ~5 s) failed; COLMAP's cheirality test counts points up to 1000 baselines.  Only where the usual
+        # cap leaves too few, so that every pair that passed before keeps its result; the parallax test
+        # below still rejects a baseline too short to tell (935->939, 1.0 cm: 1.7 px)
+        near = int(inl.sum())
+        R, t, inl = _essential_pose(xa, xb, K, ransac_px, what, seed=seed, max_depth=FAR_DEPTH)
+        if int(inl.sum()) < min_inliers:
+            raise TooFewMatches(f"{what}: too few essential-matrix inliers ({near} of {n} < {min_inliers}; "
+                                f"{int(inl.sum())} within {FAR_DEPTH:.0f} baselines)")
     par = float(np.median(rotation_compensated_flow(xa[inl], xb[inl], K, K, R)))
     if par < min_parallax_px:
         raise TooLittleMotion(f"{what}: pure rotation or too small baseline (median parallax {par:.2f} px "
