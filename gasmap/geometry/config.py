@@ -186,6 +186,15 @@ class MonoConfig:
                 "that failed under the poses before (and the loop candidates they reveal) and the segment is "
                 "adjusted again, until a round adds no pair. SUN3D fragment-2 at stride 3 (chain 4.1 cm off): "
                 "Sim(3) ATE 2.17 -> 1.10 cm in 3 rounds; 1 = match and adjust once"})
+    global_ba_depth_check_px: float = field(default=0.0, metadata={
+        "help": "before the global BA, drop the observations that the keyframes' own plane-sweep depth puts "
+                "farther than this (px) from their track's point (each keyframe's depth scaled to its tracks; "
+                "the point is the median of the observations' back-projections): matches that fit their "
+                "pair's epipolar line at the wrong depth. 0 = off, the default: at 2 px, handheld synthetic seeds "
+                "0/1/2/4/6 went 1.36/1.48/1.53/1.57/1.05 -> 1.15/2.16/1.21/0.66/1.03 cm Sim(3) ATE and the 5-order "
+                "medians of seeds 5 / 7 1.43 / 1.19 -> 1.06 / 1.34, but SUN3D, whose plane-sweep depth is worse, "
+                "got worse on 4 of 5 configurations (fragment 1 at strides 3/5/7 1.30/1.62/1.22 -> 1.48/1.93/1.34, "
+                "fragment 2 at 3 1.07 -> 1.08; at 6 0.75 -> 0.69)"})
     global_ba_iterations: int = field(default=50, metadata={"help": "Ceres iterations of the global BA"})
     global_ba_max_reproj_px: float = field(default=4.0, metadata={
         "help": "tracks whose chained-pose triangulation reprojects worse than this (px) are left out of the global BA"})

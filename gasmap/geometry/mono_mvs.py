@@ -452,7 +452,8 @@ class MonoMVSPredictor(Predictor):
                                        max_points_per_view=m.global_ba_points_per_view,
                                        loss_scale_px=1.5 * m.ransac_px, max_iterations=m.global_ba_iterations,
                                        num_threads=self.conf.colmap.num_threads,
-                                       estimate_focal=0 < m.focal_check_keyframes <= len(frame_index))
+                                       estimate_focal=0 < m.focal_check_keyframes <= len(frame_index),
+                                       depth_check_px=m.global_ba_depth_check_px)
             if res is None:
                 break
             rounds.append({**res.stats, "more_pairs": more})
@@ -910,9 +911,12 @@ class MonoMVSPredictor(Predictor):
         counts = consistency_count(depths, Ks, poses, m.consistency_rel)
         depth_full = np.zeros((n, H, W), np.float32)
         conf_full = np.zeros((n, H, W), np.float32)
+        keep_depth = m.global_ba and m.global_ba_depth_check_px > 0
         for r in range(n):
             ok = (counts[r] >= m.min_consistent) & (scores[r] > 0)
             d = np.where(ok, depths[r], 0.0).astype(np.float32)
+            if keep_depth and frames[r].index not in self.match_store.depths:
+                self.match_store.depths[frames[r].index] = (d, (W, H))
             c = np.where(ok, counts[r] / max(1, n - 1) * np.clip(scores[r], 0.0, 1.0), 0.0).astype(np.float32)
             # nearest-neighbour upsampling: never blends a valid depth with an invalid 0
             depth_full[r] = cv2.resize(d, (W, H), interpolation=cv2.INTER_NEAREST)

@@ -58,14 +58,14 @@ def test_tracks_join_pairwise_matches_across_windows():
     assert np.abs(uv - first).max() < 1e-3
 
 
-def _drifted(wfc, seed=2):
-    """The chain: each step's rotation off by 0.3 deg about z and its length off by up to 5 %."""
+def _drifted(wfc, seed=2, turn_deg=0.3, length_rel=0.05):
+    """The chain: each step's rotation off by ``turn_deg`` about z and its length off by up to ``length_rel``."""
     rng = np.random.default_rng(seed)
     drifted = [wfc[0]]
     for i in range(1, len(wfc)):
         step = invert(wfc[i - 1]) @ wfc[i]
-        step[:3, 3] *= 1 + rng.uniform(-0.05, 0.05)
-        step = make_T(Rotation.from_euler("z", 0.3, degrees=True).as_matrix(), [0, 0, 0]) @ step
+        step[:3, 3] *= 1 + rng.uniform(-length_rel, length_rel)
+        step = make_T(Rotation.from_euler("z", turn_deg, degrees=True).as_matrix(), [0, 0, 0]) @ step
         drifted.append(drifted[-1] @ step)
     return np.stack(drifted)
 
@@ -196,3 +196,85 @@ def test_a_few_points_sent_far_off_do_not_reject_a_better_adjustment(monkeypatch
     assert st["final_robust_cost"] < st["chain_robust_cost"] and st["accepted"] is True
     s = np.linalg.norm(res.world_from_cam[1][:3, 3]) / np.linalg.norm(wfc[1][:3, 3])
     assert np.linalg.norm(res.world_from_cam[:, :3, 3] / s - wfc[:, :3, 3], axis=1).max() < 0.01
+
+
+def _splatted_depths(wfc, X, scales):
+    """Each view's depth map (640×480, 0 = invalid) holding the depth of every point at its pixel, times
+    ``scales[view]`` (a window's arbitrary scale)."""
+    out = []
+    for T, s in zip(wfc, scales):
+        pc = X @ invert(T)[:3, :3].T + invert(T)[:3, 3]
+        uv = np.round(pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]).astype(int)
+        ok = (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480)
+        D = np.zeros((480, 640), np.float32)
+        D[uv[ok, 1], uv[ok, 0]] = pc[ok, 2] * s
+        out.append((D, (640, 480)))
+    return out
+
+
+def _inside_every_view(wfc, X):
+    """Ids of the points whose pixels lie inside the 640×480 image in every view."""
+    ok = np.ones(len(X), bool)
+    for T in wfc:
+        pc = X @ invert(T)[:3, :3].T + invert(T)[:3, 3]
+        uv = pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        ok &= (uv[:, 0] >= 0) & (uv[:, 0] < 639.5) & (uv[:, 1] >= 0) & (uv[:, 1] < 479.5)
+    return np.nonzero(ok)[0]
+
+
+def _slid_along_epipolar_lines(wfc, X, store, points, factor=1.3):
+    """View 1's keypoints of ``points`` moved to where the same ray from view 0, at ``factor`` times the
+    depth, lands: still on their epipolar lines with view 0, at the wrong depth."""
+    C0 = wfc[0][:3, 3]
+    Xw = C0 + factor * (X[points] - C0)
+    pc = Xw @ invert(wfc[1])[:3, :3].T + invert(wfc[1])[:3, 3]
+    store.keypoints[("sift", 10)][points] = pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+
+
+def test_depth_outliers_finds_observations_at_the_wrong_depth_along_their_epipolar_line():
+    from gasmap.geometry.mono.global_ba import depth_outliers
+    wfc, X = _scene(n_views=4, n_points=300)
+    store = _store(wfc, X, noise_px=0.0)
+    wrong = _inside_every_view(wfc, X)[::8]
+    _slid_along_epipolar_lines(wfc, X, store, wrong)
+    views = {10 * i: i for i in range(4)}
+    obs, xy = store.tracks(views)
+    track, view = obs[:, 0], obs[:, 1]
+    cfw = np.stack([invert(T) for T in wfc])
+    depths = _splatted_depths(wfc, X, [0.5, 2.0, 1.3, 0.8])
+    bad = depth_outliers(K, cfw, track, view, xy, depths, gate_px=2.0)
+    is_wrong = np.zeros(len(xy), bool)
+    for p in wrong:     # the slid keypoints: view 1's observation at the moved pixel
+        is_wrong |= (view == 1) & np.all(np.isclose(xy, store.keypoints[("sift", 10)][p]), axis=1)
+    assert is_wrong.sum() == len(wrong) > 10
+    assert bad[is_wrong].all()
+    # the tracks' own, true observations stay (those of the slid tracks too: their point is the median)
+    assert bad[~is_wrong].mean() < 0.02
+    # a view without depth takes part through the others; no depth at all finds nothing
+    assert bad[is_wrong].all() == depth_outliers(K, cfw, track, view, xy, [depths[0], None, depths[2], depths[3]],
+                                                 2.0)[is_wrong].all()
+    assert not depth_outliers(K, cfw, track, view, xy, [None] * 4, 2.0).any()
+
+
+def test_global_ba_depth_check_drops_the_slid_observations_and_store_keeps_depths_bounded():
+    """The check runs under the chained poses: on a chain off by 0.05 deg and 1 % a step (a chain the
+    windows leave a few mm off) it drops the slid observations and few others.  On one off by 0.3 deg and
+    5 % a step it would drop a quarter of the true ones too, which is why it is measured per scene."""
+    wfc, X = _scene(n_views=6, n_points=400)
+    store = _store(wfc, X, noise_px=0.2)
+    wrong = _inside_every_view(wfc[:2], X)[::6]
+    _slid_along_epipolar_lines(wfc, X, store, wrong)
+    frames = [10 * i for i in range(6)]
+    for f, d in zip(frames, _splatted_depths(wfc, X, [1.0, 0.7, 1.4, 1.1, 0.9, 1.2])):
+        store.depths[f] = d
+    chain = _drifted(wfc, turn_deg=0.05, length_rel=0.01)
+    plain = global_bundle_adjust(K, chain, frames, store)
+    checked = global_bundle_adjust(K, chain, frames, store, depth_check_px=2.0)
+    assert "depth_check_dropped" not in plain.stats
+    assert 0.9 * len(wrong) <= checked.stats["depth_check_dropped"] < len(wrong) + 0.03 * plain.stats["observations"]
+    assert checked.world_from_cam is not None
+    far_off = global_bundle_adjust(K, _drifted(wfc), frames, store, depth_check_px=2.0)
+    assert far_off.stats["depth_check_dropped"] > 0.2 * plain.stats["observations"]
+    assert store.nbytes() > sum(d.nbytes for d, _ in store.depths.values())
+    store.forget_before(30)
+    assert sorted(store.depths) == [30, 40, 50]

@@ -67,6 +67,11 @@ class MatchStore:
     #: ``images[frame_index]``: a grey copy of the keyframe, kept only where the global BA may have to
     #: detect its keypoints again (``mono.global_ba_sparse_pairs``)
     images: dict = field(default_factory=dict)
+    #: ``depths[frame_index]``: ``(depth, (width, height))``, the keyframe's plane-sweep depth at stereo
+    #: resolution (0 = invalid; at its window's scale) and the image size it covers, from the first window
+    #: that placed the keyframe, for the depth check of
+    #: :func:`global_bundle_adjust` (``mono.global_ba_depth_check_px``)
+    depths: dict = field(default_factory=dict)
 
     def keep_features(self, key, feats) -> None:
         self.features.setdefault(key, feats)
@@ -87,7 +92,9 @@ class MatchStore:
     def nbytes(self) -> int:
         """Bytes of the arrays held (keypoints, pair indices, the kept features)."""
         feats = sum(f.xy.nbytes + f.desc.nbytes + f.scores.nbytes for f in self.features.values())
-        return feats + sum(a.nbytes for d in (self.keypoints, self.pairs, self.spare, self.images) for a in d.values())
+        depths = sum(d.nbytes for d, _ in self.depths.values())
+        return feats + depths + sum(a.nbytes for d in (self.keypoints, self.pairs, self.spare, self.images)
+                                    for a in d.values())
 
     def add(self, key_a, xy_a: np.ndarray, key_b, xy_b: np.ndarray, idx: np.ndarray, spare: bool = False
             ) -> None:
@@ -155,6 +162,7 @@ class MatchStore:
         self.spare = {k: v for k, v in self.spare.items() if k[0][1] >= frame_index and k[1][1] >= frame_index}
         self.keypoints = {k: v for k, v in self.keypoints.items() if k[1] >= frame_index}
         self.images = {k: v for k, v in self.images.items() if k >= frame_index}
+        self.depths = {k: v for k, v in self.depths.items() if k >= frame_index}
         self.features = {k: v for k, v in self.features.items() if k[1] >= frame_index}
 
 
@@ -187,6 +195,65 @@ def triangulate_tracks(K: np.ndarray, cam_from_world: np.ndarray, track: np.ndar
         rows = order[start[tids][:, None] + np.arange(L)[None]]  # T×L observation rows
         X[tids] = triangulate_views(Pm[view[rows]], xy[rows])   # T×L×3×4 projections, T×L×2 pixels
     return X
+
+
+def _group_median(values: np.ndarray, group: np.ndarray, n_groups: int) -> np.ndarray:
+    """Median of ``values`` (M×C) within each of ``n_groups`` groups (``group`` M ints); NaN for empty groups."""
+    out = np.full((n_groups, values.shape[1]), np.nan)
+    counts = np.bincount(group, minlength=n_groups)
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    has = counts > 0
+    lo, hi = (starts + (counts - 1) // 2)[has], (starts + counts // 2)[has]
+    for c in range(values.shape[1]):
+        v = values[np.lexsort((values[:, c], group)), c]
+        out[has, c] = 0.5 * (v[lo] + v[hi])
+    return out
+
+
+def depth_outliers(K: np.ndarray, cam_from_world: np.ndarray, track: np.ndarray, view: np.ndarray,
+                   xy: np.ndarray, depths: list, gate_px: float, min_view_obs: int = 20) -> np.ndarray:
+    """Observations that the keyframes' own dense depth contradicts: a boolean mask over the observations.
+
+    Each observation with a valid depth (``depths[view]``: ``(H×W depth, (image width, image height))``,
+    the depth at any resolution of the image, 0 = invalid; or None) is back-projected into the world; the depth maps come at their windows' scales,
+    so each view's is first scaled to its tracks (median ratio of the tracks' chained-pose DLT depth to
+    the map's, over at least ``min_view_obs`` observations, else the view's depth is not used).  Each
+    track's point is the median of its observations' back-projections, and an observation is an
+    outlier when that point reprojects more than ``gate_px`` from it.  What it finds: matches that fit
+    the epipolar geometry of their pair (so the essential-matrix and reprojection gates keep them) but
+    lie at the wrong depth along the line, and observations where a track drifted off its point."""
+    n_tracks = int(track.max()) + 1 if len(track) else 0
+    d = np.zeros(len(xy))
+    Kinv = np.linalg.inv(K)
+    for v, entry in enumerate(depths):
+        m = view == v
+        if entry is None or not m.any():
+            continue
+        D, (W_img, H_img) = entry
+        h, w = D.shape
+        u = np.floor((xy[m, 0] + 0.5) * w / W_img).astype(int)
+        r = np.floor((xy[m, 1] + 0.5) * h / H_img).astype(int)
+        inside = (u >= 0) & (u < w) & (r >= 0) & (r < h)
+        d[np.nonzero(m)[0][inside]] = D[r[inside], u[inside]]
+    X = triangulate_tracks(K, cam_from_world, track, view, xy, n_tracks)
+    _, z = project_observations(K, cam_from_world, X, view, track)
+    ok = (d > 0) & np.isfinite(z) & (z > 0)
+    scale = np.full(len(depths), np.nan)
+    for v in range(len(depths)):
+        m = ok & (view == v)
+        if m.sum() >= min_view_obs:
+            scale[v] = np.median(z[m] / d[m])
+    ok &= np.isfinite(scale[view])
+    if not ok.any():
+        return np.zeros(len(xy), bool)
+    rows = np.nonzero(ok)[0]
+    rays = np.c_[xy[rows], np.ones(len(rows))] @ Kinv.T * (d[rows] * scale[view[rows]])[:, None]
+    R, t = cam_from_world[view[rows], :3, :3], cam_from_world[view[rows], :3, 3]
+    Xw = np.einsum("nji,nj->ni", R, rays - t)            # world = Rᵀ (x_cam - t)
+    P = _group_median(Xw, track[rows], n_tracks)
+    uv, zp = project_observations(K, cam_from_world, P, view, track)
+    err = np.linalg.norm(uv - xy, axis=1)
+    return np.isfinite(P[track, 0]) & ~((err <= gate_px) & (zp > 0))
 
 
 def in_front(K: np.ndarray, cam_b_from_a: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
@@ -500,7 +567,7 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
                          max_iterations: int = 50, min_track_views: int = 2, max_points_per_view: int = 400,
                          num_threads: int = -1, loss: str = "cauchy",
                          min_long_obs_per_view: int = 30, function_tolerance: float = 1e-6,
-                         estimate_focal: bool = False) -> GlobalBAResult | None:
+                         estimate_focal: bool = False, depth_check_px: float = 0.0) -> GlobalBAResult | None:
     """Bundle-adjust ``world_from_cam`` (N×4×4 keyframes of one segment, world = the chain's) on the tracks
     of ``matches``.  Each view keeps its ``max_points_per_view`` longest tracks (0 = all) for the solver.
     Two passes: the first on the points seen >= 3 times when every keyframe has at least
@@ -509,6 +576,8 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     Each pass stops when an iteration lowers the cost by less than ``function_tolerance`` (Ceres's own
     default, 1e-6; COLMAP's 0 runs all ``max_iterations``: synthetic 100 keyframes, 29k points, BA wall
     14.0 -> 6.3 s with ATE 0.1174 -> 0.1175 cm).
+    ``depth_check_px`` > 0: first drop the observations that the keyframes' own dense depth
+    (``matches.depths``) puts farther than this from their track's point (:func:`depth_outliers`).
     ``estimate_focal``: one more pass on the first pass's observations with the focal length free (one
     shared fx, fy at K's aspect ratio, principal point fixed); its value goes to
     ``stats["focal_estimate_px"]`` and nothing else (the poses come from the passes with K fixed).
@@ -528,6 +597,20 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     track, view = obs[:, 0], obs[:, 1]
     n_tracks = int(track.max()) + 1
     cfw = np.stack([np.linalg.inv(T) for T in world_from_cam])
+    depth_dropped = 0
+    if depth_check_px > 0 and matches.depths:
+        bad = depth_outliers(K, cfw, track, view, xy, [matches.depths.get(int(f)) for f in frame_index],
+                             depth_check_px)
+        depth_dropped = int(bad.sum())
+        keep = ~bad
+        n_left = np.bincount(track[keep], minlength=n_tracks)
+        keep &= n_left[track] >= 2
+        renum = np.full(n_tracks, -1, np.int64)
+        renum[n_left >= 2] = np.arange(int((n_left >= 2).sum()))
+        track, view, xy = renum[track[keep]], view[keep], xy[keep]
+        if not len(track):
+            return None
+        n_tracks = int(track.max()) + 1
     X = triangulate_tracks(K, cfw, track, view, xy, n_tracks)
     uv, z = project_observations(K, cfw, X, view, track)
     err = np.linalg.norm(uv - xy, axis=1)
@@ -562,7 +645,7 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     track_k, view_k, xy_k = remap[track[keep]], view[keep], xy[keep]
     X_k = X[good_pt]
     stats = {"tracks": int(n_tracks), "points": int(len(X_k)), "observations": int(len(track_k)),
-             "keyframes": N}
+             "keyframes": N, **({"depth_check_dropped": depth_dropped} if depth_check_px > 0 else {})}
     if len(X_k) < 50:
         log.info("global BA skipped: only %d well-triangulated tracks", len(X_k))
         return None
