@@ -523,11 +523,11 @@ class MonoMVSPredictor(Predictor):
         other pairs still join every view to the first.  Too few inliers: the pairs 0-2 and 1-2 place the
         view by PnP instead of a retry with the learned matcher, ~70x the CPU (SUN3D fragment-1 at stride
         5, frames 935->940, 1.3 cm at ~2 m, failed so while the cheirality test counted points only up to
-        50 baselines; see :func:`~gasmap.geometry.mono.relpose.relative_pose`).  Too little parallax: a slow start, fragment-1 at stride 3, frames
-        938->941 (2.9 px), where the window 938-941-944 failed and the segment began two keyframes late.
-        The skipped pairs are listed in the window's ``skipped_pairs``.  A cycle that closes badly is
-        re-checked first (:meth:`_recheck_cycle`, ``cycle_recheck`` in the window's info), then broken
-        cycles drop a pair (``mono.max_cycle_deg``)."""
+        50 baselines; see :func:`~gasmap.geometry.mono.relpose.relative_pose`).  Too little parallax: a
+        slow start, fragment-1 at stride 3, frames 938->941 (2.9 px), where the window 938-941-944 failed
+        and the segment began two keyframes late.  The skipped pairs are listed in the window's
+        ``skipped_pairs``.  A cycle that closes badly is re-checked first (:meth:`_recheck_cycle`,
+        ``cycle_recheck`` in the window's info), then broken cycles drop a pair (``mono.max_cycle_deg``)."""
         m = self.mono
         inlier_pairs, rel, stats = {}, {}, {}
         skipped: dict[str, PredictorFailure] = {}

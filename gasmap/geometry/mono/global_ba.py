@@ -69,8 +69,8 @@ class MatchStore:
     images: dict = field(default_factory=dict)
     #: ``depths[frame_index]``: ``(depth, (width, height))``, the keyframe's plane-sweep depth at stereo
     #: resolution (0 = invalid; at its window's scale) and the image size it covers, from the first window
-    #: that placed the keyframe, for the depth check of
-    #: :func:`global_bundle_adjust` (``mono.global_ba_depth_check_px``)
+    #: that computed it, kept only for the depth check of :func:`global_bundle_adjust`
+    #: (``mono.global_ba_depth_check_px``)
     depths: dict = field(default_factory=dict)
 
     def keep_features(self, key, feats) -> None:
@@ -90,7 +90,7 @@ class MatchStore:
         return gone
 
     def nbytes(self) -> int:
-        """Bytes of the arrays held (keypoints, pair indices, the kept features)."""
+        """Bytes of the arrays held (keypoints, pair indices, the kept features, grey images and depths)."""
         feats = sum(f.xy.nbytes + f.desc.nbytes + f.scores.nbytes for f in self.features.values())
         depths = sum(d.nbytes for d, _ in self.depths.values())
         return feats + depths + sum(a.nbytes for d in (self.keypoints, self.pairs, self.spare, self.images)
@@ -215,9 +215,10 @@ def depth_outliers(K: np.ndarray, cam_from_world: np.ndarray, track: np.ndarray,
     """Observations that the keyframes' own dense depth contradicts: a boolean mask over the observations.
 
     Each observation with a valid depth (``depths[view]``: ``(H×W depth, (image width, image height))``,
-    the depth at any resolution of the image, 0 = invalid; or None) is back-projected into the world; the depth maps come at their windows' scales,
-    so each view's is first scaled to its tracks (median ratio of the tracks' chained-pose DLT depth to
-    the map's, over at least ``min_view_obs`` observations, else the view's depth is not used).  Each
+    the depth at any resolution of the image, 0 = invalid; or None) is back-projected into the world.
+    The depth maps come at their windows' scales, so each view's is first scaled to its tracks (median
+    ratio of the tracks' chained-pose DLT depth to the map's, over at least ``min_view_obs``
+    observations, else the view's depth is not used).  Each
     track's point is the median of its observations' back-projections, and an observation is an
     outlier when that point reprojects more than ``gate_px`` from it.  What it finds: matches that fit
     the epipolar geometry of their pair (so the essential-matrix and reprojection gates keep them) but

@@ -249,7 +249,7 @@ def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray, *, ransac_px: f
         # 351 of 413 matches in front but only 15 closer than 50 baselines, so the window (and the DISK retry,
         # ~5 s) failed; COLMAP's cheirality test counts points up to 1000 baselines.  Only where the usual
         # cap leaves too few, so that every pair that passed before keeps its result; the parallax test
-        # below still rejects a baseline too short to tell (935->939, 1.0 cm: 1.7 px)
+        # below still rejects a baseline too short to tell
         near = int(inl.sum())
         R, t, inl = _essential_pose(xa, xb, K, ransac_px, what, seed=seed, max_depth=FAR_DEPTH)
         if int(inl.sum()) < min_inliers:
