@@ -307,8 +307,9 @@ class MonoMVSPredictor(Predictor):
             earlier = self._failed_pairs.get((matcher.name, *failed_pair)) if failed_pair else None
             if earlier is not None:
                 # this matcher already failed a window on the same pair: after SUN3D fragment-1 at stride 3
-                # failed on 956->959 with both matchers, the engine's next two windows held that pair and
-                # the retry (one new image, two new pairs: ~2.4 s on this CPU) failed on it again
+                # failed on 956->959 with both matchers (while relpose counted inliers only up to 50
+                # baselines; it no longer fails), the engine's next two windows held that pair and the
+                # retry (one new image, two new pairs: ~2.4 s on this CPU) failed on it again
                 retried.append(f"{matcher.name}: not tried ({earlier}, in an earlier window)")
                 log.info("mono_mvs: %s", retried[-1])
                 continue
