@@ -29,10 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
-from gasmap.core.transforms import invert, rotation_angle_deg, umeyama
+from gasmap.core.transforms import invert, rotation_angle_deg
 from gasmap.datasets import open_sequence
 from gasmap.datasets.images import same_aspect
 from gasmap.errors import InputError
+from gasmap.eval.trajectory import trajectory_metrics
 from gasmap.geometry import colmap
 from gasmap.io import read_json
 
@@ -76,11 +77,10 @@ def relative_pose_differences(a: dict, b: dict) -> dict:
                     "direction_diff_deg_median": float(np.median(trans)),
                     "direction_diff_deg_max": float(max(trans))})
     if len(common) >= 3:
-        ca = np.stack([invert(a[f])[:3, 3] for f in common])
-        cb = np.stack([invert(b[f])[:3, 3] for f in common])
-        s, R, t = umeyama(ca, cb, with_scale=True)
-        rms = float(np.sqrt(np.mean(np.sum((s * ca @ R.T + t - cb) ** 2, axis=1))))
-        extent = float(max(np.linalg.norm(p - q) for p, q in combinations(cb, 2)))
+        wa = np.stack([invert(a[f]) for f in common])
+        wb = np.stack([invert(b[f]) for f in common])
+        rms = trajectory_metrics(wa, wb)["ate_sim3_rmse_m"]       # Sim(3) fit of the centres
+        extent = float(max(np.linalg.norm(p - q) for p, q in combinations(wb[:, :3, 3], 2)))
         out["centre_rms_rel_extent"] = rms / extent if extent > 0 else None
     return out
 
