@@ -218,11 +218,11 @@ def depth_outliers(K: np.ndarray, cam_from_world: np.ndarray, track: np.ndarray,
     the depth at any resolution of the image, 0 = invalid; or None) is back-projected into the world.
     The depth maps come at their windows' scales, so each view's is first scaled to its tracks (median
     ratio of the tracks' chained-pose DLT depth to the map's, over at least ``min_view_obs``
-    observations, else the view's depth is not used).  Each
-    track's point is the median of its observations' back-projections, and an observation is an
-    outlier when that point reprojects more than ``gate_px`` from it.  What it finds: matches that fit
-    the epipolar geometry of their pair (so the essential-matrix and reprojection gates keep them) but
-    lie at the wrong depth along the line, and observations where a track drifted off its point."""
+    observations, else the view's depth is not used).  Each track's point is the median of its
+    observations' back-projections, and an observation is an outlier when that point reprojects more
+    than ``gate_px`` from it.  What it finds: matches that fit the epipolar geometry of their pair (so
+    the essential-matrix and reprojection gates keep them) but lie at the wrong depth along the line,
+    and observations where a track drifted off its point."""
     n_tracks = int(track.max()) + 1 if len(track) else 0
     d = np.zeros(len(xy))
     Kinv = np.linalg.inv(K)
