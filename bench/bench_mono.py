@@ -16,7 +16,9 @@ mono scene (every ``--stride``-th frame, moved to a sharper neighbour where it i
   (|t_02| / |t_01| predicted over GT, 1 = consistent);
 * the whole sequence through the triplet engine: Sim(3) ATE RMSE of the keyframe trajectory, and
   ``match_store_mb_per_keyframe``: what the predictor keeps for the global BA until the sequence ends
-  (features and matches; the part of its memory that grows with the sequence);
+  (features and matches; the part of its memory that grows with the sequence), and
+  ``match_store_peak_mb_per_keyframe``: the most it held, just before a segment's global BA (with the
+  keypoints kept for a detection at a lower contrast, which go after it);
 * pycolmap SfM (``colmap.run_sfm``) on the same keyframes with the same K (a fixed PINHOLE camera, no
   distortion refined: the same model as ours): Sim(3) ATE RMSE; both on only the keyframes both placed
   (``engine_on_sfm_keyframes``, ``sfm_on_common_keyframes``); the distance between the two trajectories
@@ -316,6 +318,7 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
     t_all = time.perf_counter()
     cpu_all = time.process_time()
     engine_poses: dict = {}
+    store_peak = [0]        # the match store's bytes before each segment's global BA
     if args.no_engine:
         for w0 in range(0, len(frames) - n + 1):
             try:
@@ -335,6 +338,7 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
 
             def refine_trajectory(self, frame_index, world_from_cam, K_):   # the chain before refinement
                 chained.update(zip(frame_index, np.array(world_from_cam)))
+                store_peak[0] = max(store_peak[0], pred.match_store.nbytes())
                 return super().refine_trajectory(frame_index, world_from_cam, K_)
 
         chained: dict = {}
@@ -395,6 +399,8 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
         "seconds_split_per_keyframe": {k: v / max(1, len(frames)) for k, v in pred.seconds.items()},
         # what the predictor holds for the global BA until the sequence ends (features, matches)
         "match_store_mb_per_keyframe": pred.match_store.nbytes() / 2**20 / max(1, len(frames)),
+        "match_store_peak_mb_per_keyframe": max(store_peak[0], pred.match_store.nbytes()) / 2**20
+        / max(1, len(frames)),
         "seconds_per_window": float(np.mean([w["seconds"] for w in ok])) if ok else None,
         "rot_err_deg_mean": float(np.mean([r for w in ok for r in w["rot_err_deg"]])) if ok else None,
         "tdir_err_deg_mean": float(np.mean([r for w in ok for r in w["tdir_err_deg"]])) if ok else None,

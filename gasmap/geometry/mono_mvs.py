@@ -60,7 +60,8 @@ from gasmap.errors import ConfigError, PredictorFailure, TooLittleMotion
 from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
 from gasmap.geometry.mono.global_ba import (EPIPOLAR_GATE_PX, NEAR_GAP, MatchStore, epipolar_shift_px,
                                             global_bundle_adjust, match_more_pairs, project_observations)
-from gasmap.geometry.mono.features import Features, HeapSelectNeeded, OpenCVMatcher, get_matcher, strongest
+from gasmap.geometry.mono.features import (Features, HeapSelectNeeded, OpenCVMatcher, Superset, get_matcher, strongest,
+                                           strongest_index, subset)
 from gasmap.geometry.mono.relpose import (TooFewMatches, initial_pair, msac_cost, pnp_pose, pose_from_pair,
                                           relative_pose, rotation_cycle_outliers, sampson_px, triangulate)
 from gasmap.geometry.mono.stereo import consistency_count, plane_sweep
@@ -144,8 +145,10 @@ class MonoMVSPredictor(Predictor):
         #: every window's inlier matches (frame keys ``(matcher, frame index)``), for refine_trajectory
         self.match_store = MatchStore()
         self._K_est_source = ""
-        #: cumulative seconds per part (features, matching, pose, stereo), for bench/bench_mono.py
-        self.seconds = {"features": 0.0, "matching": 0.0, "pose": 0.0, "stereo": 0.0, "global_ba": 0.0}
+        #: cumulative seconds per part (features, matching, pose, stereo, global BA, and loading the retry
+        #: matcher), for bench/bench_mono.py
+        self.seconds = {"features": 0.0, "matching": 0.0, "pose": 0.0, "stereo": 0.0, "global_ba": 0.0,
+                        "load": 0.0}
         if m.num_threads > 0:
             import torch
             torch.set_num_threads(m.num_threads)
@@ -182,12 +185,14 @@ class MonoMVSPredictor(Predictor):
             return
         if self._retry_matcher is None:
             from gasmap.errors import DependencyError
+            t = time.perf_counter()     # DISK + LightGlue: importing torch and loading weights, ~2 s once
             try:
                 self._retry_matcher = get_matcher(m.retry_features, m.retry_max_keypoints, m.retry_long_side,
                                                   m.match_threshold, "none", **self._opencv_options())
             except DependencyError as exc:
                 log.warning("mono_mvs: retry matcher %s unavailable (%s)", m.retry_features, exc)
                 self._retry_matcher = False
+            self.seconds["load"] += time.perf_counter() - t
         if self._retry_matcher:
             yield self._retry_matcher
 
@@ -239,16 +244,34 @@ class MonoMVSPredictor(Predictor):
                 return own
         return ft
 
-    def _ba_features(self, frame: Frame, grey: np.ndarray) -> Features:
-        """The global BA's own SIFT keypoints of ``frame`` (``mono.global_ba_keypoints`` of contrast >=
-        ``global_ba_min_contrast``): from the keyframe's one detection where the windows share it."""
-        m = self.mono
+    def _keep_ba_features(self, frame: Frame) -> None:
+        """Keep the global BA's own SIFT keypoints of ``frame`` (``mono.global_ba_keypoints`` of contrast >=
+        ``global_ba_min_contrast``) and, where the BA may have to detect them again at
+        ``global_ba_sparse_contrast`` (``mono.global_ba_sparse_pairs``, see :meth:`_sparse_redetect`), what
+        that detection needs.  Both come from the keyframe's one detection where the windows share it:
+        the second as a :class:`~gasmap.geometry.mono.features.Superset` of the first (in
+        ``MatchStore.reserves``; on blurred handheld keyframes a second SIFT detection of all 30 took 3.9
+        s, 0.13 s per keyframe).  Otherwise the BA's detector runs on a grey copy, kept for the second."""
+        m, store, key = self.mono, self.match_store, (BA_FEATURES, frame.index)
+        sparse = m.global_ba_sparse_pairs > 0
+        base = full = None
         if self._shares_detection(self.matcher):
+            every = self._every_sift(frame)
             try:
-                return strongest(self._every_sift(frame), m.global_ba_keypoints, m.global_ba_min_contrast)
+                base = strongest_index(every, m.global_ba_keypoints, m.global_ba_min_contrast)
+                if sparse and m.global_ba_sparse_contrast >= self.matcher.contrast_threshold:
+                    full = strongest_index(every, m.global_ba_keypoints, m.global_ba_sparse_contrast)
             except HeapSelectNeeded:
                 pass
-        return self.ba_matcher(m.global_ba_min_contrast).extract(grey)
+        if base is None:
+            grey = cv2.cvtColor(frame.color, cv2.COLOR_RGB2GRAY)
+            store.keep_features(key, self.ba_matcher(m.global_ba_min_contrast).extract(grey))
+        else:
+            store.keep_features(key, subset(every, base))
+        if full is not None:
+            store.reserves[frame.index] = Superset.of(every, base, full)
+        elif sparse:
+            store.images[frame.index] = (grey if base is None else cv2.cvtColor(frame.color, cv2.COLOR_RGB2GRAY))
 
     def _feat(self, frame: Frame, matcher) -> Features:
         key = self._key(frame, matcher)
@@ -373,10 +396,7 @@ class MonoMVSPredictor(Predictor):
             for f in frames:
                 if (BA_FEATURES, f.index) not in self.match_store.features:
                     t = time.perf_counter()
-                    grey = cv2.cvtColor(f.color, cv2.COLOR_RGB2GRAY)
-                    self.match_store.keep_features((BA_FEATURES, f.index), self._ba_features(f, grey))
-                    if m.global_ba_sparse_pairs > 0:
-                        self.match_store.images[f.index] = grey
+                    self._keep_ba_features(f)
                     self.seconds["features"] += time.perf_counter() - t
         del info["inlier_pairs"]
         if retried:
@@ -466,6 +486,7 @@ class MonoMVSPredictor(Predictor):
                 break
         for f in frame_index:                   # only this segment's first matching needed them
             self.match_store.images.pop(f, None)
+            self.match_store.reserves.pop(f, None)
         self.seconds["global_ba"] += time.perf_counter() - t0 - sparse.get("seconds", 0.0)
         if not rounds:
             return None
@@ -483,7 +504,9 @@ class MonoMVSPredictor(Predictor):
         """Where fewer than ``mono.global_ba_sparse_pairs`` of the segment's near keyframe pairs (at most
         ``NEAR_GAP`` apart) matched on the global BA's keypoints, detect them again on every keyframe at
         ``mono.global_ba_sparse_contrast`` (their pairs go with the old ones) and say so in ``report``;
-        True when it did, so the pairs are matched anew.
+        True when it did, so the pairs are matched anew.  A keyframe with a reserve
+        (:meth:`_keep_ba_features`) takes it instead of a detection: what
+        :func:`~gasmap.geometry.mono.features.strongest` keeps of the windows' detection at that threshold.
 
         Motion blur lowers every keypoint's contrast: on blurred handheld synthetic frames 132-670 of
         the keypoints pass 0.03 and 56-58 % of the near pairs match (clean synthetic 86-92 %, SUN3D
@@ -500,14 +523,15 @@ class MonoMVSPredictor(Predictor):
                    and b[1] in pos and abs(pos[a[1]] - pos[b[1]]) <= NEAR_GAP}
         if not near or len(matched) >= m.global_ba_sparse_pairs * near:
             return False
-        if any(f not in store.images for f in have):
+        if any(f not in store.images and f not in store.reserves for f in have):
             log.warning("global BA: %d of %d near pairs matched, but the keyframes' images are gone: not "
                         "detected again", len(matched), near)
             return False
         t = time.perf_counter()
         before = int(np.median([len(store.features[(BA_FEATURES, f)].xy) for f in have]))
         detector = self.ba_matcher(m.global_ba_sparse_contrast)
-        store.replace_features({(BA_FEATURES, f): detector.extract(store.images[f]) for f in have})
+        store.replace_features({(BA_FEATURES, f): store.reserves[f].expand(store.features[(BA_FEATURES, f)])
+                                if f in store.reserves else detector.extract(store.images[f]) for f in have})
         after = int(np.median([len(store.features[(BA_FEATURES, f)].xy) for f in have]))
         seconds = time.perf_counter() - t
         self.seconds["features"] += seconds      # not the global BA's (refine_trajectory subtracts it)

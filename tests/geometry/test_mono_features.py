@@ -16,8 +16,8 @@ from gasmap.core.transforms import invert, make_T, rotation_angle_deg
 from gasmap.datasets import open_sequence
 from gasmap.geometry.config import GeometryConfig
 from gasmap.datasets.base import Frame, FrameInfo
-from gasmap.geometry.mono.features import (OpenCVMatcher, SIFT_OCTAVE_LAYERS, mutual_ratio_match, retain_best,
-                                          strongest)
+from gasmap.geometry.mono.features import (Features, OpenCVMatcher, SIFT_OCTAVE_LAYERS, Superset, mutual_ratio_match,
+                                          retain_best, strongest, subset)
 from gasmap.geometry.mono.relpose import TooFewMatches, TwoViewResult, initial_pair, pose_from_pair
 from gasmap.geometry.predictor import get_predictor
 
@@ -109,24 +109,65 @@ def test_one_uncapped_sift_detection_gives_the_capped_detectors_keypoints_in_the
             assert (np.float32(got.scores) * np.float32(SIFT_OCTAVE_LAYERS) >= np.float32(contrast)).all()
 
 
+def test_superset_gives_back_its_keypoints_in_order_from_the_base_and_what_it_adds():
+    """Superset.of / expand: the full set in its own order, whether its keypoints come from the base
+    (which need not lie wholly inside it) or from the extra ones, float descriptors to within float16."""
+    rng = np.random.default_rng(3)
+    f = Features(rng.uniform(0, 640, (12, 2)), rng.uniform(0, 1, (12, 128)).astype(np.float32), rng.uniform(0, 1, 12),
+                 (640, 480))
+    base, full = np.array([4, 1, 7, 9]), np.array([7, 0, 4, 11, 2, 1])     # 9: in the base only
+    r = Superset.of(f, base, full)
+    assert r.order.tolist() == [2, -1, 0, -2, -3, 1] and r.extra.desc.dtype == np.float16
+    got = r.expand(subset(f, base))
+    assert np.array_equal(got.xy, f.xy[full]) and np.array_equal(got.scores, f.scores[full])
+    assert got.desc.dtype == np.float32 and np.abs(got.desc - f.desc[full]).max() <= 2.5e-4
+    assert got.image_size == (640, 480) and r.nbytes == 6 * 4 + 3 * (16 + 256 + 8)
+    same = Superset.of(f, base, base).expand(subset(f, base))       # nothing added
+    assert np.array_equal(same.xy, f.xy[base]) and np.array_equal(same.desc, f.desc[base])
+
+
 def _sift_predictor(**mono):
     return get_predictor("mono_mvs", from_dict(GeometryConfig, {"mono": {"features": "sift", **mono}}, "geometry"))
 
 
 def test_the_windows_and_the_global_ba_share_one_sift_detection():
     """With SIFT windows the predictor detects once per keyframe: the windows' features are exactly what
-    their capped detector finds (checked once against it), the global BA's those of contrast >= 0.03."""
+    their capped detector finds (checked once against it), the global BA's those of contrast >= 0.03,
+    and the reserve for a detection at global_ba_sparse_contrast (0.015) holds what that detector finds
+    (plus at most a rare keypoint it pre-screens away) in the order strongest() gives, without a grey
+    copy of the keyframe."""
+    from gasmap.geometry.mono_mvs import BA_FEATURES
     m = GeometryConfig().mono
     frame = Frame(FrameInfo(3, "f003", 0.0, None), _textured(2, contrast=0.4))
     grey = cv2.cvtColor(frame.color, cv2.COLOR_RGB2GRAY)
     pred = _sift_predictor()
-    window, ba = pred._feat(frame, pred.matcher), pred._ba_features(frame, grey)
+    window = pred._feat(frame, pred.matcher)
+    pred._keep_ba_features(frame)
+    store = pred.match_store
+    ba = store.features[(BA_FEATURES, 3)]
     own_window = pred.matcher.extract(frame.color)
     own_ba = pred.ba_matcher(m.global_ba_min_contrast).extract(grey)
     assert len(own_window.xy) == m.max_keypoints and 100 < len(own_ba.xy) < len(own_window.xy)
     assert np.array_equal(window.xy, own_window.xy) and np.array_equal(window.desc, own_window.desc)
     assert np.array_equal(ba.xy, own_ba.xy) and np.array_equal(ba.desc, own_ba.desc)
     assert pred._one_sift is True and len(pred._every) == 1
+
+    assert store.images == {} and list(store.reserves) == [3]
+    low = store.reserves[3].expand(ba)
+    want = strongest(pred._every_sift(frame), m.global_ba_keypoints, m.global_ba_sparse_contrast)
+    own_low = pred.ba_matcher(m.global_ba_sparse_contrast).extract(grey)
+    assert len(own_ba.xy) < len(own_low.xy) <= m.global_ba_keypoints
+    assert np.array_equal(low.xy, want.xy) and np.array_equal(low.scores, want.scores)
+    assert low.desc.dtype == np.float32 and np.abs(low.desc - want.desc).max() < 2.5e-4
+    key = {tuple(p) for p in low.xy}
+    assert all(tuple(p) in key for p in own_low.xy) and len(low.xy) - len(own_low.xy) <= 0.005 * len(own_low.xy)
+    # the reserve holds only what the BA's own keypoints lack, at half the bytes per descriptor
+    assert store.reserves[3].nbytes < 0.6 * sum(a.nbytes for a in (want.xy, want.desc, want.scores))
+
+    off = _sift_predictor(global_ba_sparse_contrast=0.005)     # below the windows' detection: detected again
+    off._feat(frame, off.matcher)
+    off._keep_ba_features(frame)
+    assert off.match_store.reserves == {} and np.array_equal(off.match_store.images[3], grey)
 
     off = _sift_predictor(one_sift_detection=False)
     assert np.array_equal(off._feat(frame, off.matcher).xy, own_window.xy) and not off._every

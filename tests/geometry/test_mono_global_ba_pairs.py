@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from gasmap.core.transforms import invert, make_T
-from gasmap.geometry.mono.features import Features
+from gasmap.geometry.mono.features import Features, Superset
 from gasmap.geometry.mono.global_ba import (MatchStore, covisibility, epipolar_band_pairs, guided_match,
                                            match_more_pairs)
 from gasmap.geometry.mono.relpose import fundamental_matrix
@@ -315,10 +315,12 @@ def test_replace_features_drops_the_pairs_that_index_the_old_ones():
     store.add(("ba", 1), kp[1], ("ba", 2), kp[2], np.array([[1, 1]]))
     store.add(("s", 0), kp[0], ("s", 1), kp[1], np.array([[0, 1]]), spare=True)
     store.images[1] = np.zeros((4, 5), np.uint8)
-    assert store.nbytes() >= 20
+    store.reserves[1] = Superset.of(Features(np.zeros((3, 2)), np.zeros((3, 8), np.float32), np.ones(3), (640, 480)),
+                                    np.array([0]), np.array([0, 2]))
+    assert store.nbytes() >= 20 + store.reserves[1].nbytes > 20
     new = Features(np.zeros((3, 2)), np.zeros((3, 8), np.float32), np.ones(3), (640, 480))
     assert store.replace_features({("ba", 1): new}) == 2    # both pairs of ("ba", 1); the spare "s" pair stays
     assert store.pairs == {} and list(store.spare) == [(("s", 0), ("s", 1))]
     assert store.features[("ba", 1)] is new and ("ba", 1) not in store.keypoints
     store.forget_before(2)
-    assert store.images == {} and store.spare == {}
+    assert store.images == {} and store.reserves == {} and store.spare == {}

@@ -625,8 +625,9 @@ def test_global_ba_detects_its_keypoints_again_where_few_near_pairs_match(shared
     """mono.global_ba_sparse_pairs: SUN3D fragment-2 frames 3160..3200 (5 keyframes) match all 10 near pairs
     on the global BA's keypoints, so nothing is detected again.  When only the 4 consecutive pairs of them
     have matched (what motion blur does), every keyframe's keypoints are detected again at
-    global_ba_sparse_contrast from the grey copy kept for it, all pairs are matched anew on those and
-    the adjustment still lands near the dataset's poses; the grey copies go after the segment."""
+    global_ba_sparse_contrast (taken from the reserve of the windows' detection kept for it, or from a
+    grey copy where the windows detect on their own), all pairs are matched anew on those and the
+    adjustment still lands near the dataset's poses; the reserves and grey copies go after the segment."""
     fragment = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-2-rgbd-frames"
     if not fragment.is_dir():
         pytest.skip(f"{fragment} not found")
@@ -648,16 +649,20 @@ def test_global_ba_detects_its_keypoints_again_where_few_near_pairs_match(shared
 
     monkeypatch.setattr(mono_mvs, "match_more_pairs", blurred)
     all_pairs = {(i, j) for i in range(5) for j in range(i + 1, 5)}
-    for thin in (False, True):
+    for thin, shared in ((False, True), (True, True), (True, False)):
         calls.clear()
-        pred = _predictor(stereo_width=160)
+        pred = _predictor(stereo_width=160, one_sift_detection=shared)
         for k in range(3):
             pred.predict(frames[k:k + 3], K)
         store = pred.match_store
-        assert sorted(store.images) == list(range(5)) and store.images[0].shape == (480, 640)
+        if shared:
+            assert sorted(store.reserves) == list(range(5)) and store.images == {}
+        else:
+            assert sorted(store.images) == list(range(5)) and store.images[0].shape == (480, 640)
+            assert store.reserves == {}
         n_before = [len(store.features[(BA_FEATURES, i)].xy) for i in range(5)]
         ref = pred.refine_trajectory(list(range(5)), world_from_cam, K)
-        assert ref is not None and ref.world_from_cam is not None and store.images == {}
+        assert ref is not None and ref.world_from_cam is not None and store.images == store.reserves == {}
         n_after = [len(store.features[(BA_FEATURES, i)].xy) for i in range(5)]
         assert calls[0] == all_pairs
         if not thin:

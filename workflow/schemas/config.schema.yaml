@@ -419,8 +419,11 @@ properties:
               are matched anew on those before the adjustment (motion blur: handheld
               synthetic scenes, 56-58 % of the near pairs matched at 0.03, Sim(3)
               ATE seeds 0/1/2 1.74/2.27/3.78 -> 1.23/1.45/1.56 cm; SUN3D 95-100 %,
-              clean synthetic 86-92 %, unchanged). Keeps a grey copy of each keyframe
-              (0.3 MB at 640x480) until the adjustment. 0 = never'
+              clean synthetic 86-92 %, unchanged). Keeps, until the adjustment, what
+              those keypoints add to each keyframe''s (taken from the windows'' one
+              SIFT detection, float16 descriptors; where the windows do not share
+              it, one_sift_detection, a grey copy of the keyframe, 0.3 MB at 640x480,
+              to detect them on). 0 = never'
           global_ba_sparse_contrast:
             type: number
             description: contrast threshold of the global BA's SIFT keypoints in a

@@ -315,11 +315,66 @@ def strongest(f: Features, n: int, min_contrast: float) -> Features:
     refining them, so a keypoint whose sample fails that screen at the higher threshold but refines to a
     contrast above it is found only at the lower one (SUN3D fragment-1 frame 935 at 0.03: 620 against
     OpenCV's 619)."""
+    return subset(f, strongest_index(f, n, min_contrast))
+
+
+def strongest_index(f: Features, n: int, min_contrast: float) -> np.ndarray:
+    """The indices into ``f`` of :func:`strongest`'s keypoints, in its order."""
     passes = np.asarray(f.scores, np.float32) * np.float32(SIFT_OCTAVE_LAYERS) >= np.float32(min_contrast)
     keep = np.nonzero(passes)[0]
     if n > 0:
         keep = keep[retain_best(f.scores[keep], n)]
+    return keep
+
+
+def subset(f: Features, keep: np.ndarray) -> Features:
+    """The keypoints ``keep`` (indices) of ``f``, in that order."""
     return Features(f.xy[keep], f.desc[keep], f.scores[keep], f.image_size)
+
+
+@dataclass
+class Superset:
+    """Features that hold a set already kept elsewhere (the *base*), stored as what they add to it.
+
+    ``order[i]`` says where the i-th keypoint is: the base's ``order[i]``-th where >= 0, otherwise
+    ``extra``'s ``-1 - order[i]``-th.  Float descriptors of ``extra`` are kept as float16: RootSIFT
+    components lie in [0, 1], so each is at most 2.5e-4 off, and a keypoint costs 280 bytes instead of
+    536.  :meth:`expand` gives the whole set back in its order, as float32."""
+
+    order: np.ndarray
+    extra: Features
+
+    @classmethod
+    def of(cls, f: Features, base: np.ndarray, full: np.ndarray) -> "Superset":
+        """The keypoints ``full`` of ``f`` (indices, in their order) against the base ``subset(f, base)``."""
+        where = np.full(len(f.xy), -1, np.int64)
+        where[base] = np.arange(len(base))
+        order = where[full]
+        new = order < 0
+        order[new] = -1 - np.arange(int(new.sum()))
+        extra = subset(f, full[new])
+        if extra.desc.dtype == np.float32:
+            extra.desc = extra.desc.astype(np.float16)
+        return cls(order.astype(np.int32), extra)
+
+    def expand(self, base: Features) -> Features:
+        """The whole set, given the base it was stored against."""
+        new = self.order < 0
+        at_base, at_extra = self.order[~new], -1 - self.order[new]
+        desc_type = np.float32 if self.extra.desc.dtype == np.float16 else base.desc.dtype
+        xy = np.empty((len(self.order), 2), np.float64)
+        desc = np.empty((len(self.order), base.desc.shape[1]), desc_type)
+        scores = np.empty(len(self.order), np.float64)
+        for out, b, e in ((xy, base.xy, self.extra.xy), (desc, base.desc, self.extra.desc),
+                          (scores, base.scores, self.extra.scores)):
+            out[~new] = b[at_base]
+            out[new] = e[at_extra]
+        return Features(xy, desc, scores, base.image_size)
+
+    @property
+    def nbytes(self) -> int:
+        e = self.extra
+        return self.order.nbytes + e.xy.nbytes + e.desc.nbytes + e.scores.nbytes
 
 
 class LightGlueMatcher(FeatureMatcher):

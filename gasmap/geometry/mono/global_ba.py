@@ -65,8 +65,13 @@ class MatchStore:
     #: consecutive keyframes that no other pair joins
     spare: dict = field(default_factory=dict)
     #: ``images[frame_index]``: a grey copy of the keyframe, kept only where the global BA may have to
-    #: detect its keypoints again (``mono.global_ba_sparse_pairs``)
+    #: detect its keypoints again (``mono.global_ba_sparse_pairs``) and ``reserves`` has nothing for it
     images: dict = field(default_factory=dict)
+    #: ``reserves[frame_index]``: the keyframe's keypoints at the global BA's lower contrast threshold
+    #: (``mono.global_ba_sparse_contrast``), a :class:`~gasmap.geometry.mono.features.Superset` of its
+    #: ``features[(BA_FEATURES, frame_index)]``, taken from the detection the windows share; kept, in place
+    #: of a grey copy, only where the global BA may have to use them
+    reserves: dict = field(default_factory=dict)
     #: ``depths[frame_index]``: ``(depth, (width, height))``, the keyframe's plane-sweep depth at stereo
     #: resolution (0 = invalid; at its window's scale) and the image size it covers, from the first window
     #: that computed it, kept only for the depth check of :func:`global_bundle_adjust`
@@ -90,10 +95,11 @@ class MatchStore:
         return gone
 
     def nbytes(self) -> int:
-        """Bytes of the arrays held (keypoints, pair indices, the kept features, grey images and depths)."""
+        """Bytes of the arrays held (keypoints, pair indices, the kept features and reserves, grey images
+        and depths)."""
         feats = sum(f.xy.nbytes + f.desc.nbytes + f.scores.nbytes for f in self.features.values())
         depths = sum(d.nbytes for d, _ in self.depths.values())
-        return feats + depths + sum(a.nbytes for d in (self.keypoints, self.pairs, self.spare, self.images)
+        return feats + depths + sum(r.nbytes for r in self.reserves.values()) + sum(a.nbytes for d in (self.keypoints, self.pairs, self.spare, self.images)
                                     for a in d.values())
 
     def add(self, key_a, xy_a: np.ndarray, key_b, xy_b: np.ndarray, idx: np.ndarray, spare: bool = False
@@ -162,6 +168,7 @@ class MatchStore:
         self.spare = {k: v for k, v in self.spare.items() if k[0][1] >= frame_index and k[1][1] >= frame_index}
         self.keypoints = {k: v for k, v in self.keypoints.items() if k[1] >= frame_index}
         self.images = {k: v for k, v in self.images.items() if k >= frame_index}
+        self.reserves = {k: v for k, v in self.reserves.items() if k >= frame_index}
         self.depths = {k: v for k, v in self.depths.items() if k >= frame_index}
         self.features = {k: v for k, v in self.features.items() if k[1] >= frame_index}
 
