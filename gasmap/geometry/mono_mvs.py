@@ -250,8 +250,8 @@ class MonoMVSPredictor(Predictor):
         ``global_ba_sparse_contrast`` (``mono.global_ba_sparse_pairs``, see :meth:`_sparse_redetect`), what
         that detection needs.  Both come from the keyframe's one detection where the windows share it:
         the second as a :class:`~gasmap.geometry.mono.features.Superset` of the first (in
-        ``MatchStore.reserves``; on blurred handheld keyframes a second SIFT detection of all 30 took 3.9
-        s, 0.13 s per keyframe).  Otherwise the BA's detector runs on a grey copy, kept for the second."""
+        ``MatchStore.reserves``; on the 30 blurred keyframes of a handheld synthetic scene a second SIFT
+        detection took 2.5-5.3 s).  Otherwise the BA's detector runs on a grey copy, kept for the second."""
         m, store, key = self.mono, self.match_store, (BA_FEATURES, frame.index)
         sparse = m.global_ba_sparse_pairs > 0
         base = full = None
@@ -271,7 +271,7 @@ class MonoMVSPredictor(Predictor):
         if full is not None:
             store.reserves[frame.index] = Superset.of(every, base, full)
         elif sparse:
-            store.images[frame.index] = (grey if base is None else cv2.cvtColor(frame.color, cv2.COLOR_RGB2GRAY))
+            store.images[frame.index] = grey if base is None else cv2.cvtColor(frame.color, cv2.COLOR_RGB2GRAY)
 
     def _feat(self, frame: Frame, matcher) -> Features:
         key = self._key(frame, matcher)

@@ -99,8 +99,9 @@ class MatchStore:
         and depths)."""
         feats = sum(f.xy.nbytes + f.desc.nbytes + f.scores.nbytes for f in self.features.values())
         depths = sum(d.nbytes for d, _ in self.depths.values())
-        return feats + depths + sum(r.nbytes for r in self.reserves.values()) + sum(a.nbytes for d in (self.keypoints, self.pairs, self.spare, self.images)
-                                    for a in d.values())
+        reserves = sum(r.nbytes for r in self.reserves.values())
+        return feats + depths + reserves + sum(a.nbytes for d in (self.keypoints, self.pairs, self.spare, self.images)
+                                               for a in d.values())
 
     def add(self, key_a, xy_a: np.ndarray, key_b, xy_b: np.ndarray, idx: np.ndarray, spare: bool = False
             ) -> None:
