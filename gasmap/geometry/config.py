@@ -83,11 +83,12 @@ class MonoConfig:
                                                     "matches/inliers (none = fail the window); not tried again where "
                                                     "the pair that failed already failed it in an earlier window"})
     retry_max_keypoints: int = field(default=1024, metadata={"help": "keypoints per image of the retry matcher"})
-    retry_long_side: int = field(default=400, metadata={
-        "help": "long image side (px) of the retry matcher. 400 rather than 480: DISK costs 0.8 instead of 1.3 s per "
-                "640x480 image on this 2-core CPU; on the handheld synthetic scenes that need it, Sim(3) ATE "
-                "5-order medians seed 5 1.473 -> 1.478 cm, seed 7 1.161 -> 1.123 (worst order 3.14 -> 0.96), "
-                "seed 6 (one order) 1.051 -> 0.991"})
+    retry_long_side: int = field(default=480, metadata={
+        "help": "long image side (px) of the retry matcher. DISK costs 1.3 s per 640x480 image at 480 and 0.8 s at 400 "
+                "on this 2-core CPU, but at 400 the TUM fr3 subsample's first pair (frames 0 and 10, ../shared) has "
+                "50 matches instead of 152 and its run fails (352/440/520/640: 66/84/124/152); on the handheld "
+                "synthetic scenes 400 gave Sim(3) ATE 5-order medians seed 5 1.473 -> 1.478 cm, seed 7 1.161 -> "
+                "1.123"})
     feature_long_side: int = field(default=640, metadata={"help": "long image side (px) the detector runs at "
                                                                   "(never upscales)"})
     match_threshold: float = field(default=0.1, metadata={"help": "LightGlue match filter threshold"})

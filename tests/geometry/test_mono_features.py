@@ -417,3 +417,24 @@ def test_relative_pose_on_a_plane_replaces_ransacs_twin_motion(monkeypatch):
     r = relpose.relative_pose(xa, xb, K)
     assert rotation_angle_deg(r.cam_b_from_a[:3, :3].T @ T[:3, :3]) < 0.01
     assert r.inliers.sum() >= len(xa) - 1
+
+
+def test_retry_matcher_at_its_default_size_joins_the_tum_pair_sift_cannot(shared_data):
+    """TUM fr3 subsample frames 0 and 10 (10 s apart, the shared scene sheet's two keyframes): the windows'
+    SIFT finds too few matches for a window (32 < min_matches), the retry matcher at its default size
+    enough (152 at 480 px; at 400 px 50, and the sheet's run failed)."""
+    from gasmap.errors import DependencyError
+    from gasmap.geometry.mono.features import get_matcher
+    rgb = shared_data / "tum_fr3_long_office_household_superglue" / "rgb"
+    if not rgb.is_dir():
+        pytest.skip(f"{rgb} not found")
+    a, b = (cv2.cvtColor(cv2.imread(str(rgb / f"{t}.png")), cv2.COLOR_BGR2RGB)
+            for t in ("1341847980.722988", "1341847990.810771"))
+    m = GeometryConfig().mono
+    sift = _sift_predictor().matcher
+    assert len(sift.match(sift.extract(a), sift.extract(b)).idx) < m.min_matches
+    try:
+        retry = get_matcher(m.retry_features, m.retry_max_keypoints, m.retry_long_side, m.match_threshold, "none")
+    except DependencyError as exc:
+        pytest.skip(f"retry matcher unavailable: {exc}")
+    assert len(retry.match(retry.extract(a), retry.extract(b)).idx) >= 2 * m.min_matches
