@@ -263,15 +263,13 @@ class MonoMVSPredictor(Predictor):
                     full = strongest_index(every, m.global_ba_keypoints, m.global_ba_sparse_contrast)
             except HeapSelectNeeded:
                 pass
-        if base is None:
-            grey = cv2.cvtColor(frame.color, cv2.COLOR_RGB2GRAY)
-            store.keep_features(key, self.ba_matcher(m.global_ba_min_contrast).extract(grey))
-        else:
-            store.keep_features(key, subset(every, base))
+        grey = cv2.cvtColor(frame.color, cv2.COLOR_RGB2GRAY) if base is None or (sparse and full is None) else None
+        store.keep_features(key, subset(every, base) if base is not None
+                            else self.ba_matcher(m.global_ba_min_contrast).extract(grey))
         if full is not None:
             store.reserves[frame.index] = Superset.of(every, base, full)
         elif sparse:
-            store.images[frame.index] = grey if base is None else cv2.cvtColor(frame.color, cv2.COLOR_RGB2GRAY)
+            store.images[frame.index] = grey
 
     def _feat(self, frame: Frame, matcher) -> Features:
         key = self._key(frame, matcher)

@@ -155,12 +155,7 @@ class MatchStore:
         # drop the observations of a view that holds two keypoints of one track, then tracks with < 2 left
         pair_key = tid * (view.max() + 1) + view
         _, inv, c = np.unique(pair_key, return_inverse=True, return_counts=True)
-        keep = c[inv] == 1
-        n_obs = np.bincount(tid[keep], minlength=int(tid.max()) + 1)
-        keep &= n_obs[tid] >= 2
-        good = n_obs >= 2
-        remap = np.full(len(n_obs), -1, np.int64)
-        remap[good] = np.arange(int(good.sum()))
+        keep, remap = tracks_seen_twice(tid, c[inv] == 1, int(tid.max()) + 1)
         return np.c_[remap[tid[keep]], view[keep], np.arange(int(keep.sum()))], xy[keep]
 
     def forget_before(self, frame_index: int) -> None:
@@ -172,6 +167,16 @@ class MatchStore:
         self.reserves = {k: v for k, v in self.reserves.items() if k >= frame_index}
         self.depths = {k: v for k, v in self.depths.items() if k >= frame_index}
         self.features = {k: v for k, v in self.features.items() if k[1] >= frame_index}
+
+
+def tracks_seen_twice(track: np.ndarray, keep: np.ndarray, n_tracks: int) -> tuple[np.ndarray, np.ndarray]:
+    """The observations ``keep`` (a mask over ``track``, their track ids < ``n_tracks``) of the tracks that
+    keep two or more of them, and those tracks' new ids (0, 1, ... in track order; -1 for the others)."""
+    n_left = np.bincount(track[keep], minlength=n_tracks)
+    good = n_left >= 2
+    remap = np.full(n_tracks, -1, np.int64)
+    remap[good] = np.arange(int(good.sum()))
+    return keep & good[track], remap
 
 
 def robust_cost(residual_px: np.ndarray, loss: str, scale_px: float) -> float:
@@ -611,11 +616,7 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
         bad = depth_outliers(K, cfw, track, view, xy, [matches.depths.get(int(f)) for f in frame_index],
                              depth_check_px)
         depth_dropped = int(bad.sum())
-        keep = ~bad
-        n_left = np.bincount(track[keep], minlength=n_tracks)
-        keep &= n_left[track] >= 2
-        renum = np.full(n_tracks, -1, np.int64)
-        renum[n_left >= 2] = np.arange(int((n_left >= 2).sum()))
+        keep, renum = tracks_seen_twice(track, ~bad, n_tracks)
         track, view, xy = renum[track[keep]], view[keep], xy[keep]
         if not len(track):
             return None
