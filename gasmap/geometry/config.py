@@ -209,7 +209,9 @@ class MonoConfig:
         "help": "segments of at least this many keyframes also estimate the focal length in the global BA (one "
                 "extra pass on the tracks seen 3+ times, focal free; synthetic 30 keyframes: within 0.07 % of the "
                 "truth from the right K, 0.35 % from an 11 % wrong one); 0 = off. Shorter segments constrain it "
-                "poorly (SUN3D, 5-10 keyframes: 542-580 px around the given 570)"})
+                "poorly (SUN3D, 5-10 keyframes: 542-580 px around the given 570; 17 keyframes, fragment 2 at "
+                "stride 3: 552.3 px from 570.3 in use, 560.8 from pycolmap's 559.2 self-calibration, so the "
+                "estimate follows the focal length it starts from)"})
     refit_focal_rel: float = field(default=0.015, metadata={
         "help": "when the focal estimate differs from the focal length in use by more than this fraction, the "
                 "geometry stage runs the sequence once more with it (monocular geometry is very sensitive to it: "
