@@ -67,6 +67,7 @@ geometry:
     fallback: sift  # OpenCV features used when the learned matcher cannot load (none = error)
     max_keypoints: 2048  # keypoints per image
     retry_features: disk_lightglue  # second matcher tried on a window where `features` finds too few matches/inliers (none = fail the window); not tried again where the pair that failed already failed it in an earlier window
+    bridge_before_retry: true  # where the engine can load video frames between two keyframes (geometry.bridge_depth) and the new one has too few `features` matches with the one before, bridge keyframes (the frames between) come before `retry_features`; the retry follows when no bridge keyframe can be placed
     retry_max_keypoints: 1024  # keypoints per image of the retry matcher
     retry_long_side: 480  # long image side (px) of the retry matcher. DISK costs 1.3 s per 640x480 image at 480 and 0.8 s at 400 on this 2-core CPU, but at 400 the TUM fr3 subsample's first pair (frames 0 and 10, ../shared) has 50 matches instead of 152 and its run fails (352/440/520/640: 66/84/124/152); on the handheld synthetic scenes 400 gave Sim(3) ATE 5-order medians seed 5 1.473 -> 1.478 cm, seed 7 1.161 -> 1.123
     feature_long_side: 640  # long image side (px) the detector runs at (never upscales)
@@ -82,6 +83,7 @@ geometry:
     init_parallax_px: 20.0  # a window starts from the pair (0, j) with most E inliers x min(1, parallax / this px)
     min_parallax_px: 3.0  # median rotation-compensated flow below this (px) = pure rotation -> failure
     max_cycle_deg: 5.0  # a window's pairwise rotations must close around each 3-cycle within this (deg), else the pose of the pair in most broken cycles (among equals a non-consecutive one) is dropped and its matches re-checked under the window's poses: a wrong E was 13-83 deg off on synthetic scenes, correct windows close within 1.7 deg on SUN3D (4.9 on fragment-2 at stride 5); 0 = off
+    pnp_max_pair_deg: 2.0  # a window's view registered by PnP whose rotation relative to its best-matched registered neighbour turns more than this (deg) from their essential-matrix pose takes the pair's pose (scaled by the points) where that fits the tracks and the pair's matches better (0 = off)
     cycle_recheck_deg: 2.0  # a window of three whose pairwise rotations close only within more than this (deg) has each pair's essential matrix estimated again on its matches in cycle_recheck_runs - 1 more orders; of the combinations that close the cycle within this, the one that fits the matches best is kept (RANSAC stops at whichever model first looks confident, and on short baselines wrong ones do: SUN3D fragment-2, a window's third view 3.4 deg off -> 0.75); 0 = off
     cycle_recheck_runs: 4  # estimates of each pair's essential matrix compared by the cycle re-check (the first one included)
     min_texture: 4.0  # grey std (0..255) of a frame's gradients below this = textureless -> failure

@@ -51,3 +51,9 @@ class PredictorFailure(GasmapError):
 class TooLittleMotion(PredictorFailure):
     """A window failed because its frames are too close (pure rotation, too small a baseline): frames
     between them (the engine's bridge keyframes) cannot help."""
+
+
+class RetryDeferred(PredictorFailure):
+    """A window failed on its new frame's tie to the keyframe before it, and the predictor left its costlier
+    second method for later (``predict(..., defer_retry=True)``; mono_mvs: the retry matcher): frames
+    between the two (the engine's bridge keyframes) first, then the window again without deferring."""

@@ -82,6 +82,10 @@ class MonoConfig:
         default="disk_lightglue", metadata={"help": "second matcher tried on a window where `features` finds too few "
                                                     "matches/inliers (none = fail the window); not tried again where "
                                                     "the pair that failed already failed it in an earlier window"})
+    bridge_before_retry: bool = field(default=True, metadata={
+        "help": "where the engine can load video frames between two keyframes (geometry.bridge_depth) and the "
+                "new one has too few `features` matches with the one before, bridge keyframes (the frames "
+                "between) come before `retry_features`; the retry follows when no bridge keyframe can be placed"})
     retry_max_keypoints: int = field(default=1024, metadata={"help": "keypoints per image of the retry matcher"})
     retry_long_side: int = field(default=480, metadata={
         "help": "long image side (px) of the retry matcher. DISK costs 1.3 s per 640x480 image at 480 and 0.8 s at 400 "
@@ -120,6 +124,10 @@ class MonoConfig:
                 "the pair in most broken cycles (among equals a non-consecutive one) is dropped and its matches "
                 "re-checked under the window's poses: a wrong E was 13-83 deg off on synthetic scenes, correct "
                 "windows close within 1.7 deg on SUN3D (4.9 on fragment-2 at stride 5); 0 = off"})
+    pnp_max_pair_deg: float = field(default=2.0, metadata={
+        "help": "a window's view registered by PnP whose rotation relative to its best-matched registered "
+                "neighbour turns more than this (deg) from their essential-matrix pose takes the pair's pose "
+                "(scaled by the points) where that fits the tracks and the pair's matches better (0 = off)"})
     cycle_recheck_deg: float = field(default=2.0, metadata={
         "help": "a window of three whose pairwise rotations close only within more than this (deg) has each "
                 "pair's essential matrix estimated again on its matches in cycle_recheck_runs - 1 more orders; of "

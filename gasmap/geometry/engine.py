@@ -79,6 +79,11 @@ What we do (and where we differ)
   a close occluder), 120-130-140 turned its new view 7 deg off and the global BA could not pull it back
   (Sim(3) ATE 7.6 -> 3.8 cm).  When the frame fails after the bridge its weak placement is kept and the
   bridge leaves the live window (the next window would take its scale from the two).
+  A predictor with a costlier second method (``Predictor.defers_retry``; ``mono_mvs``: the retry matcher,
+  DISK + LightGlue at ~1 s per image against SIFT's 0.1 s) is asked to defer it where bridge keyframes
+  can be tried: a window whose new keyframe it cannot tie to the last one with its first method raises
+  ``RetryDeferred``, the bridges come first, and the window is tried again with the second method only
+  when they do not place the frame (handheld synthetic seeds 5 / 6 / 7: no DISK window left).
   Otherwise the new keyframe is **re-localised** against each of the last ``geometry.relocalise_keyframes``
   keyframes (a 2-frame window).  A keyframe that cannot be placed at all is **dropped** (never given a
   guessed pose).  After ``relocalise_keyframes`` consecutive drops tracking is lost and a **new segment**
@@ -110,7 +115,7 @@ from scipy.spatial.transform import Rotation
 from gasmap.core.camera import backproject
 from gasmap.core.transforms import invert, make_T, rotation_angle_deg
 from gasmap.datasets.base import Frame
-from gasmap.errors import InputError, PredictorFailure, TooLittleMotion
+from gasmap.errors import InputError, PredictorFailure, RetryDeferred, TooLittleMotion
 from gasmap.geometry.predictor import Predictor, WindowPrediction, known_rotation_error_deg
 from gasmap.io import Keyframe, atomic_path, write_keyframe
 
@@ -474,13 +479,16 @@ class TripletEngine:
         first = known[0].rec.world_from_cam
         return np.stack([invert(lv.rec.world_from_cam) @ first for lv in known])
 
-    def _predict(self, frames: list[Frame], known: list[_Live]) -> tuple[WindowPrediction, float]:
+    def _predict(self, frames: list[Frame], known: list[_Live], defer_retry: bool = False
+                 ) -> tuple[WindowPrediction, float]:
         t0 = time.perf_counter()
+        kw = {}
+        if getattr(self.predictor, "uses_known_poses", False) and len(known) >= 2:
+            kw["known"] = self._known_poses(known)
+        if defer_retry and getattr(self.predictor, "defers_retry", False):
+            kw["defer_retry"] = True
         try:
-            if getattr(self.predictor, "uses_known_poses", False) and len(known) >= 2:
-                pred = self.predictor.predict(frames, self.K, known=self._known_poses(known))
-            else:
-                pred = self.predictor.predict(frames, self.K)
+            pred = self.predictor.predict(frames, self.K, **kw)
         finally:
             dt = time.perf_counter() - t0
             self.seconds["predict"] += dt
@@ -497,12 +505,13 @@ class TripletEngine:
         self.metric = bool(pred.metric)
         return pred, dt
 
-    def _place(self, frames: list[Frame], known: list[_Live], rec: WindowRecord):
-        """Place the window's frames after ``len(known)`` already-placed ones.
+    def _place(self, frames: list[Frame], known: list[_Live], rec: WindowRecord, defer_retry: bool = False):
+        """Place the window's frames after ``len(known)`` already-placed ones (``defer_retry``: see
+        :meth:`_step`).
 
         Returns ``[(frame, world_from_cam, depth_world, conf, K)]`` for the new frames.  Raises
         PredictorFailure on any failure (the caller re-localises)."""
-        pred, dt = self._predict(frames, known)
+        pred, dt = self._predict(frames, known, defer_retry)
         rec.predict_s += dt
         rec.weak = pred.weak
         m = len(known)
@@ -740,13 +749,13 @@ class TripletEngine:
         """The live keyframes that a full window with a new frame starts with."""
         return list(self.live)[-(self.conf.window - 1):]
 
-    def _window(self, frame: Frame, known: list[_Live], n_win: int, status: str):
+    def _window(self, frame: Frame, known: list[_Live], n_win: int, status: str, defer_retry: bool = False):
         """``frame`` in a full window after the live keyframes ``known`` (:meth:`_known`):
         ``(record, placed, None)``, or ``(record, None, the PredictorFailure)``."""
         frames = [lv.frame for lv in known] + [frame]
         rec = WindowRecord(n_win, "-".join(str(f.index) for f in frames), frame.index, -1, status, self.segment)
         try:
-            return rec, self._place(frames, known, rec), None
+            return rec, self._place(frames, known, rec, defer_retry), None
         except PredictorFailure as exc:
             rec.failure = str(exc)
             return rec, None, exc
@@ -794,9 +803,18 @@ class TripletEngine:
         return exc is None or (not isinstance(exc, TooLittleMotion)
                                and self._bridge(frame, n_win, depth - 1, bridges, status))
 
+    def _can_bridge(self, frame: Frame) -> bool:
+        """Whether :meth:`_bridge` has video frames between the last live keyframe and ``frame`` to try."""
+        return (self.fetch is not None and self.conf.bridge_depth > 0 and bool(self.live)
+                and frame.index - self.live[-1].frame.index >= 2)
+
     def _step(self, frame: Frame, n_win: int) -> None:
         known = self._known()
-        rec, placed, exc = self._window(frame, known, n_win, "ok")
+        # Where bridge keyframes can be tried, a predictor with a costlier second method (mono_mvs: the
+        # retry matcher, DISK + LightGlue, ~1 s per image here against SIFT's 0.1) leaves it for after them
+        # when the new frame is too weakly tied to the last keyframe (RetryDeferred)
+        defer = self._can_bridge(frame)
+        rec, placed, exc = self._window(frame, known, n_win, "ok", defer_retry=defer)
         if placed is not None and rec.weak and self._bridge_weak(frame, n_win, rec):
             return
         if placed is None:
@@ -808,8 +826,19 @@ class TripletEngine:
                 log.info("window %d: frame %s placed after bridge keyframe(s) %s", n_win, frame.frame_id,
                          sorted(bridges))
                 return
-            if bridges:      # bridges were placed, the frame still is not
-                rec.failure += f"; bridge keyframe(s) {sorted(bridges)} placed, the frame still fails"
+            note = f"bridge keyframe(s) {sorted(bridges)} placed, the frame still fails" if bridges else ""
+            if isinstance(exc, RetryDeferred):
+                # the bridges did not place it: the window again (after those placed), with the second method
+                note = note or "no bridge keyframe placed"
+                known = self._known()
+                again, placed, exc = self._window(frame, known, n_win, "bridged" if bridges else "ok")
+                if placed is not None:
+                    again.failure = f"{rec.failure}; {note}; placed by the predictor's retry"
+                    self._keep(again, placed, known)
+                    return
+                note += f"; then {exc}"
+            if note:
+                rec.failure += f"; {note}"
             placed = self._relocalise(frame, rec)
             if placed is None:
                 rec.status = "dropped"

@@ -55,8 +55,9 @@ import cv2
 import numpy as np
 
 from gasmap.core.camera import Intrinsics
+from gasmap.core.transforms import invert, rotation_angle_deg
 from gasmap.datasets.base import Frame
-from gasmap.errors import ConfigError, PredictorFailure, TooLittleMotion
+from gasmap.errors import ConfigError, PredictorFailure, RetryDeferred, TooLittleMotion
 from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
 from gasmap.geometry.mono.global_ba import (EPIPOLAR_GATE_PX, NEAR_GAP, MatchStore, epipolar_shift_px,
                                             global_bundle_adjust, match_more_pairs, project_observations)
@@ -109,6 +110,7 @@ class MonoMVSPredictor(Predictor):
     needs_depth = False
     uses_known_poses = True
     wants_intrinsics = True
+    defers_retry = True
 
     def __init__(self, conf):
         self.conf = conf
@@ -176,12 +178,15 @@ class MonoMVSPredictor(Predictor):
         m = self.mono
         return {"ratio": m.match_ratio, "sift_contrast_threshold": m.sift_contrast_threshold, "root_sift": m.root_sift}
 
+    def _has_retry(self) -> bool:
+        return self.mono.retry_features not in ("none", self.matcher.name)
+
     def matchers(self):
         """The configured matcher, then (lazily) ``mono.retry_features`` for windows where the first
         finds too few matches (e.g. SIFT on low-texture SUN3D fragment-1)."""
         yield self.matcher
         m = self.mono
-        if m.retry_features == "none" or m.retry_features == self.matcher.name:
+        if not self._has_retry():
             return
         if self._retry_matcher is None:
             from gasmap.errors import DependencyError
@@ -294,12 +299,15 @@ class MonoMVSPredictor(Predictor):
         return self._matches[key]
 
     # ------------------------------------------------------------------------------------------
-    def predict(self, frames: Sequence[Frame], K: np.ndarray | None, known: np.ndarray | None = None
-                ) -> WindowPrediction:
+    def predict(self, frames: Sequence[Frame], K: np.ndarray | None, known: np.ndarray | None = None,
+                defer_retry: bool = False) -> WindowPrediction:
         """The window's poses, depth and confidence.  ``known``: the engine's cam_from_first of the
         window's first ``len(known)`` (already placed) frames, any scale.  A solution that turns them
         more than ``geometry.shared_max_rotation_deg`` away (the engine would refuse it) is redone with
-        the next matcher (``mono.retry_features``); when that one does no better the first is returned."""
+        the next matcher (``mono.retry_features``); when that one does no better the first is returned.
+        ``defer_retry`` (the engine can try bridge keyframes): where the first matcher finds too few
+        matches between the last two frames, raise :class:`~gasmap.errors.RetryDeferred` instead of
+        trying the next one (``mono.bridge_before_retry``)."""
         m = self.mono
         n = len(frames)
         if n < 2:
@@ -355,6 +363,10 @@ class MonoMVSPredictor(Predictor):
                 failed_pair = getattr(exc, "pair", None)    # set by _pair_geometry
                 if failed_pair is not None:
                     self._failed_pairs[(matcher.name, *failed_pair)] = str(exc)
+                if (defer_retry and m.bridge_before_retry and matcher is self.matcher and self._has_retry()
+                        and failed_pair == (frames[-2].index, frames[-1].index)):
+                    raise RetryDeferred(f"{exc}; {m.retry_features} after bridge keyframes "
+                                        "(geometry.mono.bridge_before_retry)") from None
                 continue
             finally:
                 t_pose_total += time.perf_counter() - tb
@@ -747,6 +759,16 @@ class MonoMVSPredictor(Predictor):
             try:
                 poses[v], _ = pnp_pose(X[sel], xy[rows[sel]], K, ransac_px=max(2.0, 2 * m.ransac_px),
                                        min_inliers=m.min_inliers // 2, what=f"frame {frames[v].frame_id}")
+                pair_px = {}
+                for u in registered:
+                    i, j = min(u, v), max(u, v)
+                    if (i, j) in inlier_pairs:
+                        a, b = feats[i].xy[inlier_pairs[(i, j)][:, 0]], feats[j].xy[inlier_pairs[(i, j)][:, 1]]
+                        pair_px[u] = (a, b) if i == u else (b, a)
+                note = self._check_pnp(v, registered, rel, poses, X[sel], xy[rows[sel]], K, pair_px,
+                                       f"frame {frames[v].frame_id}")
+                if note:
+                    info_pose.append(note)
             except TooFewMatches as exc:
                 poses[v], u = self._pose_from_neighbour(v, registered, rel, poses, X[sel], xy[rows[sel]], K,
                                                         f"{exc}; frame {frames[v].frame_id}")
@@ -803,21 +825,74 @@ class MonoMVSPredictor(Predictor):
         info["focal_px"] = float(f_est)
         return poses, X, {"view": o_view, "point": o_pt, "xy": o_xy}, info
 
-    def _pose_from_neighbour(self, v, registered, rel, poses, X, x, K, what):
-        """``cam_from_first`` of view ``v`` from the essential-matrix pose of its registered neighbour with
-        the most inliers, scaled by the points ``X`` seen at ``x`` (:func:`relpose.pose_from_pair`).  Its
-        pairs matched well, the views just hardly overlap all together: a failure here is a plain
-        PredictorFailure (another matcher would not change that, so no retry)."""
-        m = self.mono
+    @staticmethod
+    def _best_neighbour(v, registered, rel) -> tuple[int, int, np.ndarray] | None:
+        """``(inliers, u, cam_v_from_u)`` of the registered view ``u`` whose essential-matrix pose with
+        view ``v`` has the most inliers, or None."""
         cands = []
         for u in registered:
             if (u, v) in rel:
                 cands.append((int(rel[(u, v)].inliers.sum()), u, rel[(u, v)].cam_b_from_a))
             elif (v, u) in rel:
                 cands.append((int(rel[(v, u)].inliers.sum()), u, np.linalg.inv(rel[(v, u)].cam_b_from_a)))
-        if not cands:
+        return max(cands, key=lambda c: c[0]) if cands else None
+
+    def _check_pnp(self, v, registered, rel, poses, X, x, K, pair_px: dict, what: str) -> str:
+        """View ``v`` registered by PnP on the tracks ``X`` (first-camera frame) seen at ``x``: where its
+        rotation relative to the registered neighbour ``u`` with the most essential-matrix inliers turns
+        more than ``mono.pnp_max_pair_deg`` from that pair's, the pair's pose (scaled by the points,
+        :func:`relpose.pose_from_pair`) replaces it when it fits both the tracks and the pair's inlier
+        matches (``pair_px[u]``: their pixels in u and v) better: truncated quadratic costs, each
+        residual over its threshold.  Returns a note when it did.  Few 3-view tracks on one surface leave
+        PnP a rotation/translation ambiguity that the pair, on all its matches, does not have: handheld
+        synthetic seed 7, window 128-134-140 (a close occluder), PnP on 31 tracks put 140 6.2 deg off the
+        truth, its pair with 134 had 109 inliers and 0.1-0.3 deg; the window BA kept the PnP error
+        (5.6 deg) or diverged, by RANSAC order."""
+        m = self.mono
+        best = self._best_neighbour(v, registered, rel) if m.pnp_max_pair_deg > 0 else None
+        if best is None or best[1] not in pair_px:
+            return ""
+        n_pair, u, v_from_u = best
+        off = rotation_angle_deg((poses[v] @ invert(poses[u]))[:3, :3].T @ v_from_u[:3, :3])
+        if off <= m.pnp_max_pair_deg:
+            return ""
+        track_px = max(2.0, 2 * m.ransac_px)
+        try:
+            T, _ = pose_from_pair(poses[u], v_from_u, X, x, K, ransac_px=track_px,
+                                  min_inliers=max(6, m.min_inliers // 4), what=what)
+        except TooFewMatches:
+            return ""
+        xu, xv = pair_px[u]
+
+        def cost(T_v):
+            rel_vu = T_v @ invert(poses[u])
+            e_pair = sampson_px(rel_vu[:3, :3], rel_vu[:3, 3], xu, xv, K)
+            Xc = X @ T_v[:3, :3].T + T_v[:3, 3]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                proj = Xc[:, :2] / Xc[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+            e_track = np.where(Xc[:, 2] > 0, np.linalg.norm(proj - x, axis=1), np.inf)
+            return float(np.sum(np.minimum(e_pair / m.ransac_px, 1.0) ** 2)
+                         + np.sum(np.minimum(e_track / track_px, 1.0) ** 2))
+
+        before, after = cost(poses[v]), cost(T)
+        if after >= before:
+            return ""
+        poses[v] = T
+        note = (f"{what}: pose from pair {u}-{v} ({n_pair} inliers, cost {before:.1f} -> {after:.1f}): PnP on "
+                f"{len(X)} tracks turned it {off:.1f} deg from it")
+        log.info("mono_mvs: %s", note)
+        return note
+
+    def _pose_from_neighbour(self, v, registered, rel, poses, X, x, K, what):
+        """``cam_from_first`` of view ``v`` from the essential-matrix pose of its registered neighbour with
+        the most inliers, scaled by the points ``X`` seen at ``x`` (:func:`relpose.pose_from_pair`).  Its
+        pairs matched well, the views just hardly overlap all together: a failure here is a plain
+        PredictorFailure (another matcher would not change that, so no retry)."""
+        m = self.mono
+        best = self._best_neighbour(v, registered, rel)
+        if best is None:
             raise PredictorFailure(f"{what}: no registered view shares a relative pose with it")
-        _, u, v_from_u = max(cands, key=lambda c: c[0])
+        _, u, v_from_u = best
         try:
             T, _ = pose_from_pair(poses[u], v_from_u, X, x, K, ransac_px=max(2.0, 2 * m.ransac_px),
                                   min_inliers=max(6, m.min_inliers // 4), what=what)

@@ -77,6 +77,10 @@ class Predictor(abc.ABC):
     #: True when the predictor needs intrinsics it cannot predict (multi-view geometry from matches): for
     #: a sequence without any, the geometry stage self-calibrates its first keyframes with pycolmap
     wants_intrinsics: bool = False
+    #: True when ``predict`` takes ``defer_retry=``: a window whose new frame is too weakly tied to the
+    #: frame before it for the predictor's first method then raises :class:`~gasmap.errors.RetryDeferred`
+    #: instead of trying a costlier one, so that the engine can try bridge keyframes first
+    defers_retry: bool = False
 
     @abc.abstractmethod
     def predict(self, frames: Sequence[Frame], K: np.ndarray | None) -> WindowPrediction:

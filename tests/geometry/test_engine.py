@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from gasmap.core.camera import Intrinsics
 from gasmap.core.transforms import invert, make_T
 from gasmap.datasets.base import Frame, FrameInfo
-from gasmap.errors import InputError, PredictorFailure, TooLittleMotion
+from gasmap.errors import InputError, PredictorFailure, RetryDeferred, TooLittleMotion
 from gasmap.geometry.config import GeometryConfig
 from gasmap.geometry.engine import (TripletEngine, chain, confidence_filter, estimate_scale, frame_cloud,
                                     mean_pose, read_windows_csv, refine_icp, truncated_cost, write_windows_csv)
@@ -470,6 +470,60 @@ def test_a_weak_window_whose_frame_fails_after_its_bridge_keeps_its_placement(tm
     assert "after bridge keyframe 10: bundle adjustment diverged" in by_frame[12].weak
     assert by_frame[16].frames == "8-12-16" and by_frame[16].status == "ok"
     _exact_up_to_scale(res, truth)
+
+
+class DeferringFake(FakeMonoPredictor):
+    """A predictor with a costlier second method: windows whose last two frames are a pair in ``weak``
+    need it (``retries`` lists them), and raise RetryDeferred when asked to defer it; windows holding a
+    frame of ``fail_frames`` fail, except in 2-frame windows."""
+
+    defers_retry = True
+
+    def __init__(self, truth, K, weak, fail_frames=()):
+        super().__init__(truth, K, fail_frames=fail_frames)
+        self.weak, self.retries, self.deferred = {tuple(p) for p in weak}, [], []
+
+    def predict(self, frames, K, defer_retry=False):
+        idx = [f.index for f in frames]
+        if tuple(idx[-2:]) in self.weak:
+            if defer_retry:
+                self.deferred.append(idx)
+                raise RetryDeferred(f"too few matches {idx[-2]}->{idx[-1]}")
+            self.retries.append(idx)
+        return super().predict(frames, K)
+
+
+def test_engine_tries_bridge_keyframes_before_the_predictors_costlier_retry(tmp_path):
+    """Keyframes every 4th frame; 8 -> 12 needs the predictor's second method (mono_mvs: the retry
+    matcher).  With the video the engine asks it to defer that, places the frame midway (10), then 12
+    in [8, 10, 12] with its first method.  When the bridge keyframe fails, 12 is placed by the retry,
+    in [4, 8, 12]; without the video the predictor is never asked to defer."""
+    video, truth, K = _frames(17)
+    keys = video[::4]
+    conf = GeometryConfig(conf_percentile=0.0, icp=False)
+    pred = DeferringFake(truth, K, weak=[(8, 12)])
+    res = TripletEngine(pred, conf, tmp_path / "a", K, fetch=lambda i: video[i]).run(keys)
+    assert [k.frame_index for k in res.keyframes] == [0, 4, 8, 10, 12, 16]
+    assert pred.deferred == [[4, 8, 12]] and pred.retries == []
+    w12 = next(w for w in res.windows if w.new_frame == 12)
+    assert w12.frames == "8-10-12" and w12.status == "bridged" and "too few matches 8->12" in w12.failure
+    assert res.failures == 1
+    _exact_up_to_scale(res, truth)
+
+    pred = DeferringFake(truth, K, weak=[(8, 12)], fail_frames=[9, 10, 11])
+    res = TripletEngine(pred, conf, tmp_path / "b", K, fetch=lambda i: video[i]).run(keys)
+    assert [k.frame_index for k in res.keyframes] == [0, 4, 8, 12, 16]
+    assert pred.deferred == [[4, 8, 12]] and pred.retries == [[4, 8, 12]]
+    w12 = next(w for w in res.windows if w.new_frame == 12)
+    assert w12.frames == "4-8-12" and w12.status == "ok"
+    assert "no bridge keyframe placed; placed by the predictor's retry" in w12.failure
+    _exact_up_to_scale(res, truth)
+
+    pred = DeferringFake(truth, K, weak=[(8, 12)])
+    res = TripletEngine(pred, conf, tmp_path / "c", K).run(keys)
+    assert [k.frame_index for k in res.keyframes] == [0, 4, 8, 12, 16]
+    assert pred.deferred == [] and pred.retries == [[4, 8, 12]]
+    assert all(not w.failure for w in res.windows)
 
 
 class SlowStartFake(FakeMonoPredictor):

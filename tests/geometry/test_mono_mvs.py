@@ -14,7 +14,7 @@ cv2 = pytest.importorskip("cv2")
 from gasmap.config import from_dict
 from gasmap.core.transforms import invert, make_T, rotation_angle_deg
 from gasmap.datasets.base import Frame, FrameInfo
-from gasmap.errors import ConfigError, DependencyError, PredictorFailure, TooLittleMotion
+from gasmap.errors import ConfigError, DependencyError, PredictorFailure, RetryDeferred, TooLittleMotion
 from gasmap.geometry.config import GeometryConfig
 from gasmap.geometry.mono.bundle import build_tracks, bundle_adjust
 from gasmap.geometry.mono.relpose import relative_pose, triangulate
@@ -291,6 +291,15 @@ def test_too_few_matches_retries_with_the_second_matcher(sun3d_fragment):
     none = _predictor(features="orb", max_keypoints=40, retry_features="none", min_matches=30, min_inliers=20)
     with pytest.raises(PredictorFailure, match="orb: .*too few matches"):
         none.predict(frames, K)
+    # where the engine can try bridge keyframes first, the retry waits: no SIFT features are extracted
+    opts = dict(features="orb", max_keypoints=40, retry_features="sift", retry_max_keypoints=2048,
+                retry_long_side=640, stereo_width=160, min_matches=30, min_inliers=20)
+    waits = _predictor(**opts)
+    with pytest.raises(RetryDeferred, match="too few matches.*sift after bridge keyframes"):
+        waits.predict(frames, K, defer_retry=True)
+    assert {key[0] for key in waits._features} == {"orb"}
+    assert waits.predict(frames, K).info["features"] == "sift"
+    assert _predictor(**opts, bridge_before_retry=False).predict(frames, K, defer_retry=True).info["features"] == "sift"
 
 
 def test_the_retry_matcher_is_not_tried_again_on_a_pair_it_failed(shared_data):
@@ -507,7 +516,7 @@ def test_a_badly_closing_cycle_gets_its_pairs_estimated_again(shared_data):
     max_cycle_deg, so nothing is dropped and the third view is 3.4 deg off.  The re-check estimates
     the three pairs again and keeps, of the combinations that close the cycle within
     cycle_recheck_deg, the one that fits the matches best (measured: cycle 0.96 deg, the third view
-    0.75 deg off)."""
+    0.75 deg off).  Without the re-check, mono.pnp_max_pair_deg's check alone gives 0.48 deg."""
     fragment = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-2-rgbd-frames"
     if not fragment.is_dir():
         pytest.skip(f"{fragment} not found")
@@ -517,8 +526,12 @@ def test_a_badly_closing_cycle_gets_its_pairs_estimated_again(shared_data):
     def err(out):
         return rotation_angle_deg(gt[:3, :3].T @ out.cam_from_first[2][:3, :3])
 
-    off = _predictor(ransac_seed=1, cycle_recheck_deg=0.0, retry_features="none").predict(frames, K)
+    off = _predictor(ransac_seed=1, cycle_recheck_deg=0.0, pnp_max_pair_deg=0.0, retry_features="none"
+                     ).predict(frames, K)
     assert off.info["rotation_cycle_deg"] > 2.0 and err(off) > 2.5 and "cycle_recheck" not in off.info
+    # without the re-check, the PnP check alone puts the third view on its better-fitting pair (0.48 deg)
+    pnp = _predictor(ransac_seed=1, cycle_recheck_deg=0.0, retry_features="none").predict(frames, K)
+    assert err(pnp) < 1.0 and any("pose from pair" in p for p in pnp.info["pose_init"])
     on = _predictor(ransac_seed=1, retry_features="none").predict(frames, K)
     rc = on.info["cycle_recheck"]
     assert rc["before_deg"] > 2.0 and rc["after_deg"] <= 2.0 and on.info["rotation_cycle_deg"] <= 2.0
@@ -733,3 +746,46 @@ def test_refine_trajectory_matches_again_under_each_rounds_poses(monkeypatch):
     assert len(run["seen"]) == 1
     with pytest.raises(ConfigError, match="global_ba_rounds"):
         _predictor(global_ba_rounds=0)
+
+
+def test_a_pnp_pose_that_turns_away_from_its_pair_takes_the_pairs_pose_where_that_fits_better():
+    """View 2 registered by PnP 6 deg off (few tracks on one surface: handheld seed 7, 128-134-140) while
+    its pair with view 1 is right: the pair's rotation and direction are kept, its scale from the tracks.
+    Where the pair is the one that is off, or within mono.pnp_max_pair_deg, PnP's pose stands."""
+    from gasmap.geometry.mono.relpose import TwoViewResult
+    rng = np.random.default_rng(0)
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    truth = np.stack([np.eye(4), make_T(cv2.Rodrigues(np.array([0.0, 0.05, 0.0]))[0], [-0.3, 0.0, 0.0]),
+                      make_T(cv2.Rodrigues(np.array([0.01, 0.1, 0.0]))[0], [-0.6, 0.05, 0.02])])
+
+    def pixels(T, P):
+        Pc = P @ T[:3, :3].T + T[:3, 3]
+        return Pc[:, :2] / Pc[:, 2:] * 500 + [320, 240]
+
+    X = np.c_[rng.uniform(-1, 1, 40), rng.uniform(-1, 1, 40), rng.uniform(4, 6, 40)]
+    Y = np.c_[rng.uniform(-2, 2, 120), rng.uniform(-1.5, 1.5, 120), rng.uniform(3, 8, 120)]
+    pair_px = {1: (pixels(truth[1], Y), pixels(truth[2], Y))}
+    turn = make_T(cv2.Rodrigues(np.array([0.0, np.radians(6.0), 0.0]))[0], [0, 0, 0])
+
+    def rel_of(T2):
+        r = T2 @ invert(truth[1])
+        r[:3, 3] /= np.linalg.norm(r[:3, 3])
+        return {(1, 2): TwoViewResult(r, np.ones(120, bool), 30.0, 130)}
+
+    got = truth.copy()
+    got[2] = turn @ truth[2]
+    note = _predictor()._check_pnp(2, [0, 1], rel_of(truth[2]), got, X, pixels(truth[2], X), K, pair_px, "frame f002")
+    assert "pose from pair 1-2 (120 inliers, cost" in note and "PnP on 40 tracks turned it 6.0 deg" in note
+    assert rotation_angle_deg(got[2][:3, :3].T @ truth[2][:3, :3]) < 1e-6
+    assert np.allclose(got[2][:3, 3], truth[2][:3, 3], atol=1e-6)
+    # the pair is the one that is off: PnP (right) fits the tracks and the pair's matches better
+    kept = truth.copy()
+    assert _predictor()._check_pnp(2, [0, 1], rel_of(turn @ truth[2]), kept, X, pixels(truth[2], X), K, pair_px,
+                                   "frame f002") == ""
+    assert np.array_equal(kept, truth)
+    for opts in ({"pnp_max_pair_deg": 7.0}, {"pnp_max_pair_deg": 0.0}):
+        kept = truth.copy()
+        kept[2] = turn @ truth[2]
+        assert _predictor(**opts)._check_pnp(2, [0, 1], rel_of(truth[2]), kept, X, pixels(truth[2], X), K,
+                                             pair_px, "frame f002") == ""
+        assert np.array_equal(kept[2], turn @ truth[2])

@@ -250,6 +250,12 @@ properties:
             description: second matcher tried on a window where `features` finds too
               few matches/inliers (none = fail the window); not tried again where
               the pair that failed already failed it in an earlier window
+          bridge_before_retry:
+            type: boolean
+            description: where the engine can load video frames between two keyframes
+              (geometry.bridge_depth) and the new one has too few `features` matches
+              with the one before, bridge keyframes (the frames between) come before
+              `retry_features`; the retry follows when no bridge keyframe can be placed
           retry_max_keypoints:
             type: integer
             description: keypoints per image of the retry matcher
@@ -319,6 +325,13 @@ properties:
               under the window''s poses: a wrong E was 13-83 deg off on synthetic
               scenes, correct windows close within 1.7 deg on SUN3D (4.9 on fragment-2
               at stride 5); 0 = off'
+          pnp_max_pair_deg:
+            type: number
+            description: a window's view registered by PnP whose rotation relative
+              to its best-matched registered neighbour turns more than this (deg)
+              from their essential-matrix pose takes the pair's pose (scaled by the
+              points) where that fits the tracks and the pair's matches better (0
+              = off)
           cycle_recheck_deg:
             type: number
             description: 'a window of three whose pairwise rotations close only within
