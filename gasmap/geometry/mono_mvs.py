@@ -128,6 +128,8 @@ class MonoMVSPredictor(Predictor):
             raise ConfigError(f"geometry.mono.global_ba_sparse_pairs must be within 0..1 (got "
                               f"{m.global_ba_sparse_pairs}) and global_ba_sparse_contrast > 0 (got "
                               f"{m.global_ba_sparse_contrast})")
+        if m.ransac_px <= 0:
+            raise ConfigError(f"geometry.mono.ransac_px must be > 0, got {m.ransac_px}")
         if m.stereo_width < 32 or m.num_planes < 8:
             raise ConfigError("geometry.mono: stereo_width >= 32 and num_planes >= 8 required")
         self._matcher = None

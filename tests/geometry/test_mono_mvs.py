@@ -179,6 +179,8 @@ def test_config_rejects_even_window():
         _predictor(zncc_window=6)
     with pytest.raises(ConfigError):
         from_dict(GeometryConfig, {"mono": {"features": "superpoint"}}, "geometry")
+    with pytest.raises(ConfigError, match="ransac_px must be > 0"):
+        _predictor(ransac_px=0.0)
 
 
 # ------------------------------------------------------------------------------------------------
