@@ -6,7 +6,9 @@ Per window of keyframes (default 3):
    OpenCV SIFT/ORB; features and matches are cached, so a window sliding by one computes one new
    extraction and two new matchings);
 2. relative pose of the first pair from the essential matrix (RANSAC), the other views by RANSAC PnP
-   against the triangulated tracks, then a bundle adjustment of poses and points over the window
+   against the triangulated tracks (a PnP pose that turns more than ``mono.pnp_max_pair_deg`` from
+   its best-matched pair's takes that pair's pose where it fits better: :meth:`MonoMVSPredictor._check_pnp`),
+   then a bundle adjustment of poses and points over the window
    (pycolmap's Ceres BA, ``mono.window_ba = colmap``; the SciPy one in :mod:`~gasmap.geometry.mono.bundle`
    refines the focal length of self-calibration);
 3. dense depth of each view by plane-sweep stereo (ZNCC) against the other views of the window at
@@ -35,7 +37,10 @@ lower contrast from a grey copy of each keyframe kept until the segment's adjust
 (:meth:`MonoMVSPredictor._sparse_redetect`).
 
 Degenerate windows (too few matches, textureless frames, pure rotation / zero baseline, failed PnP,
-diverged bundle adjustment) raise :class:`~gasmap.errors.PredictorFailure` with the reason.
+diverged bundle adjustment) raise :class:`~gasmap.errors.PredictorFailure` with the reason.  Too few
+matches with the first matcher brings in ``mono.retry_features``; where the engine can place bridge
+keyframes first, a new frame too weakly tied to the one before raises
+:class:`~gasmap.errors.RetryDeferred` instead (``mono.bridge_before_retry``).
 
 Intrinsics: the ``K`` the engine passes, else the frames' intrinsics, else (``mono.self_calibrate``)
 estimated once on the first window — ``colmap.self_calibrate`` on the window's images with its focal
