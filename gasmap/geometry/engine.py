@@ -779,12 +779,13 @@ class TripletEngine:
     def _midway(self, frame: Frame) -> Frame | None:
         """The video frame halfway between the last live keyframe and ``frame`` (a bridge keyframe), or
         None: no frame loader, nothing live, no frame in between, or it cannot be loaded."""
-        if self.fetch is None or not self.live:
+        if not self._frames_between(frame):
             return None
-        a = self.live[-1].frame.index
-        if frame.index - a < 2:
-            return None
-        return self.fetch((a + frame.index) // 2)
+        return self.fetch((self.live[-1].frame.index + frame.index) // 2)
+
+    def _frames_between(self, frame: Frame) -> bool:
+        """Whether the video has frames between the last live keyframe and ``frame`` that can be loaded."""
+        return self.fetch is not None and bool(self.live) and frame.index - self.live[-1].frame.index >= 2
 
     def _bridge(self, frame: Frame, n_win: int, depth: int, bridges: list[int], status: str = "bridged") -> bool:
         """Place ``frame`` through frames of the video between it and the last keyframe: their middle
@@ -803,17 +804,12 @@ class TripletEngine:
         return exc is None or (not isinstance(exc, TooLittleMotion)
                                and self._bridge(frame, n_win, depth - 1, bridges, status))
 
-    def _can_bridge(self, frame: Frame) -> bool:
-        """Whether :meth:`_bridge` has video frames between the last live keyframe and ``frame`` to try."""
-        return (self.fetch is not None and self.conf.bridge_depth > 0 and bool(self.live)
-                and frame.index - self.live[-1].frame.index >= 2)
-
     def _step(self, frame: Frame, n_win: int) -> None:
         known = self._known()
         # Where bridge keyframes can be tried, a predictor with a costlier second method (mono_mvs: the
         # retry matcher, DISK + LightGlue, ~1 s per image here against SIFT's 0.1) leaves it for after them
         # when the new frame is too weakly tied to the last keyframe (RetryDeferred)
-        defer = self._can_bridge(frame)
+        defer = self.conf.bridge_depth > 0 and self._frames_between(frame)
         rec, placed, exc = self._window(frame, known, n_win, "ok", defer_retry=defer)
         if placed is not None and rec.weak and self._bridge_weak(frame, n_win, rec):
             return

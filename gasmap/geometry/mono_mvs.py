@@ -59,7 +59,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from gasmap.core.camera import Intrinsics
+from gasmap.core.camera import Intrinsics, project
 from gasmap.core.transforms import invert, rotation_angle_deg
 from gasmap.datasets.base import Frame
 from gasmap.errors import ConfigError, PredictorFailure, RetryDeferred, TooLittleMotion
@@ -766,13 +766,7 @@ class MonoMVSPredictor(Predictor):
             try:
                 poses[v], _ = pnp_pose(X[sel], xy[rows[sel]], K, ransac_px=max(2.0, 2 * m.ransac_px),
                                        min_inliers=m.min_inliers // 2, what=f"frame {frames[v].frame_id}")
-                pair_px = {}
-                for u in registered:
-                    i, j = min(u, v), max(u, v)
-                    if (i, j) in inlier_pairs:
-                        a, b = feats[i].xy[inlier_pairs[(i, j)][:, 0]], feats[j].xy[inlier_pairs[(i, j)][:, 1]]
-                        pair_px[u] = (a, b) if i == u else (b, a)
-                note = self._check_pnp(v, registered, rel, poses, X[sel], xy[rows[sel]], K, pair_px,
+                note = self._check_pnp(v, registered, rel, poses, X[sel], xy[rows[sel]], K, feats, inlier_pairs,
                                        f"frame {frames[v].frame_id}")
                 if note:
                     info_pose.append(note)
@@ -844,20 +838,19 @@ class MonoMVSPredictor(Predictor):
                 cands.append((int(rel[(v, u)].inliers.sum()), u, np.linalg.inv(rel[(v, u)].cam_b_from_a)))
         return max(cands, key=lambda c: c[0]) if cands else None
 
-    def _check_pnp(self, v, registered, rel, poses, X, x, K, pair_px: dict, what: str) -> str:
+    def _check_pnp(self, v, registered, rel, poses, X, x, K, feats, inlier_pairs: dict, what: str) -> str:
         """View ``v`` registered by PnP on the tracks ``X`` (first-camera frame) seen at ``x``: where its
         rotation relative to the registered neighbour ``u`` with the most essential-matrix inliers turns
         more than ``mono.pnp_max_pair_deg`` from that pair's, the pair's pose (scaled by the points,
         :func:`relpose.pose_from_pair`) replaces it when it fits both the tracks and the pair's inlier
-        matches (``pair_px[u]``: their pixels in u and v) better: truncated quadratic costs, each
-        residual over its threshold.  Returns a note when it did.  Few 3-view tracks on one surface leave
+        matches (``inlier_pairs``) better: truncated quadratic costs, each residual over its threshold.  Returns a note when it did.  Few 3-view tracks on one surface leave
         PnP a rotation/translation ambiguity that the pair, on all its matches, does not have: handheld
         synthetic seed 7, window 128-134-140 (a close occluder), PnP on 31 tracks put 140 6.2 deg off the
         truth, its pair with 134 had 109 inliers and 0.1-0.3 deg; the window BA kept the PnP error
         (5.6 deg) or diverged, by RANSAC order."""
         m = self.mono
         best = self._best_neighbour(v, registered, rel) if m.pnp_max_pair_deg > 0 else None
-        if best is None or best[1] not in pair_px:
+        if best is None or (min(best[1], v), max(best[1], v)) not in inlier_pairs:
             return ""
         n_pair, u, v_from_u = best
         off = rotation_angle_deg((poses[v] @ invert(poses[u]))[:3, :3].T @ v_from_u[:3, :3])
@@ -869,17 +862,17 @@ class MonoMVSPredictor(Predictor):
                                   min_inliers=max(6, m.min_inliers // 4), what=what)
         except TooFewMatches:
             return ""
-        xu, xv = pair_px[u]
+        i, j = min(u, v), max(u, v)
+        xu, xv = self._pair_pixels(feats, i, j, inlier_pairs[(i, j)])
+        if i != u:
+            xu, xv = xv, xu
 
         def cost(T_v):
             rel_vu = T_v @ invert(poses[u])
-            e_pair = sampson_px(rel_vu[:3, :3], rel_vu[:3, 3], xu, xv, K)
-            Xc = X @ T_v[:3, :3].T + T_v[:3, 3]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                proj = Xc[:, :2] / Xc[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
-            e_track = np.where(Xc[:, 2] > 0, np.linalg.norm(proj - x, axis=1), np.inf)
-            return float(np.sum(np.minimum(e_pair / m.ransac_px, 1.0) ** 2)
-                         + np.sum(np.minimum(e_track / track_px, 1.0) ** 2))
+            uv, z = project(X @ T_v[:3, :3].T + T_v[:3, 3], K)
+            e_track = np.where(z > 0, np.linalg.norm(uv - x, axis=1), np.inf)
+            return (msac_cost(rel_vu[:3, :3], rel_vu[:3, 3], xu, xv, K, m.ransac_px) / m.ransac_px ** 2
+                    + float(np.sum(np.minimum(e_track / track_px, 1.0) ** 2)))
 
         before, after = cost(poses[v]), cost(T)
         if after >= before:

@@ -754,6 +754,8 @@ def test_a_pnp_pose_that_turns_away_from_its_pair_takes_the_pairs_pose_where_tha
     """View 2 registered by PnP 6 deg off (few tracks on one surface: handheld seed 7, 128-134-140) while
     its pair with view 1 is right: the pair's rotation and direction are kept, its scale from the tracks.
     Where the pair is the one that is off, or within mono.pnp_max_pair_deg, PnP's pose stands."""
+    from types import SimpleNamespace
+
     from gasmap.geometry.mono.relpose import TwoViewResult
     rng = np.random.default_rng(0)
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
@@ -766,7 +768,8 @@ def test_a_pnp_pose_that_turns_away_from_its_pair_takes_the_pairs_pose_where_tha
 
     X = np.c_[rng.uniform(-1, 1, 40), rng.uniform(-1, 1, 40), rng.uniform(4, 6, 40)]
     Y = np.c_[rng.uniform(-2, 2, 120), rng.uniform(-1.5, 1.5, 120), rng.uniform(3, 8, 120)]
-    pair_px = {1: (pixels(truth[1], Y), pixels(truth[2], Y))}
+    feats = [None, SimpleNamespace(xy=pixels(truth[1], Y)), SimpleNamespace(xy=pixels(truth[2], Y))]
+    inlier_pairs = {(1, 2): np.c_[np.arange(120), np.arange(120)]}
     turn = make_T(cv2.Rodrigues(np.array([0.0, np.radians(6.0), 0.0]))[0], [0, 0, 0])
 
     def rel_of(T2):
@@ -776,18 +779,18 @@ def test_a_pnp_pose_that_turns_away_from_its_pair_takes_the_pairs_pose_where_tha
 
     got = truth.copy()
     got[2] = turn @ truth[2]
-    note = _predictor()._check_pnp(2, [0, 1], rel_of(truth[2]), got, X, pixels(truth[2], X), K, pair_px, "frame f002")
+    note = _predictor()._check_pnp(2, [0, 1], rel_of(truth[2]), got, X, pixels(truth[2], X), K, feats, inlier_pairs, "frame f002")
     assert "pose from pair 1-2 (120 inliers, cost" in note and "PnP on 40 tracks turned it 6.0 deg" in note
     assert rotation_angle_deg(got[2][:3, :3].T @ truth[2][:3, :3]) < 1e-6
     assert np.allclose(got[2][:3, 3], truth[2][:3, 3], atol=1e-6)
     # the pair is the one that is off: PnP (right) fits the tracks and the pair's matches better
     kept = truth.copy()
-    assert _predictor()._check_pnp(2, [0, 1], rel_of(turn @ truth[2]), kept, X, pixels(truth[2], X), K, pair_px,
-                                   "frame f002") == ""
+    assert _predictor()._check_pnp(2, [0, 1], rel_of(turn @ truth[2]), kept, X, pixels(truth[2], X), K, feats,
+                                   inlier_pairs, "frame f002") == ""
     assert np.array_equal(kept, truth)
     for opts in ({"pnp_max_pair_deg": 7.0}, {"pnp_max_pair_deg": 0.0}):
         kept = truth.copy()
         kept[2] = turn @ truth[2]
         assert _predictor(**opts)._check_pnp(2, [0, 1], rel_of(truth[2]), kept, X, pixels(truth[2], X), K,
-                                             pair_px, "frame f002") == ""
+                                             feats, inlier_pairs, "frame f002") == ""
         assert np.array_equal(kept[2], turn @ truth[2])
