@@ -80,7 +80,8 @@ class MonoConfig:
     max_keypoints: int = field(default=2048, metadata={"help": "keypoints per image"})
     retry_features: Literal["disk_lightglue", "aliked_lightglue", "sift", "orb", "none"] = field(
         default="disk_lightglue", metadata={"help": "second matcher tried on a window where `features` finds too few "
-                                                    "matches/inliers (none = fail the window); not tried again where "
+                                                    "matches/inliers (none = fail the window), after the bridge "
+                                                    "keyframes where bridge_before_retry applies; not tried again where "
                                                     "the pair that failed already failed it in an earlier window"})
     bridge_before_retry: bool = field(default=True, metadata={
         "help": "where the engine can load video frames between two keyframes (geometry.bridge_depth) and the "

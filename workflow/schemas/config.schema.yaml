@@ -248,8 +248,9 @@ properties:
             - orb
             - none
             description: second matcher tried on a window where `features` finds too
-              few matches/inliers (none = fail the window); not tried again where
-              the pair that failed already failed it in an earlier window
+              few matches/inliers (none = fail the window), after the bridge keyframes
+              where bridge_before_retry applies; not tried again where the pair that
+              failed already failed it in an earlier window
           bridge_before_retry:
             type: boolean
             description: where the engine can load video frames between two keyframes
