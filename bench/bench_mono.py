@@ -1,8 +1,9 @@
 """Benchmark of the monocular predictor ``mono_mvs`` on sequences with ground truth.
 
     .venv/bin/python bench/bench_mono.py SCENE [SCENE ...] [--stride 10] [--max-keyframes 30] [--sharpest-of 5]
+        [--sharpness-gain 1.25]
         [--features disk_lightglue] [--no-engine] [--no-sfm] [--sfm-repeats 3] [--engine-seeds 3]
-        [--no-depth-consistency]
+        [--no-depth-consistency] [--no-ba-scores]
         [--set mono.key=value ...] [-o results.json]
 
 For each scene (any layout gasmap reads; it needs GT poses, GT depth is used only for the depth
@@ -36,7 +37,11 @@ mono scene (every ``--stride``-th frame, moved to a sharper neighbour where it i
   the depth (SUN3D's RGB-D SfM) their score is not an independent check.  The full JSON keeps every
   trajectory (``trajectories``);
 * ``relative_rotation_vs_dataset``: for the engine and each pycolmap run, the RMS difference of every
-  keyframe pair's relative rotation from the dataset's, and the ratio of their rotation angles.
+  keyframe pair's relative rotation from the dataset's, and the ratio of their rotation angles;
+* ``engine.ba_observations`` (off with ``--no-ba-scores``): per segment, the observations of its global BA
+  scored against the scene's ground truth (:func:`ba_observation_scores`): their GT-depth transfer error,
+  and where the same adjustment started from the GT poses ends (its Sim(3) ATE): when that is the
+  pipeline's own ATE, the observations bound the result, not the chain or the solver.
 """
 
 from __future__ import annotations
@@ -247,13 +252,89 @@ def depth_consistency_summary(gt_T: np.ndarray, gt_depth: list, K: np.ndarray, f
     return out
 
 
+def ba_observation_scores(seq, frame_index: list[int], K: np.ndarray, obs: np.ndarray,
+                          loss_scale_px: float) -> dict:
+    """How good the observations of a segment's global BA are, measured against the scene's ground truth
+    (``obs``: rows ``(view, point, u, v)``, views numbered as ``frame_index``).
+
+    * ``gt_transfer_px``: each observation with GT depth (not at a depth edge: the 3×3 depth around it
+      within 2 %) is lifted to 3D by the GT pose and projected into the track's other views; the distance
+      to their observations (median, p90, share beyond 1.5 / 3 px). It scores the matches and their
+      localisation without the poses' error in it (clean synthetic scenes: about 0.2 px median).
+    * ``from_gt``: the same adjustment (fixed K, Cauchy at ``loss_scale_px``) started from the GT poses
+      with points triangulated under them: its Sim(3) ATE (``ate_sim3_rmse_m``, the optimum these
+      observations lead to) and the robust cost of the GT poses and of that optimum. When the optimum is
+      as far from GT as the pipeline's result, the observations, not the start or the solver, bound it."""
+    from gasmap.geometry import colmap
+    from gasmap.geometry.mono.global_ba import project_observations, robust_cost, triangulate_tracks
+
+    view, point, xy = obs[:, 0].astype(np.int64), obs[:, 1].astype(np.int64), obs[:, 2:4]
+    frames = [seq[int(i)] for i in frame_index]
+    wfc = np.stack([f.world_from_cam for f in frames])
+    cfw = np.stack([invert(T) for T in wfc])
+    out: dict = {"observations": int(len(obs)), "points": int(len(np.unique(point)))}
+    if all(f.depth_m is not None for f in frames):
+        world = np.full((len(obs), 3), np.nan)
+        Kinv = np.linalg.inv(K)
+        for v, f in enumerate(frames):
+            rows = np.nonzero(view == v)[0]
+            D = f.depth_m
+            u = np.rint(xy[rows]).astype(np.int64)
+            inside = (u[:, 0] >= 1) & (u[:, 1] >= 1) & (u[:, 0] < D.shape[1] - 1) & (u[:, 1] < D.shape[0] - 1)
+            rows, u = rows[inside], u[inside]
+            patch = np.stack([D[u[:, 1] + dy, u[:, 0] + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+            z = D[u[:, 1], u[:, 0]]
+            flat = (z > 0) & (patch.min(0) > 0) & (patch.max(0) - patch.min(0) < 0.02 * z)
+            rows, z = rows[flat], z[flat]
+            pc = z[:, None] * (np.c_[xy[rows], np.ones(len(rows))] @ Kinv.T)
+            world[rows] = pc @ wfc[v][:3, :3].T + wfc[v][:3, 3]
+        # every ordered pair (a, b) of one point's observations, a with GT depth
+        order = np.argsort(point, kind="stable")
+        p_sorted = point[order]
+        a_idx, b_idx = [], []
+        for start, stop in zip(*(lambda b: (b[:-1], b[1:]))(np.r_[0, np.nonzero(np.diff(p_sorted))[0] + 1,
+                                                                  len(order)])):
+            ids = order[start:stop]
+            aa, bb = np.meshgrid(ids, ids, indexing="ij")
+            off = aa != bb
+            a_idx.append(aa[off])
+            b_idx.append(bb[off])
+        a_idx, b_idx = np.concatenate(a_idx), np.concatenate(b_idx)
+        ok = np.isfinite(world[a_idx, 0])
+        a_idx, b_idx = a_idx[ok], b_idx[ok]
+        uv, z = project_observations(K, cfw, world[a_idx], view[b_idx], np.arange(len(a_idx)))
+        err = np.linalg.norm(uv - xy[b_idx], axis=1)[z > 0]
+        if len(err):
+            out["gt_transfer_px"] = {"pairs": int(len(err)), "median": float(np.median(err)),
+                                     "p90": float(np.percentile(err, 90)),
+                                     "beyond_1.5px": float(np.mean(err > 1.5)), "beyond_3px": float(np.mean(err > 3))}
+    n_points = int(point.max()) + 1
+    X = triangulate_tracks(K, cfw, point, view, xy, n_points)
+    fine = np.all(np.isfinite(X), axis=1)
+    keep = fine[point]
+    if keep.sum() >= 50:
+        o = obs[keep]
+        res = colmap.bundle_adjust(K, cfw, o, np.where(fine[:, None], X, 0.0), loss="cauchy",
+                                   loss_scale_px=loss_scale_px, max_iterations=200, function_tolerance=1e-9)
+        costs = {}
+        for name, c, pts in (("gt_poses", cfw, X), ("optimum", res.cam_from_world, res.points)):
+            uv, _ = project_observations(K, c, pts, view[keep], point[keep])
+            e = np.linalg.norm(uv - xy[keep], axis=1)
+            costs[name] = robust_cost(np.where(np.isfinite(e), e, 1e6), "cauchy", loss_scale_px)
+        if res.stats["usable"]:
+            ate = sim3_ate(np.stack([invert(T) for T in res.cam_from_world]), wfc)
+            out["from_gt"] = {"ate_sim3_rmse_m": ate["ate_sim3_rmse_m"],
+                              "gt_poses_robust_cost": costs["gt_poses"], "optimum_robust_cost": costs["optimum"]}
+    return out
+
+
 def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
     seq = open_sequence(path, args.layout)
     if not seq.has_gt_poses:
         raise SystemExit(f"{path}: the bench needs GT poses")
     # keyframes as the workflow's subsample stage picks them for a mono scene (--sharpest-of)
-    idx = [i.index for i in keyframes(seq, SubsampleConfig(stride=args.stride, sharpest_of=args.sharpest_of),
-                                      "mono")][: args.max_keyframes]
+    sub = SubsampleConfig(stride=args.stride, sharpest_of=args.sharpest_of, sharpness_gain=args.sharpness_gain)
+    idx = [i.index for i in keyframes(seq, sub, "mono")][: args.max_keyframes]
     K = seq.intrinsics.K if seq.intrinsics is not None else None       # the depth's (depth consistency)
     # the colour camera's, for the predictor, the engine and pycolmap (7-Scenes defaults: 525, not the depth's 585)
     color = seq.color_intrinsics()
@@ -266,6 +347,7 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
     gt_T = np.stack([f.world_from_cam for f in frames])
     H, W = frames[0].color.shape[:2]
     pred = get_predictor("mono_mvs", conf)
+    pred.keep_ba_observations = not args.no_ba_scores
     pos = {f.index: k for k, f in enumerate(frames)}
     windows: list[dict] = []
     n = conf.window
@@ -357,6 +439,7 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
                     log.warning("focal estimate %.1f px vs %.1f in use: running again with it", K_refit[0, 0],
                                 K_color[0, 0])
                     pred = get_predictor("mono_mvs", conf)
+                    pred.keep_ba_observations = not args.no_ba_scores
                     windows.clear()
                     chained.clear()
                     focal_check["refit_focal_px"] = float(K_refit[0, 0])
@@ -419,6 +502,10 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
     result = {"summary": summary, "windows": windows}
 
     if not args.no_engine:
+        if pred.ba_observations and "error" not in engine:      # after the timing
+            engine["ba_observations"] = [
+                {"first_frame": int(fi[0]), **ba_observation_scores(seq, fi, K_, obs, pred.global_ba_loss_scale_px)}
+                for fi, K_, obs in pred.ba_observations]
         summary["engine"] = engine
     sfm_poses: list = []           # (registered N bool, cam_from_world N×4×4) per pycolmap run
     if not args.no_sfm:
@@ -496,7 +583,8 @@ def engine_seed_runs(scenes: list[dict], args, raw: dict) -> None:
         for res in scenes:
             e = bench_scene(res["summary"]["scene"], quiet, conf)["summary"].get("engine", {})
             res["summary"].setdefault("engine_seed_runs", []).append(
-                {"seed": seed, "ate_sim3_rmse_m": e.get("ate_sim3_rmse_m"), "placed": e.get("placed")})
+                {"seed": seed, "ate_sim3_rmse_m": e.get("ate_sim3_rmse_m"), "placed": e.get("placed"),
+                 **({"ba_observations": e["ba_observations"]} if "ba_observations" in e else {})})
     for res in scenes:
         s = res["summary"]
         ate = [x for x in [s.get("engine", {}).get("ate_sim3_rmse_m")]
@@ -514,8 +602,14 @@ def main(argv=None) -> int:
     parser.add_argument("--sharpest-of", type=int, default=SubsampleConfig().sharpest_of,
                         help="subsample.sharpest_of (default: the workflow's choice for mono scenes, 5 frames "
                              "around each strided one; 1 = exactly every --stride-th frame)")
+    parser.add_argument("--sharpness-gain", type=float, default=SubsampleConfig().sharpness_gain,
+                        help="subsample.sharpness_gain (how much sharper a neighbour must be to replace the "
+                             "strided frame)")
     parser.add_argument("--features", default=None, help="geometry.mono.features override")
     parser.add_argument("--set", action="append", default=[], help="geometry config override key=value")
+    parser.add_argument("--no-ba-scores", action="store_true",
+                        help="skip scoring the global BA's observations against ground truth "
+                             "(engine.ba_observations: GT-depth transfer error, the BA's optimum from the GT poses)")
     parser.add_argument("--no-engine", action="store_true")
     parser.add_argument("--no-sfm", action="store_true")
     parser.add_argument("--sfm-repeats", type=int, default=1,

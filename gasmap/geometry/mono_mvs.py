@@ -153,6 +153,11 @@ class MonoMVSPredictor(Predictor):
         self._K_est: np.ndarray | None = None
         #: every window's inlier matches (frame keys ``(matcher, frame index)``), for refine_trajectory
         self.match_store = MatchStore()
+        #: with keep_ba_observations (bench/bench_mono.py, which scores them against GT depth): per refined
+        #: segment, (frame_index, K, observations) of its last accepted global BA round
+        #: (GlobalBAResult.observations)
+        self.keep_ba_observations = False
+        self.ba_observations: list[tuple[list[int], np.ndarray, np.ndarray]] = []
         self._K_est_source = ""
         #: cumulative seconds per part (features, matching, pose, stereo, global BA, and loading the retry
         #: matcher), for bench/bench_mono.py
@@ -473,7 +478,7 @@ class MonoMVSPredictor(Predictor):
         # candidates they reveal, and the segment is adjusted again, until a round adds no pair (SUN3D
         # fragment-2 at stride 3, a chain 4.1 cm off: 13 pairs refused by the rotation check in the
         # first round, none in the third; Sim(3) ATE 2.17 -> 1.10 cm).
-        poses, scale, rounds, sparse = world_from_cam, np.ones(len(frame_index)), [], {}
+        poses, scale, rounds, sparse, observed = world_from_cam, np.ones(len(frame_index)), [], {}, None
         for _ in range(m.global_ba_rounds):
             more = match_more_pairs(K, poses, frame_index, self.match_store,
                                     ransac_px=m.ransac_px, min_inliers=m.min_inliers)
@@ -482,13 +487,11 @@ class MonoMVSPredictor(Predictor):
                                         ransac_px=m.ransac_px, min_inliers=m.min_inliers)
             if rounds and more["pairs_added"] == 0:
                 break
-            # Cauchy scale 1.5x the RANSAC threshold: a track joins several pairs' inliers (each within
-            # ransac_px of its own pair's epipolar geometry), so its residuals about one shared point run
-            # larger (window BA RMSE 0.6-0.9 px on SUN3D); at 1x many of them were down-weighted
             res = global_bundle_adjust(K, poses, frame_index, self.match_store,
                                        max_reproj_px=m.global_ba_max_reproj_px,
                                        max_points_per_view=m.global_ba_points_per_view,
-                                       loss_scale_px=1.5 * m.ransac_px, max_iterations=m.global_ba_iterations,
+                                       loss_scale_px=self.global_ba_loss_scale_px,
+                                       max_iterations=m.global_ba_iterations,
                                        num_threads=self.conf.colmap.num_threads,
                                        estimate_focal=0 < m.focal_check_keyframes <= len(frame_index),
                                        depth_check_px=m.global_ba_depth_check_px)
@@ -497,6 +500,7 @@ class MonoMVSPredictor(Predictor):
             rounds.append({**res.stats, "more_pairs": more})
             if res.world_from_cam is None:      # rejected: the poses of the round before stand
                 break
+            observed = (frame_index, K, res.observations)
             moved_px = epipolar_shift_px(K, poses, res.world_from_cam)
             poses, scale = res.world_from_cam, scale * res.depth_scale
             if moved_px <= EPIPOLAR_GATE_PX:    # matching again under these poses would find the same
@@ -515,7 +519,19 @@ class MonoMVSPredictor(Predictor):
             for r in rounds]}
         if not accepted:                        # the first round was rejected: keep the chain
             return TrajectoryRefinement(None, None, stats)
+        if self.keep_ba_observations:
+            self.ba_observations.append(observed)
         return TrajectoryRefinement(poses, scale, stats)
+
+    @property
+    def global_ba_loss_scale_px(self) -> float:
+        """The global BA's Cauchy scale: 1.5x the RANSAC threshold.  A track joins several pairs' inliers
+        (each within ransac_px of its own pair's epipolar geometry), so its residuals about one shared
+        point run larger (window BA RMSE 0.6-0.9 px on SUN3D); at 1x many of them were down-weighted.
+        Least squares (COLMAP's global BA loss) and Huber at this scale were measured worse on the
+        handheld synthetic scenes (5-order median Sim(3) ATE, seeds 0/2: 1.37/1.86 cm -> 1.89/2.27 with
+        least squares, 1.57/1.92 with Huber)."""
+        return 1.5 * self.mono.ransac_px
 
     def _sparse_redetect(self, frame_index: list, report: dict) -> bool:
         """Where fewer than ``mono.global_ba_sparse_pairs`` of the segment's near keyframe pairs (at most

@@ -85,6 +85,10 @@ def test_global_ba_removes_accumulated_chain_drift(loss, scale_px):
     assert err_after < 0.3 * err_before and err_after < 0.01
     # the depth factors follow the chain's per-step length errors (a few per cent), never wild
     assert np.all((res.depth_scale > 0.8) & (res.depth_scale < 1.25)) and res.depth_scale.std() > 1e-3
+    # the observations the last pass adjusted (view, point, u, v): within the ones kept, every view in them
+    o = res.observations
+    assert o.shape[1] == 4 and 0 < len(o) <= res.stats["observations"]
+    assert set(o[:, 0].astype(int)) == set(range(len(wfc)))
 
 
 def test_global_ba_needs_enough_keyframes_and_tracks():

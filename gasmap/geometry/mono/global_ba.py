@@ -574,6 +574,9 @@ class GlobalBAResult:
     world_from_cam: np.ndarray | None   # N×4×4, refined; None when rejected (the chain is kept)
     depth_scale: np.ndarray | None      # N, factor for each keyframe's stored depth (1 = unchanged)
     stats: dict                         # diagnostics; ``accepted``, and ``rejected`` (why) when not
+    # M×4 rows (view, point, u, v) the last pass adjusted, views numbered as ``frame_index``, points 0..P-1
+    # (bench/bench_mono.py scores them against GT depth); None when rejected
+    observations: np.ndarray | None = None
 
 
 def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index: list[int], matches: MatchStore,
@@ -702,7 +705,9 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     cnt = np.bincount(track_k[inl], minlength=len(X_k))
     inl &= cnt[track_k] >= 2
     stats["first_pass_long_tracks_only"] = bool(two_view_later)
+    adjusted = first
     if inl.sum() >= 100 and (inl.mean() < 0.999 or two_view_later):
+        adjusted = inl
         res = colmap.bundle_adjust(K, res.cam_from_world, o[inl], pts1, loss=loss,
                                    loss_scale_px=loss_scale_px, max_iterations=max_iterations,
                                    num_threads=num_threads, function_tolerance=function_tolerance)
@@ -747,4 +752,4 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     log.info("global BA over %d keyframes, %d points: %.3f -> %.3f px", N, len(X_k),
              stats["initial_rmse_px"], stats["final_rmse_px"])
     wfc = np.stack([np.linalg.inv(T) for T in res.cam_from_world])
-    return GlobalBAResult(wfc, scale, stats)
+    return GlobalBAResult(wfc, scale, stats, o[adjusted])
