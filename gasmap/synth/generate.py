@@ -98,20 +98,24 @@ class SynthWorld:
     renderer: Renderer
 
 
-def exposure_poses(world_from_cam: np.ndarray, i: int, exposure: float, samples: int) -> np.ndarray:
+def exposure_poses(world_from_cam: np.ndarray, i: int, exposure: float, samples: int,
+                   closed: bool = False) -> np.ndarray:
     """The camera's poses while the shutter of frame ``i`` is open: ``samples`` instants spread evenly over
-    ``exposure`` frame intervals centred on frame ``i`` (times clamped to the path's ends), interpolated
-    between the neighbouring frames (translation linearly, rotation by slerp).  ``samples``×4×4."""
+    ``exposure`` frame intervals centred on frame ``i``, interpolated between the neighbouring frames
+    (translation linearly, rotation by slerp).  ``samples``×4×4.  ``closed``: the path is a loop whose
+    frame ``n`` would be frame 0 again (the generator's, :func:`~gasmap.synth.camera_path.sample_path`),
+    so times before 0 or after ``n - 1`` wrap around it; otherwise they are clamped to the path's ends,
+    and the first and last frames' exposures are one-sided: their blur is then not centred on their poses."""
     from scipy.spatial.transform import Rotation, Slerp
 
     n = len(world_from_cam)
     t = i + exposure * ((np.arange(samples) + 0.5) / samples - 0.5)
-    t = np.clip(t, 0.0, n - 1.0)
+    t = np.mod(t, n) if closed and n > 1 else np.clip(t, 0.0, n - 1.0)
     out = np.tile(np.eye(4), (samples, 1, 1))
     for k, tk in enumerate(t):
-        a = min(int(np.floor(tk)), n - 2) if n > 1 else 0
+        a = min(int(np.floor(tk)), n - 1 if closed else n - 2) if n > 1 else 0
         w = tk - a
-        A, B = world_from_cam[a], world_from_cam[min(a + 1, n - 1)]
+        A, B = world_from_cam[a], world_from_cam[(a + 1) % n if closed else min(a + 1, n - 1)]
         rot = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([A[:3, :3], B[:3, :3]])))([w])
         out[k, :3, :3] = rot.as_matrix()[0]
         out[k, :3, 3] = (1.0 - w) * A[:3, 3] + w * B[:3, 3]
@@ -140,7 +144,8 @@ class CameraEffects:
         if c.exposure > 0 and c.blur_samples > 1:
             acc = np.zeros(still.shape, np.float32)
             mid = c.blur_samples // 2 if c.blur_samples % 2 else -1     # an odd count's middle is the still
-            for k, T in enumerate(exposure_poses(world_from_cam, i, c.exposure, c.blur_samples)):
+            # the generator's paths are closed loops: frame 0's exposure reaches back to the loop's end
+            for k, T in enumerate(exposure_poses(world_from_cam, i, c.exposure, c.blur_samples, closed=True)):
                 acc += still if k == mid else renderer.render(T).color
             img = acc / np.float32(c.blur_samples)
         else:

@@ -235,6 +235,25 @@ def test_exposure_poses_interpolate_between_frames():
     assert np.allclose(gen.exposure_poses(path, 1, 0.5, 3)[1], T1)     # an odd count's middle: the frame
 
 
+def test_exposure_poses_wrap_around_a_closed_path():
+    """The generator's paths are loops: frame 0's shutter opens while the camera still travels from the
+    last frame towards it, so its blur is centred on its own pose (clamped, it was one-sided)."""
+    poses = []
+    for i in range(4):                  # a square loop, 1 m sides, turning 90 deg about z per frame
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(np.array([0.0, 0.0, np.pi / 2 * i]))[0]
+        T[:3, 3] = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]][i]
+        poses.append(T)
+    path = np.stack(poses)
+    P = gen.exposure_poses(path, 0, 0.5, 2, closed=True)   # instants -0.125 and +0.125 of frame 0
+    assert np.allclose(P[0][:3, 3], [0, 0.125, 0]) and np.allclose(P[1][:3, 3], [0.125, 0, 0])
+    assert np.isclose(cv2.Rodrigues(P[0][:3, :3])[0].ravel()[2], -np.pi / 2 * 0.125)
+    Q = gen.exposure_poses(path, 3, 0.5, 2, closed=True)   # the last frame's reaches on to frame 0
+    assert np.allclose(Q[1][:3, 3], [0, 0.875, 0])
+    clamped = gen.exposure_poses(path, 0, 0.5, 2)
+    assert np.allclose(clamped[0], path[0])
+
+
 def test_camera_effects_blur_and_noise_the_colour_only(small_scene, tmp_path):
     """Motion blur, gain and noise change the colour frames (blur lowers their sharpness); depth, masks and
     poses stay the still frames'; the same config writes the same bytes."""
