@@ -290,10 +290,9 @@ def ba_observation_scores(seq, frame_index: list[int], K: np.ndarray, obs: np.nd
             world[rows] = pc @ wfc[v][:3, :3].T + wfc[v][:3, 3]
         # every ordered pair (a, b) of one point's observations, a with GT depth
         order = np.argsort(point, kind="stable")
-        p_sorted = point[order]
+        bounds = np.r_[0, np.nonzero(np.diff(point[order]))[0] + 1, len(order)]     # one run per point
         a_idx, b_idx = [], []
-        for start, stop in zip(*(lambda b: (b[:-1], b[1:]))(np.r_[0, np.nonzero(np.diff(p_sorted))[0] + 1,
-                                                                  len(order)])):
+        for start, stop in zip(bounds[:-1], bounds[1:]):
             ids = order[start:stop]
             aa, bb = np.meshgrid(ids, ids, indexing="ij")
             off = aa != bb
