@@ -315,12 +315,12 @@ def ba_observation_scores(seq, frame_index: list[int], K: np.ndarray, obs: np.nd
         o = obs[keep]
         res = colmap.bundle_adjust(K, cfw, o, np.where(fine[:, None], X, 0.0), loss="cauchy",
                                    loss_scale_px=loss_scale_px, max_iterations=200, function_tolerance=1e-9)
-        costs = {}
-        for name, c, pts in (("gt_poses", cfw, X), ("optimum", res.cam_from_world, res.points)):
-            uv, _ = project_observations(K, c, pts, view[keep], point[keep])
-            e = np.linalg.norm(uv - xy[keep], axis=1)
-            costs[name] = robust_cost(np.where(np.isfinite(e), e, 1e6), "cauchy", loss_scale_px)
         if res.stats["usable"]:
+            costs = {}
+            for name, c, pts in (("gt_poses", cfw, X), ("optimum", res.cam_from_world, res.points)):
+                uv, _ = project_observations(K, c, pts, view[keep], point[keep])
+                e = np.linalg.norm(uv - xy[keep], axis=1)
+                costs[name] = robust_cost(np.where(np.isfinite(e), e, 1e6), "cauchy", loss_scale_px)
             ate = sim3_ate(np.stack([invert(T) for T in res.cam_from_world]), wfc)
             out["from_gt"] = {"ate_sim3_rmse_m": ate["ate_sim3_rmse_m"],
                               "gt_poses_robust_cost": costs["gt_poses"], "optimum_robust_cost": costs["optimum"]}

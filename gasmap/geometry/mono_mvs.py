@@ -780,7 +780,7 @@ class MonoMVSPredictor(Predictor):
             rows = pixel(np.arange(P), v)
             sel = np.nonzero(have & (rows >= 0))[0]
             try:
-                poses[v], _ = pnp_pose(X[sel], xy[rows[sel]], K, ransac_px=max(2.0, 2 * m.ransac_px),
+                poses[v], _ = pnp_pose(X[sel], xy[rows[sel]], K, ransac_px=self._track_px,
                                        min_inliers=m.min_inliers // 2, what=f"frame {frames[v].frame_id}")
                 note = self._check_pnp(v, registered, rel, poses, X[sel], xy[rows[sel]], K, feats, inlier_pairs,
                                        f"frame {frames[v].frame_id}")
@@ -859,7 +859,8 @@ class MonoMVSPredictor(Predictor):
         rotation relative to the registered neighbour ``u`` with the most essential-matrix inliers turns
         more than ``mono.pnp_max_pair_deg`` from that pair's, the pair's pose (scaled by the points,
         :func:`relpose.pose_from_pair`) replaces it when it fits both the tracks and the pair's inlier
-        matches (``inlier_pairs``) better: truncated quadratic costs, each residual over its threshold.  Returns a note when it did.  Few 3-view tracks on one surface leave
+        matches (``inlier_pairs``) better: truncated quadratic costs, each residual over its threshold.
+        Returns a note when it did.  Few 3-view tracks on one surface leave
         PnP a rotation/translation ambiguity that the pair, on all its matches, does not have: handheld
         synthetic seed 7, window 128-134-140 (a close occluder), PnP on 31 tracks put 140 6.2 deg off the
         truth, its pair with 134 had 109 inliers and 0.1-0.3 deg; the window BA kept the PnP error
@@ -872,10 +873,9 @@ class MonoMVSPredictor(Predictor):
         off = rotation_angle_deg((poses[v] @ invert(poses[u]))[:3, :3].T @ v_from_u[:3, :3])
         if off <= m.pnp_max_pair_deg:
             return ""
-        track_px = max(2.0, 2 * m.ransac_px)
+        track_px = self._track_px
         try:
-            T, _ = pose_from_pair(poses[u], v_from_u, X, x, K, ransac_px=track_px,
-                                  min_inliers=max(6, m.min_inliers // 4), what=what)
+            T = self._scaled_pair_pose(poses[u], v_from_u, X, x, K, what)
         except TooFewMatches:
             return ""
         i, j = min(u, v), max(u, v)
@@ -904,17 +904,28 @@ class MonoMVSPredictor(Predictor):
         the most inliers, scaled by the points ``X`` seen at ``x`` (:func:`relpose.pose_from_pair`).  Its
         pairs matched well, the views just hardly overlap all together: a failure here is a plain
         PredictorFailure (another matcher would not change that, so no retry)."""
-        m = self.mono
         best = self._best_neighbour(v, registered, rel)
         if best is None:
             raise PredictorFailure(f"{what}: no registered view shares a relative pose with it")
         _, u, v_from_u = best
         try:
-            T, _ = pose_from_pair(poses[u], v_from_u, X, x, K, ransac_px=max(2.0, 2 * m.ransac_px),
-                                  min_inliers=max(6, m.min_inliers // 4), what=what)
+            T = self._scaled_pair_pose(poses[u], v_from_u, X, x, K, what)
         except TooFewMatches as exc:
             raise PredictorFailure(f"views overlap only pairwise ({exc})") from None
         return T, u
+
+    @property
+    def _track_px(self) -> float:
+        """Reprojection threshold (px) of a view's pose on the window's tracks (PnP, pair poses)."""
+        return max(2.0, 2 * self.mono.ransac_px)
+
+    def _scaled_pair_pose(self, cam_u_from_first, v_from_u, X, x, K, what) -> np.ndarray:
+        """``cam_from_first`` of a view from its essential-matrix pose ``v_from_u`` relative to a placed
+        view, scaled by the tracks ``X`` it sees at ``x`` (:func:`relpose.pose_from_pair`); raises
+        TooFewMatches."""
+        T, _ = pose_from_pair(cam_u_from_first, v_from_u, X, x, K, ransac_px=self._track_px,
+                              min_inliers=max(6, self.mono.min_inliers // 4), what=what)
+        return T
 
     def _window_ba(self, poses, X, o_view, o_pt, o_xy, K, refine_focal: bool) -> BAResult:
         """Window bundle adjustment: pycolmap's (Ceres, analytic Jacobians: ~20x faster than the SciPy

@@ -779,7 +779,8 @@ def test_a_pnp_pose_that_turns_away_from_its_pair_takes_the_pairs_pose_where_tha
 
     got = truth.copy()
     got[2] = turn @ truth[2]
-    note = _predictor()._check_pnp(2, [0, 1], rel_of(truth[2]), got, X, pixels(truth[2], X), K, feats, inlier_pairs, "frame f002")
+    note = _predictor()._check_pnp(2, [0, 1], rel_of(truth[2]), got, X, pixels(truth[2], X), K, feats,
+                                   inlier_pairs, "frame f002")
     assert "pose from pair 1-2 (120 inliers, cost" in note and "PnP on 40 tracks turned it 6.0 deg" in note
     assert rotation_angle_deg(got[2][:3, :3].T @ truth[2][:3, :3]) < 1e-6
     assert np.allclose(got[2][:3, 3], truth[2][:3, 3], atol=1e-6)
