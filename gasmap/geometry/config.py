@@ -211,6 +211,12 @@ class MonoConfig:
                 "medians of seeds 5 / 7 1.43 / 1.19 -> 1.06 / 1.34, but SUN3D, whose plane-sweep depth is worse, "
                 "got worse on 4 of 5 configurations (fragment 1 at strides 3/5/7 1.30/1.62/1.22 -> 1.48/1.93/1.34, "
                 "fragment 2 at 3 1.07 -> 1.08; at 6 0.75 -> 0.69)"})
+    global_ba_refine_radius: int = field(default=5, metadata={
+        "help": "before the global BA, each track's observations are moved onto the scene point of its sharpest "
+                "one by aligning their (2r+1)^2 grey patches with its patch (Lucas-Kanade, translation, the "
+                "anchor's patch warped by the plane through the chained point that faces its camera); r in px, "
+                "0 = off (the SIFT detections as they are). Keeps a grey copy of each keyframe of the segment "
+                "until its adjustment (0.3 MB at 640x480)"})
     global_ba_iterations: int = field(default=50, metadata={"help": "Ceres iterations of the global BA"})
     global_ba_max_reproj_px: float = field(default=4.0, metadata={
         "help": "tracks whose chained-pose triangulation reprojects worse than this (px) are left out of the global BA"})

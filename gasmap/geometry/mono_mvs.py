@@ -133,6 +133,8 @@ class MonoMVSPredictor(Predictor):
             raise ConfigError(f"geometry.mono.global_ba_sparse_pairs must be within 0..1 (got "
                               f"{m.global_ba_sparse_pairs}) and global_ba_sparse_contrast > 0 (got "
                               f"{m.global_ba_sparse_contrast})")
+        if m.global_ba_refine_radius < 0:
+            raise ConfigError(f"geometry.mono.global_ba_refine_radius must be >= 0, got {m.global_ba_refine_radius}")
         if m.ransac_px <= 0:
             raise ConfigError(f"geometry.mono.ransac_px must be > 0, got {m.ransac_px}")
         if m.stereo_width < 32 or m.num_planes < 8:
@@ -420,6 +422,10 @@ class MonoMVSPredictor(Predictor):
                     t = time.perf_counter()
                     self._keep_ba_features(f)
                     self.seconds["features"] += time.perf_counter() - t
+        if m.global_ba and m.global_ba_refine_radius > 0:
+            for f in frames:                        # the global BA aligns its tracks' patches on them
+                if f.index not in self.match_store.images:
+                    self.match_store.images[f.index] = cv2.cvtColor(f.color, cv2.COLOR_RGB2GRAY)
         del info["inlier_pairs"]
         if retried:
             info["retried"] = retried
@@ -494,7 +500,8 @@ class MonoMVSPredictor(Predictor):
                                        max_iterations=m.global_ba_iterations,
                                        num_threads=self.conf.colmap.num_threads,
                                        estimate_focal=0 < m.focal_check_keyframes <= len(frame_index),
-                                       depth_check_px=m.global_ba_depth_check_px)
+                                       depth_check_px=m.global_ba_depth_check_px,
+                                       refine_radius=m.global_ba_refine_radius)
             if res is None:
                 break
             rounds.append({**res.stats, "more_pairs": more})

@@ -666,7 +666,8 @@ def test_global_ba_detects_its_keypoints_again_where_few_near_pairs_match(shared
     all_pairs = {(i, j) for i in range(5) for j in range(i + 1, 5)}
     for thin, shared in ((False, True), (True, True), (True, False)):
         calls.clear()
-        pred = _predictor(stereo_width=160, one_sift_detection=shared)
+        # without the keypoint refinement, which keeps grey copies of its own (the test below)
+        pred = _predictor(stereo_width=160, one_sift_detection=shared, global_ba_refine_radius=0)
         for k in range(3):
             pred.predict(frames[k:k + 3], K)
         store = pred.match_store
@@ -692,6 +693,38 @@ def test_global_ba_detects_its_keypoints_again_where_few_near_pairs_match(shared
         assert np.linalg.norm(s * a @ R.T + t - b, axis=1).max() < 0.025
     with pytest.raises(ConfigError, match="global_ba_sparse_pairs"):
         _predictor(global_ba_sparse_pairs=1.5)
+
+
+def test_global_ba_refines_its_keypoints_on_grey_copies_it_keeps_until_the_adjustment(shared_data):
+    """mono.global_ba_refine_radius: each keyframe's grey copy is kept until its segment's adjustment,
+    which aligns its tracks' patches on them (most observations move, by well under a pixel on these
+    sharp SUN3D frames) and then lets them go; 0 keeps none and moves nothing."""
+    fragment = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-2-rgbd-frames"
+    if not fragment.is_dir():
+        pytest.skip(f"{fragment} not found")
+    from gasmap.core.transforms import umeyama
+    frames, poses, _, K = _sun3d(fragment, [3160, 3170, 3180, 3190, 3200], size=(640, 480))
+    world_from_cam = np.stack([invert(poses[0]) @ p for p in poses])
+    for radius in (5, 0):
+        pred = _predictor(stereo_width=160, global_ba_refine_radius=radius)
+        for k in range(3):
+            pred.predict(frames[k:k + 3], K)
+        store = pred.match_store
+        assert sorted(store.images) == (list(range(5)) if radius else [])
+        if radius:
+            assert store.images[2].shape == (480, 640) and store.images[2].dtype == np.uint8
+        ref = pred.refine_trajectory(list(range(5)), world_from_cam, K)
+        assert ref is not None and ref.world_from_cam is not None and store.images == {}
+        if not radius:
+            assert "refined_keypoints" not in ref.stats
+            continue
+        r = ref.stats["refined_keypoints"]
+        assert r["moved"] > 0.8 * r["tried"] > 0 and 0.05 < r["median_shift_px"] < 1.0
+        a, b = ref.world_from_cam[:, :3, 3], world_from_cam[:, :3, 3]
+        s, R, t = umeyama(a, b)
+        assert np.linalg.norm(s * a @ R.T + t - b, axis=1).max() < 0.025
+    with pytest.raises(ConfigError, match="global_ba_refine_radius"):
+        _predictor(global_ba_refine_radius=-1)
 
 
 def test_refine_trajectory_matches_again_under_each_rounds_poses(monkeypatch):

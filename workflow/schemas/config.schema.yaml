@@ -475,6 +475,14 @@ properties:
               depth is worse, got worse on 4 of 5 configurations (fragment 1 at strides
               3/5/7 1.30/1.62/1.22 -> 1.48/1.93/1.34, fragment 2 at 3 1.07 -> 1.08;
               at 6 0.75 -> 0.69)'
+          global_ba_refine_radius:
+            type: integer
+            description: before the global BA, each track's observations are moved
+              onto the scene point of its sharpest one by aligning their (2r+1)^2
+              grey patches with its patch (Lucas-Kanade, translation, the anchor's
+              patch warped by the plane through the chained point that faces its camera);
+              r in px, 0 = off (the SIFT detections as they are). Keeps a grey copy
+              of each keyframe of the segment until its adjustment (0.3 MB at 640x480)
           global_ba_iterations:
             type: integer
             description: Ceres iterations of the global BA

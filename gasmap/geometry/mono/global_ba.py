@@ -12,7 +12,10 @@ scale taken from the shared frames) accumulate along the sequence.  After chaini
    locally optimised before its inliers are taken) whose rotation must agree with the chain;
 2. all pairwise matches are joined into tracks across the whole segment (connected components; a view
    holding two keypoints of one track loses those observations, the rest of the track stays),
-   triangulated with the chained poses and refined, poses and points together, by pycolmap's (Ceres)
+   each track's observations moved onto one scene point by patch alignment
+   (:mod:`gasmap.geometry.mono.refine`: the detections of one point differ by up to a few pixels
+   under motion blur), triangulated with the chained poses and refined, poses and points together, by
+   pycolmap's (Ceres)
    bundle adjustment (:func:`gasmap.geometry.colmap.bundle_adjust`, K fixed, Cauchy loss in pixels),
    twice: first only the points seen three or more times (a wrong two-view match fits its pair's
    epipolar gate and cannot show itself; a longer track can), then every observation within the
@@ -43,6 +46,7 @@ import numpy as np
 from gasmap.core.camera import project
 from gasmap.core.graph import components
 from gasmap.core.transforms import rotation_angle_deg
+from gasmap.geometry.mono.refine import refine_track_keypoints
 from gasmap.geometry.mono.relpose import fundamental_matrix, triangulate_dlt, triangulate_views
 
 log = logging.getLogger(__name__)
@@ -64,8 +68,9 @@ class MatchStore:
     #: the global BA has SIFT keypoints of its own); :func:`match_more_pairs` uses them only to join two
     #: consecutive keyframes that no other pair joins
     spare: dict = field(default_factory=dict)
-    #: ``images[frame_index]``: a grey copy of the keyframe, kept only where the global BA may have to
-    #: detect its keypoints again (``mono.global_ba_sparse_pairs``) and ``reserves`` has nothing for it
+    #: ``images[frame_index]``: a grey copy of the keyframe, kept where the global BA refines its keypoints
+    #: on it (``mono.global_ba_refine_radius``) or may have to detect them again
+    #: (``mono.global_ba_sparse_pairs``) and ``reserves`` has nothing for it
     images: dict = field(default_factory=dict)
     #: ``reserves[frame_index]``: the keyframe's keypoints at the global BA's lower contrast threshold
     #: (``mono.global_ba_sparse_contrast``), a :class:`~gasmap.geometry.mono.features.Superset` of its
@@ -584,7 +589,8 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
                          max_iterations: int = 50, min_track_views: int = 2, max_points_per_view: int = 400,
                          num_threads: int = -1, loss: str = "cauchy",
                          min_long_obs_per_view: int = 30, function_tolerance: float = 1e-6,
-                         estimate_focal: bool = False, depth_check_px: float = 0.0) -> GlobalBAResult | None:
+                         estimate_focal: bool = False, depth_check_px: float = 0.0,
+                         refine_radius: int = 0) -> GlobalBAResult | None:
     """Bundle-adjust ``world_from_cam`` (N×4×4 keyframes of one segment, world = the chain's) on the tracks
     of ``matches``.  Each view keeps its ``max_points_per_view`` longest tracks (0 = all) for the solver.
     Two passes: the first on the points seen >= 3 times when every keyframe has at least
@@ -595,6 +601,10 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     14.0 -> 6.3 s with ATE 0.1174 -> 0.1175 cm).
     ``depth_check_px`` > 0: first drop the observations that the keyframes' own dense depth
     (``matches.depths``) puts farther than this from their track's point (:func:`depth_outliers`).
+    ``refine_radius`` > 0: the observations chosen for the solver are moved onto their track's anchor's
+    scene point by aligning their (2·radius+1)² patches of ``matches.images`` under the chained poses
+    (:func:`~gasmap.geometry.mono.refine.refine_track_keypoints`; the keyframes without a grey copy keep
+    their keypoints), and their points triangulated again.
     ``estimate_focal``: one more pass on the first pass's observations with the focal length free (one
     shared fx, fy at K's aspect ratio, principal point fixed); its value goes to
     ``stats["focal_estimate_px"]`` and nothing else (the poses come from the passes with K fixed).
@@ -657,8 +667,18 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     remap[good_pt] = np.arange(int(good_pt.sum()))
     track_k, view_k, xy_k = remap[track[keep]], view[keep], xy[keep]
     X_k = X[good_pt]
+    refined = None
+    if refine_radius > 0 and matches.images and len(X_k) >= 50:
+        # only the observations the solver gets (at 100 keyframes a fraction of all tracks')
+        ref = refine_track_keypoints([matches.images.get(int(f)) for f in frame_index], K, cfw, X_k, track_k,
+                                     view_k, xy_k, radius=refine_radius)
+        xy_k, refined = ref.xy, ref.stats
+        X_r = triangulate_tracks(K, cfw, track_k, view_k, xy_k, len(X_k))
+        ok = np.all(np.isfinite(X_r), axis=1)
+        X_k[ok] = X_r[ok]
     stats = {"tracks": int(n_tracks), "points": int(len(X_k)), "observations": int(len(track_k)),
-             "keyframes": N, **({"depth_check_dropped": depth_dropped} if depth_check_px > 0 else {})}
+             "keyframes": N, **({"depth_check_dropped": depth_dropped} if depth_check_px > 0 else {}),
+             **({"refined_keypoints": refined} if refined is not None else {})}
     if len(X_k) < 50:
         log.info("global BA skipped: only %d well-triangulated tracks", len(X_k))
         return None
