@@ -7,7 +7,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from gasmap.core.transforms import invert, make_T
-from gasmap.geometry.mono.refine import plane_affine, refine_track_keypoints
+from gasmap.geometry.mono.refine import plane_affine, refine_track_keypoints, track_normals
 
 K = np.array([[150.0, 0, 79.5], [0, 150.0, 59.5], [0, 0, 1]])
 SIZE = (160, 120)
@@ -79,28 +79,59 @@ def _spread_px(wfc, track, view, xy):
     return np.linalg.norm(P - np.stack([med[t] for t in track]), axis=1) * K[0, 0] / PLANE_Z
 
 
+def _numeric_affine(wfc, a, b, xb, eps=1e-3):
+    """d x_a / d x_b through the plane z = 4, by central differences."""
+    J = np.zeros((2, 2))
+    for k in range(2):
+        d = np.zeros(2)
+        d[k] = eps
+        on = _on_plane(wfc[b], np.stack([xb + d, xb - d]))
+        ua = _project(wfc[a], np.c_[on, np.full(2, PLANE_Z)])
+        J[:, k] = (ua[0] - ua[1]) / (2 * eps)
+    return J
+
+
 def test_plane_affine_is_the_jacobian_of_the_plane_homography():
     wfc = _cameras()
     cfw = np.stack([invert(T) for T in wfc])
     X = np.array([[0.2, -0.1, PLANE_Z]])
-    for a, b in [(0, 3), (0, 4), (1, 2), (3, 4)]:
-        xa = _project(wfc[a], X)
-        xb = _project(wfc[b], X)
-        # the plane that faces camera a through X; it is the world plane z = 4 where camera a looks along z
+    for a, b in [(0, 3), (0, 4), (1, 2), (3, 4), (2, 1), (4, 0)]:
+        xa, xb = _project(wfc[a], X), _project(wfc[b], X)
+        J = _numeric_affine(wfc, a, b, xb[0])
+        # with the plane's normal in camera a's frame: exact for every pair
+        n = (cfw[a, :3, :3] @ [0, 0, 1.0])[None]
+        A = plane_affine(K, cfw, X, np.array([a]), np.array([b]), xa, n)[0]
+        np.testing.assert_allclose(A, J, atol=1e-4)
+        # without: the plane that faces camera a, the world plane only where camera a looks along z
+        A0 = plane_affine(K, cfw, X, np.array([a]), np.array([b]), xa)[0]
         if np.allclose(wfc[a][:3, :3] @ [0, 0, 1], [0, 0, 1]):
-            eps = 1e-3
-            J = np.zeros((2, 2))
-            for k in range(2):
-                d = np.zeros(2)
-                d[k] = eps
-                pa = _on_plane(wfc[b], np.r_[xb + d, xb - d].reshape(2, 2))
-                ua = _project(wfc[a], np.c_[pa, np.full(2, PLANE_Z)])
-                J[:, k] = (ua[0] - ua[1]) / (2 * eps)
-            A = plane_affine(K, cfw, X, np.array([a]), np.array([b]), xa)[0]
-            np.testing.assert_allclose(A, J, atol=1e-4)
+            np.testing.assert_allclose(A0, J, atol=1e-4)
+        else:
+            assert np.abs(A0 - J).max() > 1e-4     # 2-4 degrees off the plane: a little off
     # camera 3 is rolled 15 degrees about its axis: its patch maps into camera 0 turned by -15 degrees
     A = plane_affine(K, cfw, X, np.array([0]), np.array([3]), _project(wfc[0], X))[0]
     assert abs(np.degrees(np.arctan2(A[1, 0], A[0, 0])) - 15) < 1.0
+
+
+def test_track_normals_fit_the_plane_of_the_anchors_neighbours():
+    wfc = _cameras()
+    cfw = np.stack([invert(T) for T in wfc])
+    X, track, view, true, _ = _tracks(wfc, n_points=200)
+    n_tracks = track.max() + 1
+    # anchors: each track's observation in view (track mod 5)
+    anchor_of = np.array([np.nonzero((track == t) & (view == t % 5))[0][0] for t in range(n_tracks)])
+    n = track_normals(cfw, X, track, view, true, anchor_of)
+    expect = np.stack([cfw[t % 5, :3, :3] @ [0, 0, 1.0] for t in range(n_tracks)])   # the plane's, in a
+    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", n, expect)), 1.0, atol=1e-9)
+    # with too few neighbours (a radius of 1 px: only the anchor's own point) the plane faces the camera
+    n1 = track_normals(cfw, X, track, view, true, anchor_of, radius_px=1.0)
+    np.testing.assert_array_equal(n1, np.tile([0, 0, 1.0], (n_tracks, 1)))
+    # a cloud of points with no plane through them faces the camera too
+    rng = np.random.default_rng(5)
+    cloud = X.copy()
+    cloud[:, 2] = PLANE_Z + rng.uniform(-1.5, 1.5, len(cloud))
+    nc = track_normals(cfw, cloud, track, view, true, anchor_of, max_flatness=0.3)
+    assert np.mean(np.all(nc == [0, 0, 1.0], axis=1)) > 0.8
 
 
 def test_refinement_moves_every_observation_onto_one_scene_point_under_roll_scale_and_gain():

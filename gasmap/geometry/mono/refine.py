@@ -10,10 +10,14 @@ Here every observation of a track is moved onto the scene point of one observati
 view.  Each other observation's image patch is aligned with the anchor's patch by Lucas-Kanade
 (inverse compositional, translation only, zero-mean unit-variance patches, so a gain or an offset
 between the frames does not matter).  The anchor's patch is first warped into the observation's view
-by the homography that a plane through the track's point induces: the plane faces the anchor's
-camera, and the poses and the point are the chain's.  Without that warp the views' rotation and scale
-differences pull the alignment off; on clean synthetic frames it was worse than SIFT's own
-localisation.  A symmetric blur does not move the alignment's optimum: the sum of squared differences
+by the homography that the surface through the track's point induces, under the chain's poses and
+points.  The surface is the plane fitted to the points of the anchor's nearest observations in its
+view (:func:`track_normals`), or the plane that faces the anchor's camera where those are too few or
+not flat.  Without the warp the views' rotation and scale differences pull the alignment off: on
+clean synthetic seed 2, measured on the global BA's inputs, the Sim(3) ATE after the adjustment went
+from 0.26 cm (SIFT's own positions) to 0.72 cm unwarped and to 0.14 cm warped.  With the plane facing
+the camera everywhere, the 1000-frame clean scene went from 0.081 to 0.120 cm (its tracks span
+large changes of viewpoint, whose foreshortening that plane ignores); with the fitted planes, 0.082.  A symmetric blur does not move the alignment's optimum: the sum of squared differences
 between two symmetrically blurred copies of one patch is stationary at zero shift.  A keypoint's own
 localisation has no such property.
 
@@ -51,27 +55,29 @@ def bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     h, w = img.shape
     x = np.clip(x, 0.0, w - 1.001)
     y = np.clip(y, 0.0, h - 1.001)
-    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    x0, y0 = x.astype(np.intp), y.astype(np.intp)              # >= 0: truncation is the floor
     fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
-    flat, i = img.ravel(), y0 * w + x0
-    top = flat[i] * (1 - fx) + flat[i + 1] * fx
-    bottom = flat[i + w] * (1 - fx) + flat[i + w + 1] * fx
-    return top * (1 - fy) + bottom * fy
+    i = y0 * w + x0
+    a, b, c, d = np.take(img, i), np.take(img, i + 1), np.take(img, i + w), np.take(img, i + w + 1)
+    top = a + (b - a) * fx
+    return top + (c + (d - c) * fx - top) * fy
 
 
 def plane_affine(K: np.ndarray, cam_from_world: np.ndarray, point: np.ndarray, view_a: np.ndarray,
-                 view_b: np.ndarray, xy_a: np.ndarray) -> np.ndarray:
+                 view_b: np.ndarray, xy_a: np.ndarray, normal: np.ndarray | None = None) -> np.ndarray:
     """O×2×2 Jacobians d x_a / d x_b of the homography from view b to view a induced by the plane through
-    ``point`` (O×3, world) that faces camera a, at ``xy_a`` (the observation in a): how a small patch
-    around the point in view b maps into view a."""
+    ``point`` (O×3, world) with ``normal`` (O×3 in camera a's frame; None: (0, 0, 1), the plane that faces
+    camera a), at ``xy_a`` (the observation in a): how a small patch around the point in view b maps
+    into view a."""
     Ra, ta = cam_from_world[view_a, :3, :3], cam_from_world[view_a, :3, 3]
     Rb, tb = cam_from_world[view_b, :3, :3], cam_from_world[view_b, :3, 3]
     R = Rb @ np.transpose(Ra, (0, 2, 1))                        # b from a
     t = tb - np.einsum("nij,nj->ni", R, ta)
-    depth = np.einsum("nij,nj->ni", Ra, point)[:, 2] + ta[:, 2]
-    # plane z_a = depth in camera a: X_b = (R + t n^T / depth) X_a with n = (0, 0, 1)
-    M = R.copy()
-    M[:, :, 2] += t / depth[:, None]
+    Xa = np.einsum("nij,nj->ni", Ra, point) + ta
+    n = np.tile([0.0, 0.0, 1.0], (len(point), 1)) if normal is None else normal
+    # the plane n . X_a = d in camera a: X_b = (R + t n^T / d) X_a
+    with np.errstate(all="ignore"):
+        M = R + t[:, :, None] * n[:, None, :] / np.einsum("ij,ij->i", n, Xa)[:, None, None]
     H = K @ M @ np.linalg.inv(K)                                # pixels of a -> pixels of b
     q = np.einsum("nij,nj->ni", H, np.c_[xy_a, np.ones(len(xy_a))])
     J = (H[:, :2, :2] * q[:, 2, None, None] - q[:, :2, None] * H[:, 2, None, :2]) / q[:, 2, None, None] ** 2
@@ -79,6 +85,39 @@ def plane_affine(K: np.ndarray, cam_from_world: np.ndarray, point: np.ndarray, v
         det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
         inv = np.stack([np.stack([J[:, 1, 1], -J[:, 0, 1]], -1), np.stack([-J[:, 1, 0], J[:, 0, 0]], -1)], 1)
         return inv / det[:, None, None]
+
+
+def track_normals(cam_from_world: np.ndarray, points: np.ndarray, track: np.ndarray, view: np.ndarray,
+                  xy: np.ndarray, anchor_of: np.ndarray, *, neighbours: int = 15, radius_px: float = 50.0,
+                  max_flatness: float = 0.5) -> np.ndarray:
+    """Each track's surface normal (tracks×3, in its anchor's camera frame): the plane fitted to the points
+    of the ``neighbours`` observations nearest its anchor in the anchor's view (within ``radius_px``, the
+    anchor's own among them; at least 5), where they are flat enough (the smallest spread across the plane
+    at most ``max_flatness`` of the next); (0, 0, 1), facing the camera, elsewhere and for tracks
+    without an anchor (``anchor_of`` -1)."""
+    from scipy.spatial import cKDTree
+
+    normal = np.tile([0.0, 0.0, 1.0], (len(anchor_of), 1))
+    for v in np.unique(view[anchor_of[anchor_of >= 0]]):
+        rows = np.nonzero(view == v)[0]
+        anchors = rows[anchor_of[track[rows]] == rows]
+        pc = points[track[rows]] @ cam_from_world[v, :3, :3].T + cam_from_world[v, :3, 3]
+        k = min(neighbours, len(rows))
+        dist, nb = cKDTree(xy[rows]).query(xy[anchors], k=k, distance_upper_bound=radius_px)
+        dist, nb = dist.reshape(len(anchors), k), nb.reshape(len(anchors), k)
+        found = np.isfinite(dist)
+        P = np.where(found[..., None], pc[np.minimum(nb, len(rows) - 1)], 0.0)
+        found &= np.isfinite(P).all(-1)
+        P = np.where(found[..., None], P, 0.0)
+        count = found.sum(1)
+        centre = P.sum(1) / np.maximum(count, 1)[:, None]
+        D = np.where(found[..., None], P - centre[:, None], 0.0)
+        evals, evecs = np.linalg.eigh(np.einsum("nki,nkj->nij", D, D))       # ascending eigenvalues
+        n = evecs[:, :, 0]
+        ok = (count >= 5) & (evals[:, 0] <= max_flatness ** 2 * evals[:, 1]) & (evals[:, 1] > 0)
+        n = np.where((np.einsum("ij,ij->i", n, pc[np.searchsorted(rows, anchors)]) < 0)[:, None], -n, n)
+        normal[track[anchors[ok]]] = n[ok]
+    return normal
 
 
 def _grids(radius: int) -> tuple[np.ndarray, np.ndarray]:
@@ -91,10 +130,13 @@ def _grids(radius: int) -> tuple[np.ndarray, np.ndarray]:
 def _sample(planes: list, view: np.ndarray, xy: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """Patches (O×P) of ``planes[view]`` at ``xy`` (O×2) + ``offsets`` (P×2, or O×P×2 per observation)."""
     out = np.empty((len(view), offsets.shape[-2]), np.float32)
-    for v in np.unique(view):
-        m = view == v
+    order = np.argsort(view, kind="stable")
+    bounds = np.r_[0, np.nonzero(np.diff(view[order]))[0] + 1, len(order)]
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        m = order[lo:hi]
         off = offsets[m] if offsets.ndim == 3 else offsets
-        out[m] = bilinear(planes[v], xy[m, 0, None] + off[..., 0], xy[m, 1, None] + off[..., 1])
+        at = xy[m].astype(np.float32)          # float32 pixels: 6e-5 px steps at 640, well below what counts
+        out[m] = bilinear(planes[view[m[0]]], at[:, 0, None] + off[..., 0], at[:, 1, None] + off[..., 1])
     return out
 
 
@@ -156,14 +198,15 @@ def refine_track_keypoints(images: list, K: np.ndarray, cam_from_world: np.ndarr
     anchor = anchor_of[track]
     is_anchor[anchor_of[anchor_of >= 0]] = True
     rows = rows[anchor[rows] != rows]
+    normal = track_normals(cam_from_world, points, track, view, xy, anchor_of)
     shifts = []
     for s in range(0, len(rows), CHUNK):
         r = rows[s:s + CHUNK]
         a = anchor[r]
-        A = plane_affine(K, cam_from_world, points[track[r]], view[a], view[r], xy[a])
+        A = plane_affine(K, cam_from_world, points[track[r]], view[a], view[r], xy[a], normal[track[r]])
         det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
         A[~(np.isfinite(det) & (det > 0.25) & (det < 4.0))] = np.eye(2)      # degenerate warp: none
-        warped = np.einsum("nij,pj->npi", A, offsets).astype(np.float32)     # the patch's offsets in a
+        warped = (offsets @ A.transpose(0, 2, 1)).astype(np.float32)          # the patch's offsets in a
         template, sd = _normalised(_sample(planes, view[a], xy[a], warped), weight)
         ax, ay = _sample(gx, view[a], xy[a], warped), _sample(gy, view[a], xy[a], warped)
         # the template's gradient with respect to the observation's pixels (chain rule through A)
