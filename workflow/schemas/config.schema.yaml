@@ -477,12 +477,16 @@ properties:
               at 6 0.75 -> 0.69)'
           global_ba_refine_radius:
             type: integer
-            description: before the global BA, each track's observations are moved
-              onto the scene point of its sharpest one by aligning their (2r+1)^2
-              grey patches with its patch (Lucas-Kanade, translation, the anchor's
-              patch warped by the plane through the chained point that faces its camera);
-              r in px, 0 = off (the SIFT detections as they are). Keeps a grey copy
-              of each keyframe of the segment until its adjustment (0.3 MB at 640x480)
+            description: 'before the global BA, each track''s observations are moved
+              onto the scene point of its sharpest one (its anchor) by aligning their
+              (2r+1)^2 grey patches with the anchor''s (Lucas-Kanade, translation,
+              ZNCC-normalised), the anchor''s patch warped by the plane fitted to
+              its neighbours'' chained points; r in px, 0 = off (the SIFT detections
+              as they are). Handheld synthetic 5-order median Sim(3) ATE, seeds 0/1/2/4/5/6/7:
+              1.41/1.32/1.84/1.55/1.48/0.99/1.21 -> 0.99/0.92/1.27/1.37/1.20/0.79/0.88
+              cm; SUN3D 10 of 18 configurations better, 8 worse by at most 0.6 mm.
+              Keeps a grey copy of each keyframe of the segment until its adjustment
+              (0.3 MB at 640x480)'
           global_ba_iterations:
             type: integer
             description: Ceres iterations of the global BA

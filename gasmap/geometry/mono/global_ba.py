@@ -12,10 +12,10 @@ scale taken from the shared frames) accumulate along the sequence.  After chaini
    locally optimised before its inliers are taken) whose rotation must agree with the chain;
 2. all pairwise matches are joined into tracks across the whole segment (connected components; a view
    holding two keypoints of one track loses those observations, the rest of the track stays),
-   each track's observations moved onto one scene point by patch alignment
-   (:mod:`gasmap.geometry.mono.refine`: the detections of one point differ by up to a few pixels
-   under motion blur), triangulated with the chained poses and refined, poses and points together, by
-   pycolmap's (Ceres)
+   triangulated with the chained poses, the observations chosen for the solver moved onto one scene
+   point per track by patch alignment (:mod:`gasmap.geometry.mono.refine`: the detections of one
+   point differ by up to a few pixels under motion blur) and triangulated again, and refined, poses
+   and points together, by pycolmap's (Ceres)
    bundle adjustment (:func:`gasmap.geometry.colmap.bundle_adjust`, K fixed, Cauchy loss in pixels),
    twice: first only the points seen three or more times (a wrong two-view match fits its pair's
    epipolar gate and cannot show itself; a longer track can), then every observation within the

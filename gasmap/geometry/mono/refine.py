@@ -15,11 +15,15 @@ points.  The surface is the plane fitted to the points of the anchor's nearest o
 view (:func:`track_normals`), or the plane that faces the anchor's camera where those are too few or
 not flat.  Without the warp the views' rotation and scale differences pull the alignment off: on
 clean synthetic seed 2, measured on the global BA's inputs, the Sim(3) ATE after the adjustment went
-from 0.26 cm (SIFT's own positions) to 0.72 cm unwarped and to 0.14 cm warped.  With the plane facing
-the camera everywhere, the 1000-frame clean scene went from 0.081 to 0.120 cm (its tracks span
-large changes of viewpoint, whose foreshortening that plane ignores); with the fitted planes, 0.082.  A symmetric blur does not move the alignment's optimum: the sum of squared differences
-between two symmetrically blurred copies of one patch is stationary at zero shift.  A keypoint's own
-localisation has no such property.
+from 0.26 cm (SIFT's own positions) to 0.72 cm unwarped, and to 0.14 cm with the plane facing the
+camera.  With that plane everywhere, the 1000-frame clean scene went from 0.081 to 0.120 cm (its
+tracks span large changes of viewpoint, whose foreshortening that plane ignores); with the fitted
+planes it is 0.082.
+
+A centred blur does not move the alignment's optimum: the sum of squared differences between two
+symmetrically blurred copies of one patch is stationary at zero shift.  A keypoint's own
+localisation has no such property.  (A long blur across the patch leaves the alignment poorly
+conditioned along it, so it can stop short: tests/geometry/test_mono_refine.py.)
 
 An observation keeps its detected position when the alignment moves it more than ``max_shift_px``,
 or ends below ``min_zncc`` (the weighted ZNCC against the anchor's patch).
