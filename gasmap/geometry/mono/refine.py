@@ -166,19 +166,12 @@ def refine_track_keypoints(images: list, K: np.ndarray, cam_from_world: np.ndarr
     out = xy.copy()
     is_anchor, moved = np.zeros(len(xy), bool), np.zeros(len(xy), bool)
     stats = {"tried": 0, "moved": 0, "median_shift_px": 0.0}
-    planes, grads = [], []
-    for img in images:
-        if img is None:
-            planes.append(None)
-            grads.append((None, None))
-            continue
-        g = img.astype(np.float32)
-        if smooth_sigma > 0:
-            g = cv2.GaussianBlur(g, (0, 0), smooth_sigma)
-        planes.append(g)
-        grads.append((cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1, scale=0.5),
-                      cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)))
-    gx, gy = [g[0] for g in grads], [g[1] for g in grads]
+    planes = [None if img is None else img.astype(np.float32) for img in images]
+    if smooth_sigma > 0:
+        planes = [None if g is None else cv2.GaussianBlur(g, (0, 0), smooth_sigma) for g in planes]
+    # central differences
+    gx = [None if g is None else cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1, scale=0.5) for g in planes]
+    gy = [None if g is None else cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1, scale=0.5) for g in planes]
     have = np.array([p is not None for p in planes])
     offsets, weight = _grids(radius)
     # patches that reach over the image border take its edge pixels (bilinear's clamp); leaving the
