@@ -261,7 +261,8 @@ def ba_observation_scores(seq, frame_index: list[int], K: np.ndarray, obs: np.nd
       within 2 %) is lifted to 3D by the GT pose and projected into the track's other views; the distance
       to their observations (median, p90, share beyond 1.5 / 3 px). It scores the matches and their
       localisation without the poses' error in it (clean synthetic scenes: about 0.2 px median).
-    * ``from_gt``: the same adjustment (fixed K, Cauchy at ``loss_scale_px``) started from the GT poses
+    * ``from_gt``: the same adjustment (fixed K, Cauchy at ``loss_scale_px``, the scale of the pass that
+      adjusted them) started from the GT poses
       with points triangulated under them: its Sim(3) ATE (``ate_sim3_rmse_m``, the optimum these
       observations lead to) and the robust cost of the GT poses and of that optimum. When the optimum is
       as far from GT as the pipeline's result, the observations, not the start or the solver, bound it."""
@@ -503,8 +504,8 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
     if not args.no_engine:
         if pred.ba_observations and "error" not in engine:      # after the timing
             engine["ba_observations"] = [
-                {"first_frame": int(fi[0]), **ba_observation_scores(seq, fi, K_, obs, pred.global_ba_loss_scale_px)}
-                for fi, K_, obs in pred.ba_observations]
+                {"first_frame": int(fi[0]), **ba_observation_scores(seq, fi, K_, obs, scale)}
+                for fi, K_, obs, scale in pred.ba_observations]
         summary["engine"] = engine
     sfm_poses: list = []           # (registered N bool, cam_from_world N×4×4) per pycolmap run
     if not args.no_sfm:

@@ -219,6 +219,11 @@ class MonoConfig:
                 "median Sim(3) ATE, seeds 0/1/2/4/5/6/7: 1.41/1.32/1.84/1.55/1.48/0.99/1.21 -> "
                 "0.99/0.92/1.27/1.37/1.20/0.79/0.88 cm; SUN3D 10 of 18 configurations better, 8 worse by at most "
                 "0.6 mm. Keeps a grey copy of each keyframe of the segment until its adjustment (0.3 MB at 640x480)"})
+    global_ba_loss_noise_factor: float = field(default=3.0, metadata={
+        "help": "the global BA's second pass takes its Cauchy loss scale as this many times the median "
+                "reprojection error its first pass leaves (at least 0.1 px, at most the first pass's 1.5 x "
+                "ransac_px), so that it down-weights the 1-3 px tail of keypoints that are otherwise good to a "
+                "fraction of a pixel; 0 = both passes at 1.5 x ransac_px"})
     global_ba_iterations: int = field(default=50, metadata={"help": "Ceres iterations of the global BA"})
     global_ba_max_reproj_px: float = field(default=4.0, metadata={
         "help": "tracks whose chained-pose triangulation reprojects worse than this (px) are left out of the global BA"})

@@ -135,6 +135,9 @@ class MonoMVSPredictor(Predictor):
                               f"{m.global_ba_sparse_contrast})")
         if m.global_ba_refine_radius < 0:
             raise ConfigError(f"geometry.mono.global_ba_refine_radius must be >= 0, got {m.global_ba_refine_radius}")
+        if m.global_ba_loss_noise_factor < 0:
+            raise ConfigError("geometry.mono.global_ba_loss_noise_factor must be >= 0 (0 = off), got "
+                              f"{m.global_ba_loss_noise_factor}")
         if m.ransac_px <= 0:
             raise ConfigError(f"geometry.mono.ransac_px must be > 0, got {m.ransac_px}")
         if m.stereo_width < 32 or m.num_planes < 8:
@@ -156,10 +159,10 @@ class MonoMVSPredictor(Predictor):
         #: every window's inlier matches (frame keys ``(matcher, frame index)``), for refine_trajectory
         self.match_store = MatchStore()
         #: with keep_ba_observations (bench/bench_mono.py, which scores them against GT depth): per refined
-        #: segment, (frame_index, K, observations) of its last accepted global BA round
-        #: (GlobalBAResult.observations)
+        #: segment, (frame_index, K, observations, loss scale) of its last accepted global BA round
+        #: (GlobalBAResult.observations, the Cauchy scale of the pass that adjusted them)
         self.keep_ba_observations = False
-        self.ba_observations: list[tuple[list[int], np.ndarray, np.ndarray]] = []
+        self.ba_observations: list[tuple[list[int], np.ndarray, np.ndarray, float]] = []
         self._K_est_source = ""
         #: cumulative seconds per part (features, matching, pose, stereo, global BA, and loading the retry
         #: matcher), for bench/bench_mono.py
@@ -501,13 +504,14 @@ class MonoMVSPredictor(Predictor):
                                        num_threads=self.conf.colmap.num_threads,
                                        estimate_focal=0 < m.focal_check_keyframes <= len(frame_index),
                                        depth_check_px=m.global_ba_depth_check_px,
-                                       refine_radius=m.global_ba_refine_radius)
+                                       refine_radius=m.global_ba_refine_radius,
+                                       loss_noise_factor=m.global_ba_loss_noise_factor)
             if res is None:
                 break
             rounds.append({**res.stats, "more_pairs": more})
             if res.world_from_cam is None:      # rejected: the poses of the round before stand
                 break
-            observed = (frame_index, K, res.observations)
+            observed = (frame_index, K, res.observations, res.loss_scale_px)
             moved_px = epipolar_shift_px(K, poses, res.world_from_cam)
             poses, scale = res.world_from_cam, scale * res.depth_scale
             if moved_px <= EPIPOLAR_GATE_PX:    # matching again under these poses would find the same
@@ -532,7 +536,8 @@ class MonoMVSPredictor(Predictor):
 
     @property
     def global_ba_loss_scale_px(self) -> float:
-        """The global BA's Cauchy scale: 1.5x the RANSAC threshold.  A track joins several pairs' inliers
+        """The global BA's Cauchy scale (its first pass's; the second pass's follows the residuals the first
+        leaves, ``global_ba_loss_noise_factor``): 1.5x the RANSAC threshold.  A track joins several pairs' inliers
         (each within ransac_px of its own pair's epipolar geometry), so its residuals about one shared
         point run larger (window BA RMSE 0.6-0.9 px on SUN3D); at 1x many of them were down-weighted.
         Least squares (COLMAP's global BA loss) and Huber at this scale were measured worse on the

@@ -8,7 +8,7 @@ import pytest
 pytest.importorskip("pycolmap")
 
 from gasmap.core.transforms import invert, make_T
-from gasmap.geometry.mono.global_ba import MatchStore, global_bundle_adjust, triangulate_tracks
+from gasmap.geometry.mono.global_ba import MIN_LOSS_SCALE_PX, MatchStore, global_bundle_adjust, triangulate_tracks
 from scipy.spatial.transform import Rotation
 
 K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
@@ -23,8 +23,9 @@ def _scene(n_views=8, n_points=600, seed=0, x_range=(-3.0, 4.5)):
     return np.stack(wfc), X
 
 
-def _store(wfc, X, window=3, noise_px=0.3, seed=1):
-    """The matches a sliding window of 3 records: pairs (i, i+1) and (i, i+2), keypoint = point id."""
+def _store(wfc, X, window=3, noise_px=0.3, seed=1, tail=0.0):
+    """The matches a sliding window of 3 records: pairs (i, i+1) and (i, i+2), keypoint = point id.
+    ``tail``: the share of each view's keypoints that are 1-3 px off (in a random direction) on top."""
     rng = np.random.default_rng(seed)
     store = MatchStore()
     kp = {}
@@ -32,6 +33,10 @@ def _store(wfc, X, window=3, noise_px=0.3, seed=1):
         pc = X @ invert(T)[:3, :3].T + invert(T)[:3, 3]
         uv = pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
         kp[v] = uv + rng.normal(0, noise_px, uv.shape)
+        if tail > 0:
+            off = rng.random(len(uv)) < tail
+            angle, length = rng.uniform(0, 2 * np.pi, off.sum()), rng.uniform(1.0, 3.0, off.sum())
+            kp[v][off] += np.c_[np.cos(angle), np.sin(angle)] * length[:, None]
     for i in range(len(wfc)):
         for j in range(i + 1, min(i + window, len(wfc))):
             vis = np.nonzero((kp[i][:, 0] > 0) & (kp[i][:, 0] < 640) & (kp[j][:, 0] > 0) & (kp[j][:, 0] < 640))[0]
@@ -89,6 +94,30 @@ def test_global_ba_removes_accumulated_chain_drift(loss, scale_px):
     o = res.observations
     assert o.shape[1] == 4 and 0 < len(o) <= res.stats["observations"]
     assert set(o[:, 0].astype(int)) == set(range(len(wfc)))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_global_ba_second_pass_scale_from_the_first_pass_noise_discounts_a_tail(seed):
+    """Keypoints good to 0.05 px but 8 % of them 1-3 px off: at the first pass's 1.5 px Cauchy scale the
+    tail pulls the poses; at 3x the median residual the first pass leaves, far less."""
+    wfc, X = _scene(seed=seed)
+    store = _store(wfc, X, noise_px=0.05, seed=seed + 1, tail=0.08)
+    drifted = _drifted(wfc)
+    err, scales = [], []
+    for factor in (0.0, 3.0):
+        res = global_bundle_adjust(K, drifted, [10 * i for i in range(len(wfc))], store, loss_scale_px=1.5,
+                                   loss_noise_factor=factor)
+        assert res is not None and res.stats["accepted"]
+        s = np.linalg.norm(res.world_from_cam[1][:3, 3]) / np.linalg.norm(wfc[1][:3, 3])
+        err.append(np.linalg.norm(res.world_from_cam[:, :3, 3] / s - wfc[:, :3, 3], axis=1).max())
+        scales.append(res.stats["loss_scale_px"])
+    assert scales[0] == [1.5, 1.5]
+    assert scales[1][0] == 1.5 and 0.15 < scales[1][1] < 0.5      # 3x a median residual of ~0.08 px
+    assert err[1] < 0.4 * err[0]
+    # noise-free keypoints: the scale stops at its floor
+    exact = global_bundle_adjust(K, drifted, [10 * i for i in range(len(wfc))], _store(wfc, X, noise_px=0.0),
+                                 loss_scale_px=1.5, loss_noise_factor=3.0)
+    assert exact.stats["loss_scale_px"] == [1.5, MIN_LOSS_SCALE_PX]
 
 
 def test_global_ba_needs_enough_keyframes_and_tracks():

@@ -487,6 +487,13 @@ properties:
               cm; SUN3D 10 of 18 configurations better, 8 worse by at most 0.6 mm.
               Keeps a grey copy of each keyframe of the segment until its adjustment
               (0.3 MB at 640x480)'
+          global_ba_loss_noise_factor:
+            type: number
+            description: the global BA's second pass takes its Cauchy loss scale as
+              this many times the median reprojection error its first pass leaves
+              (at least 0.1 px, at most the first pass's 1.5 x ransac_px), so that
+              it down-weights the 1-3 px tail of keypoints that are otherwise good
+              to a fraction of a pixel; 0 = both passes at 1.5 x ransac_px
           global_ba_iterations:
             type: integer
             description: Ceres iterations of the global BA

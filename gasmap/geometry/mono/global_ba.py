@@ -428,6 +428,8 @@ def guided_match(xa: np.ndarray, desc_a: np.ndarray, xb: np.ndarray, desc_b: np.
 EPIPOLAR_GATE_PX = 3.0
 #: :func:`match_more_pairs` matches every two keyframes at most this far apart in the segment (near pairs)
 NEAR_GAP = 4
+#: the smallest loss scale (px) :func:`global_bundle_adjust` takes from its first pass's residuals
+MIN_LOSS_SCALE_PX = 0.1
 
 
 def epipolar_shift_px(K: np.ndarray, before: np.ndarray, after: np.ndarray, max_gap: int = NEAR_GAP) -> float:
@@ -582,6 +584,7 @@ class GlobalBAResult:
     # M×4 rows (view, point, u, v) the last pass adjusted, views numbered as ``frame_index``, points 0..P-1
     # (bench/bench_mono.py scores them against GT depth); None when rejected
     observations: np.ndarray | None = None
+    loss_scale_px: float | None = None  # the Cauchy scale of the pass that adjusted ``observations``
 
 
 def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index: list[int], matches: MatchStore,
@@ -590,12 +593,16 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
                          num_threads: int = -1, loss: str = "cauchy",
                          min_long_obs_per_view: int = 30, function_tolerance: float = 1e-6,
                          estimate_focal: bool = False, depth_check_px: float = 0.0,
-                         refine_radius: int = 0) -> GlobalBAResult | None:
+                         refine_radius: int = 0, loss_noise_factor: float = 0.0) -> GlobalBAResult | None:
     """Bundle-adjust ``world_from_cam`` (N×4×4 keyframes of one segment, world = the chain's) on the tracks
     of ``matches``.  Each view keeps its ``max_points_per_view`` longest tracks (0 = all) for the solver.
     Two passes: the first on the points seen >= 3 times when every keyframe has at least
     ``min_long_obs_per_view`` observations of them (else on all), the second on every observation
     within the inlier gate of the first's poses (two-view points triangulated again under them).
+    ``loss_noise_factor`` > 0: the second pass's loss scale is this many times the median reprojection
+    error of the first pass's observations (between :data:`MIN_LOSS_SCALE_PX` and ``loss_scale_px``), and
+    the second pass runs whenever that is below ``loss_scale_px``; the chain and the result are then
+    compared at that scale.
     Each pass stops when an iteration lowers the cost by less than ``function_tolerance`` (Ceres's own
     default, 1e-6; COLMAP's 0 runs all ``max_iterations``: synthetic 100 keyframes, 29k points, BA wall
     14.0 -> 6.3 s with ATE 0.1174 -> 0.1175 cm).
@@ -726,11 +733,21 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     inl &= cnt[track_k] >= 2
     stats["first_pass_long_tracks_only"] = bool(two_view_later)
     adjusted = first
-    if inl.sum() >= 100 and (inl.mean() < 0.999 or two_view_later):
+    second_scale = loss_scale_px
+    if loss_noise_factor > 0 and (inl & first).any():
+        # the second pass's scale from the noise the first pass leaves: a fixed scale many times the noise
+        # of refined keypoints lets their 1-3 px tail pull the poses (median residual after the first pass:
+        # 0.035 px on clean synthetic frames, 0.18 handheld, 0.33-0.45 on SUN3D)
+        second_scale = float(np.clip(loss_noise_factor * np.median(e1[inl & first]), MIN_LOSS_SCALE_PX,
+                                     loss_scale_px))
+    if inl.sum() >= 100 and (inl.mean() < 0.999 or two_view_later or second_scale < loss_scale_px):
         adjusted = inl
         res = colmap.bundle_adjust(K, res.cam_from_world, o[inl], pts1, loss=loss,
-                                   loss_scale_px=loss_scale_px, max_iterations=max_iterations,
+                                   loss_scale_px=second_scale, max_iterations=max_iterations,
                                    num_threads=num_threads, function_tolerance=function_tolerance)
+    else:
+        second_scale = loss_scale_px
+    stats["loss_scale_px"] = [float(loss_scale_px), second_scale]
     stats.update({"initial_rmse_px": initial_rmse_px, "final_rmse_px": res.stats["final_rmse_px"],
                   "inlier_ratio": float(inl.mean()), "termination": res.stats["termination"]})
     if not (res.stats["usable"] and np.all(np.isfinite(res.cam_from_world))):
@@ -747,7 +764,7 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     e0 = np.linalg.norm((uv0 - xy_k)[inl], axis=1)
     e1 = np.linalg.norm((uv1 - xy_k)[inl], axis=1)
     e0, e1 = np.where(np.isfinite(e0), e0, 1e6), np.where(np.isfinite(e1), e1, 1e6)
-    chain_cost, final_cost = robust_cost(e0, loss, loss_scale_px), robust_cost(e1, loss, loss_scale_px)
+    chain_cost, final_cost = robust_cost(e0, loss, second_scale), robust_cost(e1, loss, second_scale)
     stats.update({"chain_inlier_rmse_px": float(np.sqrt(np.mean(e0 ** 2))),
                   "final_inlier_rmse_px": float(np.sqrt(np.mean(e1 ** 2))),
                   "chain_inlier_median_px": float(np.median(e0)), "final_inlier_median_px": float(np.median(e1)),
@@ -772,4 +789,4 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     log.info("global BA over %d keyframes, %d points: %.3f -> %.3f px", N, len(X_k),
              stats["initial_rmse_px"], stats["final_rmse_px"])
     wfc = np.stack([np.linalg.inv(T) for T in res.cam_from_world])
-    return GlobalBAResult(wfc, scale, stats, o[adjusted])
+    return GlobalBAResult(wfc, scale, stats, o[adjusted], second_scale)
