@@ -253,7 +253,7 @@ def depth_consistency_summary(gt_T: np.ndarray, gt_depth: list, K: np.ndarray, f
 
 
 def ba_observation_scores(seq, frame_index: list[int], K: np.ndarray, obs: np.ndarray,
-                          loss_scale_px: float) -> dict:
+                          loss_scales_px) -> dict:
     """How good the observations of a segment's global BA are, measured against the scene's ground truth
     (``obs``: rows ``(view, point, u, v)``, views numbered as ``frame_index``).
 
@@ -261,8 +261,8 @@ def ba_observation_scores(seq, frame_index: list[int], K: np.ndarray, obs: np.nd
       within 2 %) is lifted to 3D by the GT pose and projected into the track's other views; the distance
       to their observations (median, p90, share beyond 1.5 / 3 px). It scores the matches and their
       localisation without the poses' error in it (clean synthetic scenes: about 0.2 px median).
-    * ``from_gt``: the same adjustment (fixed K, Cauchy at ``loss_scale_px``, the scale of the pass that
-      adjusted them) started from the GT poses
+    * ``from_gt``: the same adjustment (fixed K, Cauchy at each of ``loss_scales_px`` in turn: the global
+      BA's passes, one float for one pass) started from the GT poses
       with points triangulated under them: its Sim(3) ATE (``ate_sim3_rmse_m``, the optimum these
       observations lead to) and the robust cost of the GT poses and of that optimum. When the optimum is
       as far from GT as the pipeline's result, the observations, not the start or the solver, bound it."""
@@ -312,10 +312,18 @@ def ba_observation_scores(seq, frame_index: list[int], K: np.ndarray, obs: np.nd
     X = triangulate_tracks(K, cfw, point, view, xy, n_points)
     fine = np.all(np.isfinite(X), axis=1)
     keep = fine[point]
+    scales = [float(s) for s in np.atleast_1d(loss_scales_px)]
+    scales = scales[:1] + [s for a, s in zip(scales, scales[1:]) if s != a]     # an unchanged scale: one pass
+    loss_scale_px = scales[-1]
     if keep.sum() >= 50:
         o = obs[keep]
-        res = colmap.bundle_adjust(K, cfw, o, np.where(fine[:, None], X, 0.0), loss="cauchy",
-                                   loss_scale_px=loss_scale_px, max_iterations=200, function_tolerance=1e-9)
+        poses, pts = cfw, np.where(fine[:, None], X, 0.0)
+        for scale in scales:
+            res = colmap.bundle_adjust(K, poses, o, pts, loss="cauchy", loss_scale_px=scale, max_iterations=200,
+                                       function_tolerance=1e-9)
+            if not res.stats["usable"]:
+                break
+            poses, pts = res.cam_from_world, res.points
         if res.stats["usable"]:
             costs = {}
             for name, c, pts in (("gt_poses", cfw, X), ("optimum", res.cam_from_world, res.points)):
@@ -504,8 +512,8 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
     if not args.no_engine:
         if pred.ba_observations and "error" not in engine:      # after the timing
             engine["ba_observations"] = [
-                {"first_frame": int(fi[0]), **ba_observation_scores(seq, fi, K_, obs, scale)}
-                for fi, K_, obs, scale in pred.ba_observations]
+                {"first_frame": int(fi[0]), **ba_observation_scores(seq, fi, K_, obs, scales)}
+                for fi, K_, obs, scales in pred.ba_observations]
         summary["engine"] = engine
     sfm_poses: list = []           # (registered N bool, cam_from_world N×4×4) per pycolmap run
     if not args.no_sfm:

@@ -159,10 +159,10 @@ class MonoMVSPredictor(Predictor):
         #: every window's inlier matches (frame keys ``(matcher, frame index)``), for refine_trajectory
         self.match_store = MatchStore()
         #: with keep_ba_observations (bench/bench_mono.py, which scores them against GT depth): per refined
-        #: segment, (frame_index, K, observations, loss scale) of its last accepted global BA round
-        #: (GlobalBAResult.observations, the Cauchy scale of the pass that adjusted them)
+        #: segment, (frame_index, K, observations, loss scales) of its last accepted global BA round
+        #: (GlobalBAResult.observations and .loss_scales_px)
         self.keep_ba_observations = False
-        self.ba_observations: list[tuple[list[int], np.ndarray, np.ndarray, float]] = []
+        self.ba_observations: list[tuple[list[int], np.ndarray, np.ndarray, tuple]] = []
         self._K_est_source = ""
         #: cumulative seconds per part (features, matching, pose, stereo, global BA, and loading the retry
         #: matcher), for bench/bench_mono.py
@@ -511,7 +511,7 @@ class MonoMVSPredictor(Predictor):
             rounds.append({**res.stats, "more_pairs": more})
             if res.world_from_cam is None:      # rejected: the poses of the round before stand
                 break
-            observed = (frame_index, K, res.observations, res.loss_scale_px)
+            observed = (frame_index, K, res.observations, res.loss_scales_px)
             moved_px = epipolar_shift_px(K, poses, res.world_from_cam)
             poses, scale = res.world_from_cam, scale * res.depth_scale
             if moved_px <= EPIPOLAR_GATE_PX:    # matching again under these poses would find the same

@@ -40,11 +40,12 @@ def _plane_scene(n_views=5, n_points=300, seed=0):
     return frames, np.concatenate(rows)
 
 
-def test_ba_observation_scores_find_a_misplaced_observation_and_the_optimum_from_gt():
+@pytest.mark.parametrize("scales", [1.5, (1.5, 0.2)])      # the global BA's one pass, or its two
+def test_ba_observation_scores_find_a_misplaced_observation_and_the_optimum_from_gt(scales):
     bench = _bench_mono()
     frames, obs = _plane_scene()
     obs[(obs[:, 0] == 2) & (obs[:, 1] == 0), 2] += 5.0          # one observation 5 px off
-    out = bench.ba_observation_scores(frames, [0, 10, 20, 30, 40], K, obs, loss_scale_px=1.5)
+    out = bench.ba_observation_scores(frames, [0, 10, 20, 30, 40], K, obs, loss_scales_px=scales)
     t = out["gt_transfer_px"]
     # 300 points x 5 views: 20 ordered pairs each; the bad observation is in 8 of them (as either end)
     assert t["pairs"] == 300 * 20
@@ -61,7 +62,7 @@ def test_ba_observation_scores_without_gt_depth_keep_the_optimum_from_gt():
     frames, obs = _plane_scene()
     for f in frames.values():
         f.depth_m = None
-    out = bench.ba_observation_scores(frames, [0, 10, 20, 30, 40], K, obs, loss_scale_px=1.5)
+    out = bench.ba_observation_scores(frames, [0, 10, 20, 30, 40], K, obs, loss_scales_px=1.5)
     assert "gt_transfer_px" not in out
     assert out["observations"] == len(obs) and out["points"] == 300
     assert out["from_gt"]["ate_sim3_rmse_m"] < 1e-3

@@ -584,7 +584,8 @@ class GlobalBAResult:
     # M×4 rows (view, point, u, v) the last pass adjusted, views numbered as ``frame_index``, points 0..P-1
     # (bench/bench_mono.py scores them against GT depth); None when rejected
     observations: np.ndarray | None = None
-    loss_scale_px: float | None = None  # the Cauchy scale of the pass that adjusted ``observations``
+    # the Cauchy scales of the passes (first, second; the second adjusted ``observations``)
+    loss_scales_px: tuple[float, float] | None = None
 
 
 def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index: list[int], matches: MatchStore,
@@ -789,4 +790,4 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     log.info("global BA over %d keyframes, %d points: %.3f -> %.3f px", N, len(X_k),
              stats["initial_rmse_px"], stats["final_rmse_px"])
     wfc = np.stack([np.linalg.inv(T) for T in res.cam_from_world])
-    return GlobalBAResult(wfc, scale, stats, o[adjusted], second_scale)
+    return GlobalBAResult(wfc, scale, stats, o[adjusted], (float(loss_scale_px), second_scale))
