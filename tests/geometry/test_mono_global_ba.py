@@ -8,7 +8,8 @@ import pytest
 pytest.importorskip("pycolmap")
 
 from gasmap.core.transforms import invert, make_T
-from gasmap.geometry.mono.global_ba import MIN_LOSS_SCALE_PX, MatchStore, global_bundle_adjust, triangulate_tracks
+from gasmap.geometry.mono.global_ba import (FOCAL_OBS_PER_VIEW, MIN_LOSS_SCALE_PX, MatchStore, global_bundle_adjust,
+                                            triangulate_tracks)
 from scipy.spatial.transform import Rotation
 
 K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
@@ -168,6 +169,8 @@ def test_global_ba_estimates_the_focal_length_from_a_wrong_one():
     assert res is not None
     assert res.stats["focal_in_use_px"] == 530.0
     assert res.stats["focal_estimate_px"] == pytest.approx(500.0, rel=0.01)
+    # on a subset of the tracks: about FOCAL_OBS_PER_VIEW observations per keyframe
+    assert 0.5 * FOCAL_OBS_PER_VIEW * len(wfc) < res.stats["focal_estimate_observations"] < res.stats["observations"]
     # with the right K the estimate stays put
     res = global_bundle_adjust(K, wfc, ids, _store(wfc, X, noise_px=0.2), estimate_focal=True)
     assert res.stats["focal_estimate_px"] == pytest.approx(500.0, rel=0.003)

@@ -430,6 +430,8 @@ EPIPOLAR_GATE_PX = 3.0
 NEAR_GAP = 4
 #: the smallest loss scale (px) :func:`global_bundle_adjust` takes from its first pass's residuals
 MIN_LOSS_SCALE_PX = 0.1
+#: observations per keyframe (on average) that :func:`global_bundle_adjust` estimates the focal length on
+FOCAL_OBS_PER_VIEW = 300
 
 
 def epipolar_shift_px(K: np.ndarray, before: np.ndarray, after: np.ndarray, max_gap: int = NEAR_GAP) -> float:
@@ -613,8 +615,9 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     scene point by aligning their (2·radius+1)² patches of ``matches.images`` under the chained poses
     (:func:`~gasmap.geometry.mono.refine.refine_track_keypoints`; the keyframes without a grey copy keep
     their keypoints), and their points triangulated again.
-    ``estimate_focal``: one more pass on the first pass's observations with the focal length free (one
-    shared fx, fy at K's aspect ratio, principal point fixed); its value goes to
+    ``estimate_focal``: one more pass on the first pass's observations (every few tracks', about
+    :data:`FOCAL_OBS_PER_VIEW` per keyframe) with the focal length free (one shared fx, fy at K's aspect
+    ratio, principal point fixed); its value goes to
     ``stats["focal_estimate_px"]`` and nothing else (the poses come from the passes with K fixed).
     Returns None when there is too little to adjust (fewer than 3 keyframes or 50 tracks).  When the
     solver's result is unusable or does not lower the robust reprojection cost below the chained poses', the
@@ -706,8 +709,15 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     first = long_obs if two_view_later else np.ones(len(o), bool)
     if estimate_focal:
         # COLMAP's PINHOLE refines fx and fy separately; the mean is the shared focal (their ratio stays K's)
-        foc = colmap.bundle_adjust(K, cfw, o[first], X_k, refine_focal_length=True, loss=loss,
-                                   loss_scale_px=loss_scale_px, max_iterations=max_iterations,
+        # on every step-th track only, about FOCAL_OBS_PER_VIEW observations per keyframe: one focal length
+        # needs far fewer than the poses (on the BA's inputs of three synthetic scenes, within 0.1 % of the
+        # estimate from all of them; the refit thresholds are 0.5-1.5 %), and this pass cost a third of the
+        # global BA's solver time at 100 keyframes
+        step = max(1, int(first.sum()) // (FOCAL_OBS_PER_VIEW * N))
+        on = first & (track_k % step == 0)
+        stats["focal_estimate_observations"] = int(on.sum())
+        foc = colmap.bundle_adjust(K, cfw, o[on], X_k, refine_focal_length=True,
+                                   loss=loss, loss_scale_px=loss_scale_px, max_iterations=max_iterations,
                                    num_threads=num_threads, function_tolerance=function_tolerance)
         if foc.stats["usable"] and np.isfinite(foc.K).all():
             scale = 0.5 * (foc.K[0, 0] / K[0, 0] + foc.K[1, 1] / K[1, 1])
@@ -738,7 +748,7 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     if loss_noise_factor > 0 and (inl & first).any():
         # the second pass's scale from the noise the first pass leaves: a fixed scale many times the noise
         # of refined keypoints lets their 1-3 px tail pull the poses (median residual after the first pass:
-        # 0.035 px on clean synthetic frames, 0.18 handheld, 0.33-0.45 on SUN3D)
+        # 0.035 px on clean synthetic frames, 0.18-0.20 handheld, 0.29-0.47 on SUN3D)
         second_scale = float(np.clip(loss_noise_factor * np.median(e1[inl & first]), MIN_LOSS_SCALE_PX,
                                      loss_scale_px))
     if inl.sum() >= 100 and (inl.mean() < 0.999 or two_view_later or second_scale < loss_scale_px):
