@@ -219,6 +219,10 @@ class MonoConfig:
                 "median Sim(3) ATE, seeds 0/1/2/4/5/6/7: 1.41/1.32/1.84/1.55/1.48/0.99/1.21 -> "
                 "0.99/0.92/1.27/1.37/1.20/0.79/0.88 cm; SUN3D 10 of 18 configurations better, 8 worse by at most "
                 "0.6 mm. Keeps a grey copy of each keyframe of the segment until its adjustment (0.3 MB at 640x480)"})
+    global_ba_refine_drop_failed: bool = field(default=False, metadata={
+        "help": "with global_ba_refine_radius > 0: an observation whose patch does not align with its anchor's "
+                "(it would move 5 px or more, or its ZNCC stays at or below 0.6) is left out of the global BA, "
+                "and so is a track left with fewer than two observations; false keeps it where it was detected"})
     global_ba_loss_noise_factor: float = field(default=3.0, metadata={
         "help": "the global BA's second pass takes its Cauchy loss scale as this many times the median "
                 "reprojection error its first pass leaves (at least 0.1 px, at most the first pass's 1.5 x "

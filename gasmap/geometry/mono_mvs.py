@@ -505,6 +505,7 @@ class MonoMVSPredictor(Predictor):
                                        estimate_focal=0 < m.focal_check_keyframes <= len(frame_index),
                                        depth_check_px=m.global_ba_depth_check_px,
                                        refine_radius=m.global_ba_refine_radius,
+                                       refine_drop_failed=m.global_ba_refine_drop_failed,
                                        loss_noise_factor=m.global_ba_loss_noise_factor)
             if res is None:
                 break

@@ -190,7 +190,11 @@ def test_patches_that_match_nothing_and_views_without_an_image_keep_their_keypoi
     cfw = np.stack([invert(T) for T in wfc])
     ref = refine_track_keypoints(images, K, cfw, X, track, view, noisy)
     np.testing.assert_array_equal(ref.xy[view == 3], noisy[view == 3])
-    assert not np.any(ref.anchor[view == 3])
+    assert not np.any(ref.anchor[view == 3] | ref.failed[view == 3])     # not tried: neither moved nor failed
+    # every observation tried either moved or failed
+    tried = ~ref.anchor & (view != 3)
+    np.testing.assert_array_equal(ref.moved | ref.failed, tried)
+    assert not np.any(ref.moved & ref.failed) and ref.failed.sum() == ref.stats["tried"] - ref.stats["moved"]
     # ZNCC 0.6 lets a third of these smooth unrelated patches through (0.7 a fifth, 0.8 a twentieth); they
     # were wrong matches before and stay within max_shift_px of where they were
     wrong = (view == 4) & ~ref.anchor
@@ -201,3 +205,38 @@ def test_patches_that_match_nothing_and_views_without_an_image_keep_their_keypoi
     assert np.median(_spread_px(wfc, track[good], view[good], ref.xy[good])) < 0.05
     bad = np.isin(track, track[ref.anchor & (view == 4)])
     assert bad.any() and np.mean(ref.moved[bad]) < 0.4
+
+
+def test_global_ba_leaves_out_the_observations_that_do_not_align_when_asked():
+    """mono.global_ba_refine_drop_failed: view 4 sees another texture, so most of its patches align with
+    nothing; kept where detected by default, left out of the adjustment with refine_drop_failed."""
+    import pytest
+
+    pytest.importorskip("pycolmap")
+    from gasmap.geometry.mono.global_ba import MatchStore, global_bundle_adjust
+
+    tex, wfc = _texture(), _cameras()
+    images = [_render(tex, T) for T in wfc]
+    images[4] = _render(_texture(seed=9), wfc[4])
+    X, track, view, true, noisy = _tracks(wfc, n_points=400, noise_px=0.3)
+    n = len(np.unique(track))
+    store = MatchStore()
+    kp = [noisy[view == v] for v in range(len(wfc))]          # row i of every view: the i-th track
+    for a in range(len(wfc)):
+        store.images[10 * a] = images[a]
+        for b in range(a + 1, len(wfc)):
+            store.add(("sift", 10 * a), kp[a], ("sift", 10 * b), kp[b], np.c_[np.arange(n), np.arange(n)])
+    ids = [10 * v for v in range(len(wfc))]
+    kept = global_bundle_adjust(K, wfc, ids, store, refine_radius=5, max_points_per_view=0)
+    dropped = global_bundle_adjust(K, wfc, ids, store, refine_radius=5, max_points_per_view=0,
+                                   refine_drop_failed=True)
+    assert kept is not None and dropped is not None
+    assert "dropped" not in kept.stats["refined_keypoints"]
+    n_failed = kept.stats["refined_keypoints"]["tried"] - kept.stats["refined_keypoints"]["moved"]
+    # the failed observations go, and the anchors of the tracks anchored in view 4, whose other
+    # observations all failed (a track keeps two observations or none)
+    n_dropped = dropped.stats["refined_keypoints"]["dropped"]
+    assert n_failed > 0.5 * n and n_failed <= n_dropped < n_failed + 0.5 * n
+    assert dropped.stats["observations"] == kept.stats["observations"] - n_dropped
+    in_view4 = [int(np.sum(r.observations[:, 0] == 4)) for r in (kept, dropped)]
+    assert in_view4[1] < 0.5 * in_view4[0]

@@ -487,6 +487,13 @@ properties:
               cm; SUN3D 10 of 18 configurations better, 8 worse by at most 0.6 mm.
               Keeps a grey copy of each keyframe of the segment until its adjustment
               (0.3 MB at 640x480)'
+          global_ba_refine_drop_failed:
+            type: boolean
+            description: 'with global_ba_refine_radius > 0: an observation whose patch
+              does not align with its anchor''s (it would move 5 px or more, or its
+              ZNCC stays at or below 0.6) is left out of the global BA, and so is
+              a track left with fewer than two observations; false keeps it where
+              it was detected'
           global_ba_loss_noise_factor:
             type: number
             description: 'the global BA''s second pass takes its Cauchy loss scale

@@ -596,7 +596,8 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
                          num_threads: int = -1, loss: str = "cauchy",
                          min_long_obs_per_view: int = 30, function_tolerance: float = 1e-6,
                          estimate_focal: bool = False, depth_check_px: float = 0.0,
-                         refine_radius: int = 0, loss_noise_factor: float = 0.0) -> GlobalBAResult | None:
+                         refine_radius: int = 0, refine_drop_failed: bool = False,
+                         loss_noise_factor: float = 0.0) -> GlobalBAResult | None:
     """Bundle-adjust ``world_from_cam`` (N×4×4 keyframes of one segment, world = the chain's) on the tracks
     of ``matches``.  Each view keeps its ``max_points_per_view`` longest tracks (0 = all) for the solver.
     Two passes: the first on the points seen >= 3 times when every keyframe has at least
@@ -614,7 +615,8 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     ``refine_radius`` > 0: the observations chosen for the solver are moved onto their track's anchor's
     scene point by aligning their (2·radius+1)² patches of ``matches.images`` under the chained poses
     (:func:`~gasmap.geometry.mono.refine.refine_track_keypoints`; the keyframes without a grey copy keep
-    their keypoints), and their points triangulated again.
+    their keypoints), and their points triangulated again; with ``refine_drop_failed`` those that do not
+    align are left out (and the tracks that keep fewer than two observations) instead of kept as detected.
     ``estimate_focal``: one more pass on the first pass's observations (every few tracks', about
     :data:`FOCAL_OBS_PER_VIEW` per keyframe) with the focal length free (one shared fx, fy at K's aspect
     ratio, principal point fixed); its value goes to
@@ -684,6 +686,13 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
         ref = refine_track_keypoints([matches.images.get(int(f)) for f in frame_index], K, cfw, X_k, track_k,
                                      view_k, xy_k, radius=refine_radius)
         xy_k, refined = ref.xy, ref.stats
+        if refine_drop_failed and ref.failed.any():
+            # on handheld synthetic frames 34 % of these are more than 1 px off the GT-consistent position,
+            # against 4.5 % of those that moved
+            kept, renum = tracks_seen_twice(track_k, ~ref.failed, len(X_k))
+            refined["dropped"] = int(len(track_k) - kept.sum())
+            X_k = X_k[renum >= 0]
+            track_k, view_k, xy_k = renum[track_k[kept]], view_k[kept], xy_k[kept]
         X_r = triangulate_tracks(K, cfw, track_k, view_k, xy_k, len(X_k))
         ok = np.all(np.isfinite(X_r), axis=1)
         X_k[ok] = X_r[ok]

@@ -50,6 +50,7 @@ class RefinedKeypoints:
     xy: np.ndarray          # O×2 float64: the new positions (the detected ones where not moved)
     anchor: np.ndarray      # O bool: the track's anchor (it stays where it was detected)
     moved: np.ndarray       # O bool: aligned with its anchor's patch
+    failed: np.ndarray      # O bool: tried, but did not align (left where it was detected)
     stats: dict             # tried, moved, median_shift_px, seconds
 
 
@@ -164,7 +165,7 @@ def refine_track_keypoints(images: list, K: np.ndarray, cam_from_world: np.ndarr
     t0 = time.perf_counter()
     xy = np.asarray(xy, np.float64)
     out = xy.copy()
-    is_anchor, moved = np.zeros(len(xy), bool), np.zeros(len(xy), bool)
+    is_anchor, moved, failed = np.zeros(len(xy), bool), np.zeros(len(xy), bool), np.zeros(len(xy), bool)
     stats = {"tried": 0, "moved": 0, "median_shift_px": 0.0}
     planes = [None if img is None else img.astype(np.float32) for img in images]
     if smooth_sigma > 0:
@@ -182,7 +183,7 @@ def refine_track_keypoints(images: list, K: np.ndarray, cam_from_world: np.ndarr
               & np.isfinite(points[track]).all(1))
     rows = np.nonzero(inside)[0]
     if not len(rows):
-        return RefinedKeypoints(out, is_anchor, moved, {**stats, "seconds": time.perf_counter() - t0})
+        return RefinedKeypoints(out, is_anchor, moved, failed, {**stats, "seconds": time.perf_counter() - t0})
     # the anchor: the observation with the most gradient energy (the sharpest view of the point)
     energy = np.full(len(xy), -1.0)
     for s in range(0, len(rows), CHUNK):
@@ -230,9 +231,10 @@ def refine_track_keypoints(images: list, K: np.ndarray, cam_from_world: np.ndarr
         ok = (hdet > 1e-8) & (shift < max_shift_px) & (zncc > min_zncc) & np.isfinite(p).all(1)
         out[r[ok]] = p[ok]
         moved[r[ok]] = True
+        failed[r[~ok]] = True
         shifts.append(shift[ok])
         stats["tried"] += len(r)
         stats["moved"] += int(ok.sum())
     shift = np.concatenate(shifts) if shifts else np.zeros(0)
     stats["median_shift_px"] = float(np.median(shift)) if len(shift) else 0.0
-    return RefinedKeypoints(out, is_anchor, moved, {**stats, "seconds": time.perf_counter() - t0})
+    return RefinedKeypoints(out, is_anchor, moved, failed, {**stats, "seconds": time.perf_counter() - t0})
