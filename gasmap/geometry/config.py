@@ -222,7 +222,10 @@ class MonoConfig:
     global_ba_refine_drop_failed: bool = field(default=False, metadata={
         "help": "with global_ba_refine_radius > 0: an observation whose patch does not align with its anchor's "
                 "(it would move 5 px or more, or its ZNCC stays at or below 0.6) is left out of the global BA, "
-                "and so is a track left with fewer than two observations; false keeps it where it was detected"})
+                "and so is a track left with fewer than two observations; false keeps it where it was detected. "
+                "Off: 5-order median Sim(3) ATE, handheld synthetic seeds 0/1/2/4/6 0.88/0.86/1.06/1.19/0.80 -> "
+                "0.74/0.83/0.93/0.75/0.62 cm, but SUN3D fragment 2 worse at 7 of its 9 strides (fragment 1 better "
+                "at 6)"})
     global_ba_loss_noise_factor: float = field(default=3.0, metadata={
         "help": "the global BA's second pass takes its Cauchy loss scale as this many times the median "
                 "reprojection error its first pass leaves (at least 0.1 px, at most the first pass's 1.5 x "
