@@ -134,6 +134,24 @@ def test_covisibility_counts_points_inside_the_other_image():
     assert np.all(cov[1] == 0)                                 # view 1 has no observations
 
 
+def test_covisibility_matches_projecting_each_point():
+    rng = np.random.default_rng(3)
+    wfc = np.stack([make_T(Rotation.from_euler("y", a, degrees=True).as_matrix(), [0.5 * a / 60, 0.1, -0.2 * a / 60])
+                    for a in np.linspace(-70, 70, 6)])
+    X = rng.uniform([-4, -3, -3], [4, 3, 6], (300, 3))                 # some behind some cameras
+    X[5] = np.nan
+    track, view = rng.integers(0, 300, 900), rng.integers(0, 6, 900)   # views in no order
+    cov = covisibility(K, np.stack([invert(T) for T in wfc]), X, track, view, (640, 480))
+    for a in range(6):
+        P = X[track[view == a]]
+        P = P[np.isfinite(P).all(1)]
+        for b in range(6):
+            uv, z = _project(wfc[b], P)
+            inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480)
+            assert cov[a, b] == pytest.approx(inside.mean())
+    assert cov.min() < 0.05 and cov.max() > 0.2 and len(np.unique(cov)) > 20     # not a trivial case
+
+
 def test_tracks_drop_only_the_conflicting_view():
     store = MatchStore()
     kp = {v: np.array([[10.0 * v, 0.0], [10.0 * v, 5.0]]) for v in range(3)}

@@ -300,16 +300,23 @@ def covisibility(K: np.ndarray, cam_from_world: np.ndarray, X: np.ndarray, track
     V = len(cam_from_world)
     w, h = image_size
     out = np.zeros((V, V))
+    # every view's camera coordinates of a view's points in one product (4 × 3V), and the image test
+    # without the division: 0 <= fx·x/z + cx < w is 0 <= fx·x + cx·z < w·z in front of the camera
+    # (100 keyframes, 232k observations: 5.5 -> 0.3 s)
+    M = cam_from_world[:, :3, :].reshape(3 * V, 4).T
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    order = np.argsort(view, kind="stable")
+    bounds = np.searchsorted(view[order], np.arange(V + 1))
     for a in range(V):
-        P = X[track[view == a]]
+        P = X[track[order[bounds[a]:bounds[a + 1]]]]
         P = P[np.all(np.isfinite(P), axis=1)]
         if not len(P):
             continue
-        pc = np.einsum("vij,nj->vni", cam_from_world[:, :3, :3], P) + cam_from_world[:, None, :3, 3]
-        uv, z = project(pc.reshape(-1, 3), K)
-        uv, z = uv.reshape(V, -1, 2), z.reshape(V, -1)
-        inside = (z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] < w) & (uv[..., 1] >= 0) & (uv[..., 1] < h)
-        out[a] = inside.mean(axis=1)
+        pc = (P @ M[:3] + M[3]).reshape(len(P), V, 3)
+        x, y, z = pc[..., 0], pc[..., 1], pc[..., 2]
+        u, v = fx * x + cx * z, fy * y + cy * z
+        inside = (z > 0) & (u >= 0) & (u < w * z) & (v >= 0) & (v < h * z)
+        out[a] = inside.mean(axis=0)
     return out
 
 
