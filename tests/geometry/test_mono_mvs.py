@@ -345,6 +345,30 @@ def test_recover_pose_and_batched_dlt_match_opencv():
     assert np.degrees(np.arccos(t @ T[:3, 3] / np.linalg.norm(T[:3, 3]))) < 0.5
 
 
+def test_recover_pose_picks_opencvs_candidate_of_all_four():
+    """Motions in several directions: the chosen (R, t) is OpenCV's, whichever of the four decompositions
+    it is (the -t candidates are counted from the +t candidates' points negated)."""
+    from gasmap.geometry.mono.relpose import recover_pose
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    chosen = set()
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        X = np.c_[rng.uniform(-2, 2, 200), rng.uniform(-1.5, 1.5, 200), rng.uniform(3, 8, 200)]
+        T = make_T(cv2.Rodrigues(rng.normal(0, 0.05, 3))[0], rng.normal(0, 0.3, 3))
+        xa = X[:, :2] / X[:, 2:] * 500 + [320, 240]
+        Xb = X @ T[:3, :3].T + T[:3, 3]
+        xb = Xb[:, :2] / Xb[:, 2:] * 500 + [320, 240]
+        E, mask = cv2.findEssentialMat(xa, xb, K, method=cv2.RANSAC, prob=0.9999, threshold=1.0)
+        E = E[:3]
+        R, t, inl = recover_pose(E, xa, xb, K, mask.ravel().astype(bool))
+        _, R_cv, t_cv, m_cv = cv2.recoverPose(E, xa, xb, K, mask=mask.copy())
+        assert np.allclose(R, R_cv, atol=1e-9) and np.allclose(t, t_cv.ravel(), atol=1e-9)
+        assert inl.sum() == int((m_cv.ravel() > 0).sum())
+        R1, _, t1 = cv2.decomposeEssentialMat(E)
+        chosen.add((np.allclose(R, R1), bool(t @ t1.ravel() > 0)))
+    assert len(chosen) >= 3                 # several of the four candidates won
+
+
 def _window_bridging_pair_0_1(shared_data, ids, max_rot_deg):
     """The SUN3D fragment-1 window ``ids`` placed without its pair 0-1 (SIFT alone): ``(out, frames, K)``."""
     fragment = shared_data / "sun3d_3dmatch_fusion_demo" / "fragment-1-rgbd-frames"

@@ -100,18 +100,22 @@ def recover_pose(E: np.ndarray, xa: np.ndarray, xb: np.ndarray, K: np.ndarray, m
     cameras, closer than ``max_depth`` baselines; returns ``(R, t (3,), inliers)``.
 
     What ``cv2.recoverPose`` does, at a fraction of its cost (it measured 80 ms CPU per pair on 550
-    matches, its per-point triangulation most of it; here a batched DLT per candidate on the inliers)."""
+    matches, its per-point triangulation most of it; here a batched DLT per rotation on the inliers).
+    ``-t`` needs no triangulation of its own: negating the projection's last column negates the DLT's
+    solution, so its points are the ``t`` candidate's negated, and so are both depths."""
     R1, R2, t = cv2.decomposeEssentialMat(E)
     t = t.ravel()
     sel = np.nonzero(mask)[0]
     Pa = K @ np.eye(3, 4)
     best = None
-    for R, tt in ((R1, t), (R1, -t), (R2, t), (R2, -t)):
-        X = triangulate_dlt(Pa, K @ np.c_[R, tt], xa[sel], xb[sel])
-        zb = X @ R[2] + tt[2]
-        good = np.isfinite(X).all(1) & (X[:, 2] > 0) & (zb > 0) & (X[:, 2] < max_depth) & (zb < max_depth)
-        if best is None or good.sum() > best[2].sum():
-            best = (R, tt, good)
+    for R in (R1, R2):
+        X = triangulate_dlt(Pa, K @ np.c_[R, t], xa[sel], xb[sel])
+        za, zb = X[:, 2], X @ R[2] + t[2]
+        finite = np.isfinite(X).all(1)
+        for sign in (1.0, -1.0):
+            good = finite & (sign * za > 0) & (sign * zb > 0) & (sign * za < max_depth) & (sign * zb < max_depth)
+            if best is None or good.sum() > best[2].sum():
+                best = (R, sign * t, good)
     R, tt, good = best
     inl = np.zeros(len(xa), bool)
     inl[sel[good]] = True
