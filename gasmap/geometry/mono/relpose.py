@@ -77,14 +77,18 @@ def triangulate_views(P: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Linear (DLT) triangulation of T points each seen in L views, batched: ``P`` T×L×3×4 projections
     (broadcastable), ``uv`` T×L×2 pixels -> T×3 points.
 
-    The linear system of ``cv2.triangulatePoints`` (two rows per view, rows normalised), solved by one
-    batched SVD of the T 2L×4 matrices instead of a per-point loop (about 20x faster here)."""
+    The linear system of ``cv2.triangulatePoints`` (two rows per view, rows normalised), solved at once
+    for all points instead of a per-point loop (about 20x faster here): the least right singular vector
+    of each 2L×4 matrix A is the least eigenvector of the 4×4 AᵀA, which a batched ``eigh`` finds 1.7x
+    (two views) to 2.8x (six) faster than a batched SVD of A.  Squaring A's condition costs nothing that
+    counts: the eigenvector's error is about 1e-16 / σ₃² (σ₃ grows with the triangulation angle), 1e-10
+    at a milliradian, far below what 0.1 px of noise does there."""
     uv = np.asarray(uv, np.float64)
     P = np.broadcast_to(P, uv.shape[:2] + (3, 4))
     A = np.stack([uv[..., :1] * P[..., 2, :] - P[..., 0, :], uv[..., 1:] * P[..., 2, :] - P[..., 1, :]], axis=2)
     A = A.reshape(len(uv), -1, 4)
     A /= np.linalg.norm(A, axis=2, keepdims=True) + 1e-12
-    h = np.linalg.svd(A)[2][:, -1]
+    h = np.linalg.eigh(A.transpose(0, 2, 1) @ A)[1][:, :, 0]
     with np.errstate(divide="ignore", invalid="ignore"):
         return h[:, :3] / h[:, 3:4]
 
