@@ -171,6 +171,11 @@ def test_global_ba_estimates_the_focal_length_from_a_wrong_one():
     assert res.stats["focal_estimate_px"] == pytest.approx(500.0, rel=0.01)
     # on a subset of the tracks: about FOCAL_OBS_PER_VIEW observations per keyframe
     assert 0.5 * FOCAL_OBS_PER_VIEW * len(wfc) < res.stats["focal_estimate_observations"] < res.stats["observations"]
+    # each solver pass says what it adjusted and how long it took
+    passes = res.stats["passes"]
+    assert [p["pass"] for p in passes][:2] == ["focal", "first"] and len(passes) <= 3
+    assert passes[0]["observations"] == res.stats["focal_estimate_observations"]
+    assert all(p["iterations"] >= 1 and p["seconds"] > 0 for p in passes)
     # with the right K the estimate stays put
     res = global_bundle_adjust(K, wfc, ids, _store(wfc, X, noise_px=0.2), estimate_focal=True)
     assert res.stats["focal_estimate_px"] == pytest.approx(500.0, rel=0.003)

@@ -39,6 +39,7 @@ the solver are OpenCV's and pycolmap's.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -474,8 +475,6 @@ def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: lis
     same, and most of those matches land behind a camera).
     Only the images and the chain decide; no ground truth.
     Returns counts (pairs tried, added, rejected by reason) and CPU seconds."""
-    import time
-
     t0 = time.process_time()
     try:    # small matrix products: OpenBLAS's second thread only adds CPU (as in the geometry stage)
         from threadpoolctl import threadpool_limits
@@ -628,6 +627,7 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     :data:`FOCAL_OBS_PER_VIEW` per keyframe) with the focal length free (one shared fx, fy at K's aspect
     ratio, principal point fixed); its value goes to
     ``stats["focal_estimate_px"]`` and nothing else (the poses come from the passes with K fixed).
+    ``stats["passes"]``: each solver pass's name, observations, iterations and wall seconds.
     Returns None when there is too little to adjust (fewer than 3 keyframes or 50 tracks).  When the
     solver's result is unusable or does not lower the robust reprojection cost below the chained poses', the
     result has no poses (``world_from_cam`` None: keep the chain) but keeps its ``stats``, the focal
@@ -709,6 +709,17 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
     if len(X_k) < 50:
         log.info("global BA skipped: only %d well-triangulated tracks", len(X_k))
         return None
+    stats["passes"] = []
+
+    def solve(name, K, cfw, o, X, **kw):
+        # the solver's passes, each with its observations, iterations and wall seconds in stats["passes"]
+        t0 = time.perf_counter()
+        r = colmap.bundle_adjust(K, cfw, o, X, loss=loss, max_iterations=max_iterations, num_threads=num_threads,
+                                 function_tolerance=function_tolerance, **kw)
+        stats["passes"].append({"pass": name, "observations": len(o), "iterations": r.stats.get("iterations"),
+                                "seconds": time.perf_counter() - t0})
+        return r
+
     observed = np.bincount(view_k, minlength=N)
     if (observed == 0).any():
         stats["views_without_points"] = int((observed == 0).sum())
@@ -732,16 +743,12 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
         step = max(1, int(first.sum()) // (FOCAL_OBS_PER_VIEW * N))
         on = first & (track_k % step == 0)
         stats["focal_estimate_observations"] = int(on.sum())
-        foc = colmap.bundle_adjust(K, cfw, o[on], X_k, refine_focal_length=True,
-                                   loss=loss, loss_scale_px=loss_scale_px, max_iterations=max_iterations,
-                                   num_threads=num_threads, function_tolerance=function_tolerance)
+        foc = solve("focal", K, cfw, o[on], X_k, refine_focal_length=True, loss_scale_px=loss_scale_px)
         if foc.stats["usable"] and np.isfinite(foc.K).all():
             scale = 0.5 * (foc.K[0, 0] / K[0, 0] + foc.K[1, 1] / K[1, 1])
             stats.update({"focal_estimate_px": float(K[0, 0] * scale), "focal_in_use_px": float(K[0, 0]),
                           "focal_estimate_rmse_px": float(foc.stats["final_rmse_px"])})
-    res = colmap.bundle_adjust(K, cfw, o[first], X_k, loss=loss, loss_scale_px=loss_scale_px,
-                               max_iterations=max_iterations, num_threads=num_threads,
-                               function_tolerance=function_tolerance)
+    res = solve("first", K, cfw, o[first], X_k, loss_scale_px=loss_scale_px)
     pts1, initial_rmse_px = res.points, res.stats["initial_rmse_px"]
     if two_view_later:
         two = n_obs_k == 2
@@ -769,9 +776,7 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
                                      loss_scale_px))
     if inl.sum() >= 100 and (inl.mean() < 0.999 or two_view_later or second_scale < loss_scale_px):
         adjusted = inl
-        res = colmap.bundle_adjust(K, res.cam_from_world, o[inl], pts1, loss=loss,
-                                   loss_scale_px=second_scale, max_iterations=max_iterations,
-                                   num_threads=num_threads, function_tolerance=function_tolerance)
+        res = solve("second", K, res.cam_from_world, o[inl], pts1, loss_scale_px=second_scale)
     else:
         second_scale = loss_scale_px
     stats["loss_scale_px"] = [float(loss_scale_px), second_scale]
