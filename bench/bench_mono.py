@@ -38,6 +38,9 @@ mono scene (every ``--stride``-th frame, moved to a sharper neighbour where it i
   trajectory (``trajectories``);
 * ``relative_rotation_vs_dataset``: for the engine and each pycolmap run, the RMS difference of every
   keyframe pair's relative rotation from the dataset's, and the ratio of their rotation angles;
+* ``relative_rotation_engine_vs_sfm``: the same between the engine and each pycolmap run (the keyframes
+  both placed): far below both runs' ``relative_rotation_vs_dataset``, the dataset's own poses limit
+  what the ATE can tell the two apart by;
 * ``engine.ba_observations`` (off with ``--no-ba-scores``): per segment, the observations of its global BA
   scored against the scene's ground truth (:func:`ba_observation_scores`): their GT-depth transfer error,
   and where the same adjustment started from the GT poses ends (its Sim(3) ATE): when that is the
@@ -560,6 +563,17 @@ def bench_scene(path: str, args, conf: GeometryConfig) -> dict:
               for r, c in sfm_poses if r.sum() >= 2]
         if rr:
             summary.setdefault("relative_rotation_vs_dataset", {})["sfm_runs"] = rr
+        # the engine against each pycolmap run on the keyframes both placed: where the two agree far better
+        # than either agrees with the dataset, the dataset's poses, not the estimators, bound the ATE
+        # (SUN3D fragment 1 at stride 15: 0.2-0.4 deg between them, 0.5-1.8 deg from the dataset's)
+        ve = []
+        for r, c in sfm_poses:
+            both = [k for k in np.nonzero(r)[0] if frames[k].index in engine_poses]
+            if len(both) >= 2:
+                ve.append(relative_rotation_vs(np.stack([engine_poses[frames[k].index] for k in both]),
+                                               np.stack([invert(c[k]) for k in both])))
+        if ve:
+            summary["relative_rotation_engine_vs_sfm"] = ve
     # the trajectories themselves (world_from_cam per keyframe; pycolmap's per run, None where it did not
     # register the keyframe), so that other metrics can be computed later without rerunning
     result["trajectories"] = {
