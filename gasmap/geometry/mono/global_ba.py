@@ -303,7 +303,7 @@ def covisibility(K: np.ndarray, cam_from_world: np.ndarray, X: np.ndarray, track
     out = np.zeros((V, V))
     # every view's camera coordinates of a view's points in one product (4 × 3V), and the image test
     # without the division: 0 <= fx·x/z + cx < w is 0 <= fx·x + cx·z < w·z in front of the camera
-    # (100 keyframes, 232k observations: 5.5 -> 0.3 s)
+    # (a 100-keyframe dump of 78k observations: 2.02 -> 0.13 s, the same matrix)
     M = cam_from_world[:, :3, :].reshape(3 * V, 4).T
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     order = np.argsort(view, kind="stable")
@@ -711,7 +711,7 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
         return None
     stats["passes"] = []
 
-    def solve(name, K, cfw, o, X, **kw):
+    def solve(name, cfw, o, X, **kw):
         # the solver's passes, each with its observations, iterations and wall seconds in stats["passes"]
         t0 = time.perf_counter()
         r = colmap.bundle_adjust(K, cfw, o, X, loss=loss, max_iterations=max_iterations, num_threads=num_threads,
@@ -743,12 +743,12 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
         step = max(1, int(first.sum()) // (FOCAL_OBS_PER_VIEW * N))
         on = first & (track_k % step == 0)
         stats["focal_estimate_observations"] = int(on.sum())
-        foc = solve("focal", K, cfw, o[on], X_k, refine_focal_length=True, loss_scale_px=loss_scale_px)
+        foc = solve("focal", cfw, o[on], X_k, refine_focal_length=True, loss_scale_px=loss_scale_px)
         if foc.stats["usable"] and np.isfinite(foc.K).all():
             scale = 0.5 * (foc.K[0, 0] / K[0, 0] + foc.K[1, 1] / K[1, 1])
             stats.update({"focal_estimate_px": float(K[0, 0] * scale), "focal_in_use_px": float(K[0, 0]),
                           "focal_estimate_rmse_px": float(foc.stats["final_rmse_px"])})
-    res = solve("first", K, cfw, o[first], X_k, loss_scale_px=loss_scale_px)
+    res = solve("first", cfw, o[first], X_k, loss_scale_px=loss_scale_px)
     pts1, initial_rmse_px = res.points, res.stats["initial_rmse_px"]
     if two_view_later:
         two = n_obs_k == 2
@@ -776,7 +776,7 @@ def global_bundle_adjust(K: np.ndarray, world_from_cam: np.ndarray, frame_index:
                                      loss_scale_px))
     if inl.sum() >= 100 and (inl.mean() < 0.999 or two_view_later or second_scale < loss_scale_px):
         adjusted = inl
-        res = solve("second", K, res.cam_from_world, o[inl], pts1, loss_scale_px=second_scale)
+        res = solve("second", res.cam_from_world, o[inl], pts1, loss_scale_px=second_scale)
     else:
         second_scale = loss_scale_px
     stats["loss_scale_px"] = [float(loss_scale_px), second_scale]
