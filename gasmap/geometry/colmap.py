@@ -310,7 +310,7 @@ def _stage_images(image_paths: Sequence[Path], image_dir: Path) -> list[str]:
     return names
 
 
-def _num_threads(requested: int) -> int:
+def num_threads(requested: int) -> int:
     """``-1`` -> the CPUs this process may run on (respects Slurm/taskset affinity, unlike COLMAP's own
     ``-1``, which takes every core of the node and oversubscribes a shared machine)."""
     import os
@@ -355,7 +355,7 @@ def _mapping(pycolmap, mapper: str, database: Path, image_dir: Path, out_dir: Pa
     out_dir.mkdir(parents=True, exist_ok=True)
     if mapper == "incremental":
         opts = pycolmap.IncrementalPipelineOptions()
-        opts.num_threads = _num_threads(conf.num_threads)
+        opts.num_threads = num_threads(conf.num_threads)
         opts.random_seed = conf.seed
         opts.min_model_size = 3
         opts.extract_colors = True
@@ -367,7 +367,7 @@ def _mapping(pycolmap, mapper: str, database: Path, image_dir: Path, out_dir: Pa
             opts.mapper.abs_pose_refine_extra_params = False
         return dict(pycolmap.incremental_mapping(database, image_dir, out_dir, options=opts))
     opts = pycolmap.GlobalPipelineOptions()
-    opts.num_threads = _num_threads(conf.num_threads)
+    opts.num_threads = num_threads(conf.num_threads)
     opts.random_seed = conf.seed
     opts.min_model_size = 3
     opts.mapper.global_positioning.use_gpu = False
@@ -437,7 +437,7 @@ def run_sfm(image_paths: Sequence[str | Path], K: np.ndarray | None, workdir: st
         reader.camera_params = ",".join(f"{float(v):.17g}" for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.use_gpu = False
-    extraction.num_threads = _num_threads(conf.num_threads)
+    extraction.num_threads = num_threads(conf.num_threads)
     extraction.max_image_size = conf.max_image_size
     extraction.sift.max_num_features = conf.max_num_features
     pycolmap.extract_features(database, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
@@ -450,7 +450,7 @@ def run_sfm(image_paths: Sequence[str | Path], K: np.ndarray | None, workdir: st
 
     matching = pycolmap.FeatureMatchingOptions()
     matching.use_gpu = False
-    matching.num_threads = _num_threads(conf.num_threads)
+    matching.num_threads = num_threads(conf.num_threads)
     pairing = pycolmap.SequentialPairingOptions()
     pairing.overlap = conf.overlap
     pairing.loop_detection = False

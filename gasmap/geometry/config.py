@@ -52,7 +52,9 @@ class ColmapConfig:
     self_calibration_min_images: int = field(default=5, metadata={
         "help": "self-calibration fails unless SfM registers at least this many images (3 views leave "
                 "the focal length badly constrained: errors of 80% were measured on TUM)"})
-    num_threads: int = field(default=-1, metadata={"help": "CPU threads for pycolmap (-1 = all)"})
+    num_threads: int = field(default=-1, metadata={
+        "help": "CPU threads for pycolmap, and for mono_mvs's global BA matching keyframe pairs (-1 = the CPUs "
+                "this process may run on)"})
     seed: int = field(default=0, metadata={"help": "random seed of pycolmap's RANSAC and mappers"})
 
     def __post_init__(self):

@@ -206,6 +206,16 @@ def test_match_more_pairs_lengthens_tracks_and_ignores_a_bad_loop():
     assert s2["rejected_rotation"] > 0 and s2["pairs_added"] > 0
     far = [(a[1], b[1]) for a, b in store2.pairs if abs(a[1] - b[1]) > 10]
     assert len(far) == s2["pairs_added"] and all((a >= 50) == (b >= 50) for a, b in far)
+    # matched in two threads: the same pairs, kept in the same order, and the same counts
+    for threads in (1, 2):
+        store3 = MatchStore(features=dict(store.features), keypoints=dict(store.keypoints),
+                            pairs={k: store2.pairs[k] for k in list(store2.pairs)[:len(wfc) - 1]})
+        s3 = match_more_pairs(K, bad, frame_index, store3, max_gap=1, loop_pairs=2, min_covisible=0.3,
+                              min_inliers=20, threads=threads)
+        counts = {k: v for k, v in s3.items() if not k.startswith("seconds")}
+        assert counts == {k: v for k, v in s2.items() if not k.startswith("seconds")}
+        assert list(store3.pairs) == list(store2.pairs)
+        assert all(np.array_equal(store3.pairs[k], store2.pairs[k]) for k in store2.pairs)
 
 
 def test_match_more_pairs_finds_loops_on_features_no_window_matched():

@@ -209,7 +209,8 @@ properties:
               of 80% were measured on TUM)'
           num_threads:
             type: integer
-            description: CPU threads for pycolmap (-1 = all)
+            description: CPU threads for pycolmap, and for mono_mvs's global BA matching
+              keyframe pairs (-1 = the CPUs this process may run on)
           seed:
             type: integer
             description: random seed of pycolmap's RANSAC and mappers

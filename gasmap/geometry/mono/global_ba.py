@@ -458,7 +458,7 @@ def epipolar_shift_px(K: np.ndarray, before: np.ndarray, after: np.ndarray, max_
 def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: list[int], matches: MatchStore, *,
                      max_gap: int = NEAR_GAP, loop_pairs: int = 2, min_covisible: float = 0.5, ransac_px: float = 1.0,
                      epipolar_gate_px: float = EPIPOLAR_GATE_PX, ratio: float = 0.8, max_rotation_diff_deg: float = 3.0,
-                     min_inliers: int = 40, min_front: float = 0.5) -> dict:
+                     min_inliers: int = 40, min_front: float = 0.5, threads: int = 1) -> dict:
     """Match keyframes of a segment that never shared a window, so the global adjustment sees longer tracks.
 
     Pairs: every two keyframes at most ``max_gap`` apart in the segment's order, matched first; then, for
@@ -473,9 +473,10 @@ def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: lis
     at least ``min_inliers``, and when at least ``min_front`` of them triangulate in front of both cameras
     under the chained poses (a pair of frames that do not overlap matches along the epipolar lines all the
     same, and most of those matches land behind a camera).
-    Only the images and the chain decide; no ground truth.
-    Returns counts (pairs tried, added, rejected by reason) and CPU seconds."""
-    t0 = time.process_time()
+    Only the images and the chain decide; no ground truth.  ``threads`` > 1 matches the pairs in a
+    thread pool, with the same result.
+    Returns counts (pairs tried, added, rejected by reason), CPU seconds and wall-clock seconds."""
+    t0, t_wall = time.process_time(), time.perf_counter()
     try:    # small matrix products: OpenBLAS's second thread only adds CPU (as in the geometry stage)
         from threadpoolctl import threadpool_limits
         limits = threadpool_limits(limits=1, user_api="blas")
@@ -486,18 +487,19 @@ def match_more_pairs(K: np.ndarray, world_from_cam: np.ndarray, frame_index: lis
                                   min_covisible=min_covisible, ransac_px=ransac_px,
                                   epipolar_gate_px=epipolar_gate_px, ratio=ratio,
                                   max_rotation_diff_deg=max_rotation_diff_deg, min_inliers=min_inliers,
-                                  min_front=min_front)
+                                  min_front=min_front, threads=threads)
     finally:
         if limits is not None:
             limits.restore_original_limits()
     stats["seconds_cpu"] = time.process_time() - t0
+    stats["seconds"] = time.perf_counter() - t_wall
     log.info("global BA: %d more pairs matched (%d tried, %d loop candidates)", stats["pairs_added"],
              stats["pairs_tried"], stats["loop_candidates"])
     return stats
 
 
 def _match_more_pairs(K, world_from_cam, frame_index, matches, *, max_gap, loop_pairs, min_covisible, ransac_px,
-                      epipolar_gate_px, ratio, max_rotation_diff_deg, min_inliers, min_front) -> dict:
+                      epipolar_gate_px, ratio, max_rotation_diff_deg, min_inliers, min_front, threads) -> dict:
     N = len(frame_index)
     pos = {int(f): i for i, f in enumerate(frame_index)}
     by_frame: dict[int, dict] = {}
@@ -508,10 +510,9 @@ def _match_more_pairs(K, world_from_cam, frame_index, matches, *, max_gap, loop_
     stats = {"pairs_tried": 0, "pairs_added": 0, "loop_candidates": 0, "rejected_few_matches": 0,
              "rejected_rotation": 0, "rejected_few_inliers": 0, "rejected_behind": 0}
     near = [(p, q) for p in range(N) for q in range(p + 1, min(N, p + max_gap + 1))]
-    for p, q in near:
-        _match_pair(p, q, K, cfw, world_from_cam, by_frame, matches, stats, gate_px=epipolar_gate_px, ratio=ratio,
-                    ransac_px=ransac_px, max_rotation_diff_deg=max_rotation_diff_deg, min_inliers=min_inliers,
-                    min_front=min_front)
+    kw = dict(ratio=ratio, ransac_px=ransac_px, max_rotation_diff_deg=max_rotation_diff_deg, min_inliers=min_inliers,
+              min_front=min_front, threads=threads)
+    _match_pairs(near, K, cfw, world_from_cam, by_frame, matches, stats, gate_px=epipolar_gate_px, **kw)
     # two consecutive keyframes no pair joins (too few keypoints for guided matching, e.g. motion blur)
     # would split the adjustment in two, the second part free to move: their window's matches join them
     stats["spare_pairs"] = matches.join_gaps([int(f) for f in frame_index])
@@ -532,56 +533,76 @@ def _match_more_pairs(K, world_from_cam, frame_index, matches, *, max_gap, loop_
         loops.update((min(p, q), max(p, q)) for q in sorted(far, key=lambda q: -cov[p, q])[:loop_pairs])
     stats["loop_candidates"] = len(loops)
     # four times the epipolar gate: the chain between the two frames of a loop may have drifted
-    for p, q in sorted(loops):
-        _match_pair(p, q, K, cfw, world_from_cam, by_frame, matches, stats, gate_px=4.0 * epipolar_gate_px,
-                    ratio=ratio, ransac_px=ransac_px, max_rotation_diff_deg=max_rotation_diff_deg,
-                    min_inliers=min_inliers, min_front=min_front)
+    _match_pairs(sorted(loops), K, cfw, world_from_cam, by_frame, matches, stats, gate_px=4.0 * epipolar_gate_px,
+                 **kw)
     return stats
 
 
-def _match_pair(p, q, K, cfw, world_from_cam, by_frame, matches, stats, *, gate_px, ratio, ransac_px,
-                max_rotation_diff_deg, min_inliers, min_front) -> None:
-    """Keyframes p and q (positions in the segment) on every feature set both have, unless matched."""
+def _match_pairs(pairs, K, cfw, world_from_cam, by_frame, matches, stats, *, gate_px, ratio, ransac_px,
+                 max_rotation_diff_deg, min_inliers, min_front, threads) -> None:
+    """Keyframes p and q (positions in the segment) of each of ``pairs`` on every feature set both have,
+    unless matched.  The pairs are independent: with ``threads`` > 1 they are matched in a thread pool
+    (NumPy's larger operations and OpenCV's essential matrix release the GIL), and their matches are
+    kept in the order of ``pairs``, so the store is the same as matching them one by one."""
+    jobs = []
+    for p, q in pairs:
+        for name in sorted(set(by_frame.get(p, {})) & set(by_frame.get(q, {}))):
+            ka, kb = by_frame[p][name], by_frame[q][name]
+            if (ka, kb) not in matches.pairs and (kb, ka) not in matches.pairs:
+                jobs.append((ka, kb, cfw[q] @ world_from_cam[p]))
+
+    def one(job):
+        ka, kb, chain_b_from_a = job
+        return _pair_inliers(matches.features[ka], matches.features[kb], K, chain_b_from_a, gate_px=gate_px,
+                             ratio=ratio, ransac_px=ransac_px, max_rotation_diff_deg=max_rotation_diff_deg,
+                             min_inliers=min_inliers, min_front=min_front)
+
+    if threads > 1 and len(jobs) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="gasmap-pairs") as pool:
+            results = list(pool.map(one, jobs))
+    else:
+        results = [one(job) for job in jobs]
+    for (ka, kb, _), (idx, why) in zip(jobs, results):
+        stats["pairs_tried"] += 1
+        if idx is None:
+            stats[why] += 1
+            continue
+        matches.add(ka, matches.features[ka].xy, kb, matches.features[kb].xy, idx)
+        stats["pairs_added"] += 1
+
+
+def _pair_inliers(fa, fb, K, chain_b_from_a, *, gate_px, ratio, ransac_px, max_rotation_diff_deg, min_inliers,
+                  min_front) -> tuple[np.ndarray | None, str]:
+    """One pair's guided matches that pass the checks of :func:`match_more_pairs`, as ``(idx, "")``, or
+    ``(None, the stats key of why not)``."""
     import cv2
 
-    for name in sorted(set(by_frame.get(p, {})) & set(by_frame.get(q, {}))):
-        ka, kb = by_frame[p][name], by_frame[q][name]
-        if (ka, kb) in matches.pairs or (kb, ka) in matches.pairs:
-            continue
-        stats["pairs_tried"] += 1
-        fa, fb = matches.features[ka], matches.features[kb]
-        chain_b_from_a = cfw[q] @ world_from_cam[p]
-        idx = guided_match(fa.xy, fa.desc, fb.xy, fb.desc, K, chain_b_from_a, gate_px=gate_px, ratio=ratio)
-        if len(idx) < min_inliers:
-            stats["rejected_few_matches"] += 1
-            continue
-        xa, xb = fa.xy[idx[:, 0]].astype(np.float64), fb.xy[idx[:, 1]].astype(np.float64)
-        # USAC rather than plain RANSAC: these inliers go straight into the global BA, and USAC locally
-        # optimises the winning sample's E before taking them, so they depend less on which minimal
-        # sample won (measured in bench_mono, see the commit that made it the default)
-        E, mask = cv2.findEssentialMat(xa, xb, K, method=cv2.USAC_DEFAULT, prob=0.999, threshold=ransac_px,
-                                       maxIters=1000)
-        if E is None or E.shape[0] < 3 or E.shape[1] != 3 or mask is None:
-            stats["rejected_few_inliers"] += 1
-            continue
-        R1, R2, _ = cv2.decomposeEssentialMat(E[:3])      # several solutions come stacked: the first
-        if min(rotation_angle_deg(R.T @ chain_b_from_a[:3, :3]) for R in (R1, R2)) > max_rotation_diff_deg:
-            stats["rejected_rotation"] += 1
-            continue
-        inl = mask.ravel().astype(bool)
-        if int(inl.sum()) < min_inliers:
-            stats["rejected_few_inliers"] += 1
-            continue
-        # guided matches lie on the chain's epipolar lines by construction, so the E check cannot tell a
-        # pair of frames that do not overlap (its matches slide along the lines: repeated texture) from
-        # one that does; their triangulation under the chain can: most of such matches land behind a
-        # camera.  The pair goes as a whole: dropping only the matches behind (and keeping the wrong ones
-        # that happen to land in front) changed handheld seed 5 from 1.45 to 1.91 cm
-        if in_front(K, chain_b_from_a, xa[inl], xb[inl]).mean() < min_front:
-            stats["rejected_behind"] += 1
-            continue
-        matches.add(ka, fa.xy, kb, fb.xy, idx[inl])
-        stats["pairs_added"] += 1
+    idx = guided_match(fa.xy, fa.desc, fb.xy, fb.desc, K, chain_b_from_a, gate_px=gate_px, ratio=ratio)
+    if len(idx) < min_inliers:
+        return None, "rejected_few_matches"
+    xa, xb = fa.xy[idx[:, 0]].astype(np.float64), fb.xy[idx[:, 1]].astype(np.float64)
+    # USAC rather than plain RANSAC: these inliers go straight into the global BA, and USAC locally
+    # optimises the winning sample's E before taking them, so they depend less on which minimal
+    # sample won (measured in bench_mono, see the commit that made it the default)
+    E, mask = cv2.findEssentialMat(xa, xb, K, method=cv2.USAC_DEFAULT, prob=0.999, threshold=ransac_px,
+                                   maxIters=1000)
+    if E is None or E.shape[0] < 3 or E.shape[1] != 3 or mask is None:
+        return None, "rejected_few_inliers"
+    R1, R2, _ = cv2.decomposeEssentialMat(E[:3])      # several solutions come stacked: the first
+    if min(rotation_angle_deg(R.T @ chain_b_from_a[:3, :3]) for R in (R1, R2)) > max_rotation_diff_deg:
+        return None, "rejected_rotation"
+    inl = mask.ravel().astype(bool)
+    if int(inl.sum()) < min_inliers:
+        return None, "rejected_few_inliers"
+    # guided matches lie on the chain's epipolar lines by construction, so the E check cannot tell a
+    # pair of frames that do not overlap (its matches slide along the lines: repeated texture) from
+    # one that does; their triangulation under the chain can: most of such matches land behind a
+    # camera.  The pair goes as a whole: dropping only the matches behind (and keeping the wrong ones
+    # that happen to land in front) changed handheld seed 5 from 1.45 to 1.91 cm
+    if in_front(K, chain_b_from_a, xa[inl], xb[inl]).mean() < min_front:
+        return None, "rejected_behind"
+    return idx[inl], ""
 
 
 @dataclass
