@@ -310,7 +310,7 @@ def _stage_images(image_paths: Sequence[Path], image_dir: Path) -> list[str]:
     return names
 
 
-def num_threads(requested: int) -> int:
+def cpu_threads(requested: int) -> int:
     """``-1`` -> the CPUs this process may run on (respects Slurm/taskset affinity, unlike COLMAP's own
     ``-1``, which takes every core of the node and oversubscribes a shared machine)."""
     import os
@@ -355,7 +355,7 @@ def _mapping(pycolmap, mapper: str, database: Path, image_dir: Path, out_dir: Pa
     out_dir.mkdir(parents=True, exist_ok=True)
     if mapper == "incremental":
         opts = pycolmap.IncrementalPipelineOptions()
-        opts.num_threads = num_threads(conf.num_threads)
+        opts.num_threads = cpu_threads(conf.num_threads)
         opts.random_seed = conf.seed
         opts.min_model_size = 3
         opts.extract_colors = True
@@ -367,7 +367,7 @@ def _mapping(pycolmap, mapper: str, database: Path, image_dir: Path, out_dir: Pa
             opts.mapper.abs_pose_refine_extra_params = False
         return dict(pycolmap.incremental_mapping(database, image_dir, out_dir, options=opts))
     opts = pycolmap.GlobalPipelineOptions()
-    opts.num_threads = num_threads(conf.num_threads)
+    opts.num_threads = cpu_threads(conf.num_threads)
     opts.random_seed = conf.seed
     opts.min_model_size = 3
     opts.mapper.global_positioning.use_gpu = False
@@ -437,7 +437,7 @@ def run_sfm(image_paths: Sequence[str | Path], K: np.ndarray | None, workdir: st
         reader.camera_params = ",".join(f"{float(v):.17g}" for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.use_gpu = False
-    extraction.num_threads = num_threads(conf.num_threads)
+    extraction.num_threads = cpu_threads(conf.num_threads)
     extraction.max_image_size = conf.max_image_size
     extraction.sift.max_num_features = conf.max_num_features
     pycolmap.extract_features(database, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
@@ -450,7 +450,7 @@ def run_sfm(image_paths: Sequence[str | Path], K: np.ndarray | None, workdir: st
 
     matching = pycolmap.FeatureMatchingOptions()
     matching.use_gpu = False
-    matching.num_threads = num_threads(conf.num_threads)
+    matching.num_threads = cpu_threads(conf.num_threads)
     pairing = pycolmap.SequentialPairingOptions()
     pairing.overlap = conf.overlap
     pairing.loop_detection = False
@@ -622,7 +622,8 @@ def bundle_adjust(K: np.ndarray, cam_from_world: np.ndarray, observations: np.nd
     unchanged; the RMSEs in ``stats`` are over the observations of the adjusted points.  ``loss``: ``trivial`` | ``huber`` | ``cauchy``
     (robust scale ``loss_scale_px``).  ``width``/``height`` default to ``2·cx``/``2·cy``.
     ``function_tolerance``: Ceres stops when an iteration lowers the cost by less than this fraction
-    (0, COLMAP's setting: run ``max_iterations`` unless the gradient vanishes).
+    (0, COLMAP's setting: run ``max_iterations`` unless the gradient vanishes).  ``num_threads``: Ceres's
+    threads, ``-1`` the CPUs this process may run on (:func:`cpu_threads`).
     """
     pycolmap = require_pycolmap()
     K = np.asarray(K, dtype=np.float64)
@@ -691,7 +692,7 @@ def bundle_adjust(K: np.ndarray, cam_from_world: np.ndarray, observations: np.nd
     options.ceres.loss_function_scale = float(loss_scale_px)
     options.ceres.solver_options.max_num_iterations = int(max_iterations)
     options.ceres.solver_options.function_tolerance = float(function_tolerance)
-    options.ceres.solver_options.num_threads = int(num_threads)
+    options.ceres.solver_options.num_threads = cpu_threads(int(num_threads))
     options.ceres.use_gpu = False
     if not (refine_focal_length or refine_principal_point):
         config.set_constant_cam_intrinsics(1)

@@ -53,8 +53,8 @@ class ColmapConfig:
         "help": "self-calibration fails unless SfM registers at least this many images (3 views leave "
                 "the focal length badly constrained: errors of 80% were measured on TUM)"})
     num_threads: int = field(default=-1, metadata={
-        "help": "CPU threads for pycolmap, and for mono_mvs's global BA matching keyframe pairs (-1 = the CPUs "
-                "this process may run on)"})
+        "help": "CPU threads for pycolmap's SfM and for mono_mvs's global BA (its Ceres solver and its matching "
+                "of keyframe pairs); -1 = the CPUs this process may run on (its Slurm/taskset affinity)"})
     seed: int = field(default=0, metadata={"help": "random seed of pycolmap's RANSAC and mappers"})
 
     def __post_init__(self):

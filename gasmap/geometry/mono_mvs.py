@@ -63,7 +63,7 @@ from gasmap.core.camera import Intrinsics, project
 from gasmap.core.transforms import invert, rotation_angle_deg
 from gasmap.datasets.base import Frame
 from gasmap.errors import ConfigError, PredictorFailure, RetryDeferred, TooLittleMotion
-from gasmap.geometry.colmap import num_threads
+from gasmap.geometry.colmap import cpu_threads
 from gasmap.geometry.mono.bundle import BAResult, build_tracks, bundle_adjust
 from gasmap.geometry.mono.global_ba import (EPIPOLAR_GATE_PX, NEAR_GAP, MatchStore, epipolar_shift_px,
                                             global_bundle_adjust, match_more_pairs, project_observations)
@@ -489,7 +489,7 @@ class MonoMVSPredictor(Predictor):
         # fragment-2 at stride 3, a chain 4.1 cm off: 13 pairs refused by the rotation check in the
         # first round, none in the third; Sim(3) ATE 2.17 -> 1.10 cm).
         poses, scale, rounds, sparse, observed = world_from_cam, np.ones(len(frame_index)), [], {}, None
-        threads = num_threads(self.conf.colmap.num_threads)     # the pairs are matched as pycolmap adjusts
+        threads = cpu_threads(self.conf.colmap.num_threads)     # the pairs are matched as pycolmap adjusts
         for _ in range(m.global_ba_rounds):
             more = match_more_pairs(K, poses, frame_index, self.match_store, ransac_px=m.ransac_px,
                                     min_inliers=m.min_inliers, threads=threads)
@@ -503,7 +503,7 @@ class MonoMVSPredictor(Predictor):
                                        max_points_per_view=m.global_ba_points_per_view,
                                        loss_scale_px=self.global_ba_loss_scale_px,
                                        max_iterations=m.global_ba_iterations,
-                                       num_threads=self.conf.colmap.num_threads,
+                                       num_threads=threads,
                                        estimate_focal=0 < m.focal_check_keyframes <= len(frame_index),
                                        depth_check_px=m.global_ba_depth_check_px,
                                        refine_radius=m.global_ba_refine_radius,

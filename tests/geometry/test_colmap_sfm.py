@@ -128,6 +128,19 @@ def test_bundle_adjust_recovers_exact_solution_and_keeps_gauge():
     np.testing.assert_array_equal(res.K, K)
 
 
+def test_cpu_threads_follow_the_affinity_not_the_node(monkeypatch):
+    import os
+    assert colmap.cpu_threads(3) == 3
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 5}, raising=False)
+    assert colmap.cpu_threads(-1) == 2 and colmap.cpu_threads(0) == 2
+    # -1 reaches Ceres as that count (two threads), and the adjustment is the same as on one
+    K, poses, obs, P, rng = _synthetic_ba()
+    noisy = poses.copy()
+    noisy[2:, :3, 3] += rng.normal(scale=0.03, size=(2, 3))
+    one, two = (colmap.bundle_adjust(K, noisy, obs, P, loss="cauchy", num_threads=n) for n in (1, -1))
+    np.testing.assert_allclose(one.cam_from_world, two.cam_from_world, atol=1e-9)
+
+
 def test_bundle_adjust_leaves_single_view_points_unchanged():
     K, poses, obs, P, _ = _synthetic_ba(n_points=30)
     P2 = np.vstack([P, [[0.5, 0.5, 5.0]]])

@@ -209,8 +209,9 @@ properties:
               of 80% were measured on TUM)'
           num_threads:
             type: integer
-            description: CPU threads for pycolmap, and for mono_mvs's global BA matching
-              keyframe pairs (-1 = the CPUs this process may run on)
+            description: CPU threads for pycolmap's SfM and for mono_mvs's global
+              BA (its Ceres solver and its matching of keyframe pairs); -1 = the CPUs
+              this process may run on (its Slurm/taskset affinity)
           seed:
             type: integer
             description: random seed of pycolmap's RANSAC and mappers
